@@ -1,0 +1,147 @@
+//! The LeLaN policy: observation tokens → transformer → mean pool → velocity head → poses
+//! (reference §4–7).
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::{Device, Tensor};
+
+use crate::config::LelanConfig;
+use crate::head::{VelocityHead, VelocityHeadConfig};
+use crate::kinematics::{CameraTrajectory, integrate};
+use crate::transformer::{EncoderLayer, EncoderLayerConfig, sinusoidal_positions};
+use crate::vision::{EfficientNet, FilmNetwork};
+
+/// What the policy sees at one instant.
+#[derive(Debug, Clone)]
+pub struct PolicyInput {
+    /// Current image `[batch, 3, S, S]`, RGB, ImageNet-normalised, S = `image_size_px`.
+    pub image: Tensor<4>,
+    /// Text feature of the prompt `[batch, text_dim]` (CLIP `encode_text`, not normalised).
+    pub text: Tensor<2>,
+    /// History frames stacked on channels, oldest first, current last:
+    /// `[batch, 3·(context + 1), s, s]`, ImageNet-normalised. Required by `lelan_col`.
+    pub history: Option<Tensor<4>>,
+}
+
+/// What the policy says, with the intermediate features the parity fixtures check.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// Flattened FiLM network output `[batch, feature_dim]`.
+    pub film_features: Tensor<2>,
+    /// Mean-pooled transformer output `[batch, d_model]`.
+    pub embedding: Tensor<2>,
+    /// Linear velocity commands `[batch, N]`, m/s, in [0, v_max].
+    pub v_mps: Tensor<2>,
+    /// Angular velocity commands `[batch, N]`, rad/s, in [−ω_max, ω_max], + = left.
+    pub w_radps: Tensor<2>,
+    /// Poses reached by integrating the commands.
+    pub trajectory: CameraTrajectory,
+}
+
+/// The EfficientNet branch of `lelan_col`: frames → `[batch, frames, d_model]` tokens.
+#[derive(Module, Debug)]
+pub struct HistoryEncoder {
+    /// EfficientNet-B0 (official `obs_encoder`).
+    pub encoder: EfficientNet,
+    /// Linear(features → d_model) (official `compress_obs_enc`).
+    pub projection: Linear,
+    /// Frames per sample (context + 1).
+    pub frames: usize,
+}
+
+/// The whole policy network (text feature in, commands and poses out).
+#[derive(Module, Debug)]
+pub struct LelanPolicy {
+    /// Prompt-conditioned image encoder (official `film_model`).
+    pub film: FilmNetwork,
+    /// Linear(feature_dim → d_model) making the FiLM token (official `compress_goal_enc`).
+    pub film_projection: Linear,
+    /// History branch (`lelan_col` only).
+    pub history: Option<HistoryEncoder>,
+    /// Encoder layers (official `sa_encoder.layers`).
+    pub layers: Vec<EncoderLayer>,
+    /// Velocity head (official `dist_pred_net`).
+    pub head: VelocityHead,
+    /// Image side the FiLM branch expects, pixels.
+    pub image_size_px: usize,
+    /// Seconds per command, for the integrator.
+    pub dt_s: f64,
+}
+
+impl LelanConfig {
+    /// Builds the policy with random weights. Panics if the config is inconsistent (call
+    /// [`LelanConfig::validate`] first on configs read from files).
+    pub fn init(&self, device: &Device) -> LelanPolicy {
+        if let Err(e) = self.validate() {
+            panic!("invalid LelanConfig `{}`: {e}", self.name);
+        }
+        let feature_dim = self.film.feature_dim(self.image_size_px).unwrap_or_default();
+        let layer = EncoderLayerConfig::new(self.d_model, self.num_heads, self.d_ff);
+        LelanPolicy {
+            film: self.film.init(device),
+            film_projection: LinearConfig::new(feature_dim, self.d_model).init(device),
+            history: self.history.as_ref().map(|h| HistoryEncoder {
+                encoder: h.encoder.init(device),
+                projection: LinearConfig::new(h.encoder.head_channels, self.d_model).init(device),
+                frames: h.context_frames + 1,
+            }),
+            layers: (0..self.num_layers).map(|_| layer.init(device)).collect(),
+            head: VelocityHeadConfig::new(self.d_model, self.head_hidden.clone(), self.horizon, self.v_max_mps, self.w_max_radps)
+                .init(device),
+            image_size_px: self.image_size_px,
+            dt_s: self.dt_s,
+        }
+    }
+}
+
+impl HistoryEncoder {
+    /// `[batch, 3·frames, s, s]` (oldest first) → `[batch, frames, d_model]`.
+    pub fn forward(&self, frames: Tensor<4>) -> Tensor<3> {
+        let [batch, channels, h, w] = frames.dims();
+        assert_eq!(
+            channels,
+            3 * self.frames,
+            "history stack has {channels} channels, expected 3 × {} frames",
+            self.frames
+        );
+        // Chunk-major along the batch, as the official `torch.cat(torch.split(x, 3, 1), 0)`.
+        let stacked = frames
+            .reshape([batch, self.frames, 3, h, w])
+            .swap_dims(0, 1)
+            .reshape([self.frames * batch, 3, h, w]);
+        let tokens = self.projection.forward(self.encoder.forward(stacked));
+        let [_, d_model] = tokens.dims();
+        tokens.reshape([self.frames, batch, d_model]).swap_dims(0, 1)
+    }
+}
+
+impl LelanPolicy {
+    /// Runs the policy. Panics on shape mismatches with the offending shapes in the message
+    /// (the runtime checks user input before it gets here).
+    pub fn forward(&self, input: PolicyInput) -> PolicyOutput {
+        let [batch, _, h, w] = input.image.dims();
+        assert!(
+            h == self.image_size_px && w == self.image_size_px,
+            "current image is {h}×{w}, the policy expects {0}×{0}",
+            self.image_size_px
+        );
+        let film_features = self.film.forward(input.image, input.text);
+        let film_token = self.film_projection.forward(film_features.clone()).unsqueeze_dim(1);
+        let tokens = match (&self.history, input.history) {
+            (Some(history), Some(frames)) => Tensor::cat(vec![history.forward(frames), film_token], 1),
+            (None, _) => film_token,
+            (Some(history), None) => {
+                panic!("this policy needs {} history frames, none were given", history.frames)
+            }
+        };
+        let [_, num_tokens, d_model] = tokens.dims();
+        let mut x = tokens.clone() + sinusoidal_positions(num_tokens, d_model, &tokens.device(), tokens.dtype());
+        for layer in &self.layers {
+            x = layer.forward(x);
+        }
+        let embedding = x.mean_dim(1).reshape([batch, d_model]);
+        let (v_mps, w_radps) = self.head.forward(embedding.clone());
+        let trajectory = integrate(v_mps.clone(), w_radps.clone(), self.dt_s);
+        PolicyOutput { film_features, embedding, v_mps, w_radps, trajectory }
+    }
+}

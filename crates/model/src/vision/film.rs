@@ -1,0 +1,212 @@
+//! The prompt-conditioned FiLM network (reference §3; official `FiLMNetwork` in lelan_comp.py).
+//!
+//! A CLEVR-style FiLM network, not a torchvision ResNet: three stride-2 convs, residual blocks
+//! whose batch-norm output is scaled and shifted per channel by a text-generated FiLM pair,
+//! coordinate maps concatenated before every block, then stride-2 convs down to a small map
+//! that is flattened channel-major.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::{DType, Device, Tensor, TensorData, activation};
+
+use super::conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
+
+/// Configuration of a [`FilmNetwork`].
+#[derive(Config, Debug, PartialEq)]
+pub struct FilmNetworkConfig {
+    /// Width of the conditioning text feature (512 for CLIP ViT-B/32).
+    pub text_dim: usize,
+    /// Channels of the stem and of every residual block (official 128).
+    pub channels: usize,
+    /// Kernel sides of the stride-2 stem convs (official [5, 3, 3], padding k/2).
+    pub stem_kernels: Vec<usize>,
+    /// Number of FiLM residual blocks (official 8).
+    pub num_residual_blocks: usize,
+    /// Output channels of the stride-2 3×3 deep convs (official [256, 512, 1024, 1024]).
+    pub deep_channels: Vec<usize>,
+}
+
+impl FilmNetworkConfig {
+    /// Official shapes: `build_film_model(num_res_blocks=8, num_channels=128, question_dim)`.
+    pub fn official(text_dim: usize) -> Self {
+        Self::new(text_dim, 128, vec![5, 3, 3], 8, vec![256, 512, 1024, 1024])
+    }
+
+    /// Our small preset: 32 channels, 2 residual blocks, deep convs up to 128 channels.
+    pub fn tiny(text_dim: usize) -> Self {
+        Self::new(text_dim, 32, vec![5, 3, 3], 2, vec![64, 128, 128, 128])
+    }
+
+    fn stem_configs(&self) -> Vec<ConvReluNormConfig> {
+        let mut c_in = 3;
+        self.stem_kernels
+            .iter()
+            .map(|&k| {
+                let c = ConvReluNormConfig::new(c_in, self.channels, k, 2, k / 2);
+                c_in = self.channels;
+                c
+            })
+            .collect()
+    }
+
+    fn deep_configs(&self) -> Vec<ConvReluNormConfig> {
+        let mut c_in = self.channels;
+        self.deep_channels
+            .iter()
+            .map(|&c_out| {
+                let c = ConvReluNormConfig::new(c_in, c_out, 3, 2, 1);
+                c_in = c_out;
+                c
+            })
+            .collect()
+    }
+
+    /// Side of the final feature map for a square input of `image_side_px`, or why it is empty.
+    pub fn output_side(&self, image_side_px: usize) -> Result<usize, String> {
+        let mut side = image_side_px;
+        for c in self.stem_configs().iter().chain(self.deep_configs().iter()) {
+            if side + 2 * c.padding < c.kernel {
+                return Err(format!(
+                    "image side {image_side_px} px shrinks to nothing in the FiLM network"
+                ));
+            }
+            side = c.output_side(side);
+        }
+        Ok(side)
+    }
+
+    /// Length of the flattened output for a square input of `image_side_px`.
+    pub fn feature_dim(&self, image_side_px: usize) -> Result<usize, String> {
+        let side = self.output_side(image_side_px)?;
+        let channels = self.deep_channels.last().copied().unwrap_or(self.channels);
+        Ok(channels * side * side)
+    }
+
+    /// Builds the network with random weights.
+    pub fn init(&self, device: &Device) -> FilmNetwork {
+        let c = self.channels;
+        FilmNetwork {
+            generator: LinearConfig::new(self.text_dim, self.num_residual_blocks * 2 * c)
+                .init(device),
+            stem: self.stem_configs().iter().map(|b| b.init(device)).collect(),
+            residual: (0..self.num_residual_blocks)
+                .map(|_| FilmResidualBlock {
+                    conv1: Conv2dConfig::new([c + 2, c], [1, 1]).init(device),
+                    conv2: Conv2dConfig::new([c, c], [3, 3])
+                        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                        .init(device),
+                    norm2: GroupNormConfig::new(group_norm_groups(c), c)
+                        .with_epsilon(1e-5)
+                        .init(device),
+                })
+                .collect(),
+            deep: self.deep_configs().iter().map(|b| b.init(device)).collect(),
+            channels: c,
+        }
+    }
+}
+
+/// One FiLM residual block: `[x, coord_x, coord_y] → conv1 1×1 → ReLU → (identity) → conv2 3×3
+/// → GroupNorm → scale·x + shift → ReLU → + identity`.
+#[derive(Module, Debug)]
+pub struct FilmResidualBlock {
+    /// 1×1 conv over the features and the two coordinate maps (C + 2 → C).
+    pub conv1: Conv2d,
+    /// 3×3 conv, padding 1.
+    pub conv2: Conv2d,
+    /// Group norm before the FiLM transform.
+    pub norm2: GroupNorm,
+}
+
+impl FilmResidualBlock {
+    /// `x`: `[batch, C + 2, h, w]` (coordinates already appended); `film_scale`, `film_shift`:
+    /// `[batch, C]`. Returns `[batch, C, h, w]`.
+    pub fn forward(&self, x: Tensor<4>, film_scale: Tensor<2>, film_shift: Tensor<2>) -> Tensor<4> {
+        let identity = activation::relu(self.conv1.forward(x));
+        let y = self.norm2.forward(self.conv2.forward(identity.clone()));
+        let [batch, channels] = film_scale.dims();
+        let scale = film_scale.reshape([batch, channels, 1, 1]);
+        let shift = film_shift.reshape([batch, channels, 1, 1]);
+        activation::relu(y * scale + shift) + identity
+    }
+}
+
+/// The FiLM network: text feature + image → flattened feature map.
+#[derive(Module, Debug)]
+pub struct FilmNetwork {
+    /// Linear(text_dim → blocks·2·C): FiLM parameters (official `film_param_generator`).
+    pub generator: Linear,
+    /// Stride-2 stem (official `initial_feature_extractor.layers`).
+    pub stem: Vec<ConvReluNorm>,
+    /// FiLM residual blocks (official `residual_blocks`).
+    pub residual: Vec<FilmResidualBlock>,
+    /// Stride-2 deep convs (official `intermediate_feature_extractor.layers`).
+    pub deep: Vec<ConvReluNorm>,
+    /// Channels of the residual stage.
+    pub channels: usize,
+}
+
+impl FilmNetwork {
+    /// `image`: `[batch, 3, height, width]` (ImageNet-normalised); `text`: `[batch, text_dim]`.
+    /// Returns `[batch, C_deep · h' · w']`, flattened channel-major as PyTorch's `flatten(1)`.
+    pub fn forward(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
+        let [batch, channels_in, _, _] = image.dims();
+        let [text_batch, _] = text.dims();
+        assert_eq!(channels_in, 3, "FiLM network takes RGB images, got {channels_in} channels");
+        assert_eq!(batch, text_batch, "image batch {batch} != text batch {text_batch}");
+        let c = self.channels;
+        let blocks = self.residual.len();
+        // [batch, blocks, 2, C]: slice 0 multiplies, slice 1 is added (reference §3: the
+        // official code swaps the argument names, so `beta` = index 0 is the scale).
+        let film = self.generator.forward(text).reshape([batch, blocks, 2, c]);
+
+        let mut x = image;
+        for block in &self.stem {
+            x = block.forward(x);
+        }
+        let [_, _, h, w] = x.dims();
+        let (coord_x, coord_y) = coordinate_maps(batch, h, w, &x.device(), x.dtype());
+        for (i, block) in self.residual.iter().enumerate() {
+            let params = film.clone().narrow(1, i, 1);
+            let scale = params.clone().narrow(2, 0, 1).reshape([batch, c]);
+            let shift = params.narrow(2, 1, 1).reshape([batch, c]);
+            let input = Tensor::cat(vec![x, coord_x.clone(), coord_y.clone()], 1);
+            x = block.forward(input, scale, shift);
+        }
+        for block in &self.deep {
+            x = block.forward(x);
+        }
+        x.flatten(1, 3)
+    }
+}
+
+/// Coordinate maps `[batch, 1, h, w]` in [−1, 1]: `coord_x` varies along the width, `coord_y`
+/// along the height, as `torch.arange(-1, 1 + 1e-5, 2 / (d - 1))` in the official code.
+pub fn coordinate_maps(
+    batch: usize,
+    h: usize,
+    w: usize,
+    device: &Device,
+    dtype: DType,
+) -> (Tensor<4>, Tensor<4>) {
+    let coords = |d: usize| -> Vec<f32> {
+        if d == 1 {
+            return vec![-1.0];
+        }
+        (0..d).map(|i| (-1.0 + i as f64 * 2.0 / (d - 1) as f64) as f32).collect()
+    };
+    let (cx, cy) = (coords(w), coords(h));
+    let mut x = Vec::with_capacity(h * w);
+    let mut y = Vec::with_capacity(h * w);
+    for cy_i in &cy {
+        for cx_j in &cx {
+            x.push(*cx_j);
+            y.push(*cy_i);
+        }
+    }
+    let x = Tensor::<4>::from_data(TensorData::new(x, [1, 1, h, w]), (device, dtype));
+    let y = Tensor::<4>::from_data(TensorData::new(y, [1, 1, h, w]), (device, dtype));
+    (x.repeat_dim(0, batch), y.repeat_dim(0, batch))
+}

@@ -1,0 +1,303 @@
+//! Weight files: official LeLaN checkpoints (safetensors converted from the released `.pth`,
+//! or the `.pth` itself) and our own native safetensors files.
+//!
+//! Official files keep the PyTorch names and layouts (reference §8): Linear weights are
+//! `[out, in]` and transposed here, the fused attention `in_proj` is split into Q, K, V, fp16
+//! becomes f32, and the stored-but-unused tensors ([`official::UNUSED_PREFIXES`]) are accepted
+//! and listed in the [`LoadReport`]. Native files use our module paths, burn's layouts, f32,
+//! and carry the [`LelanConfig`] as JSON metadata, so a file alone rebuilds its policy.
+
+mod error;
+pub mod official;
+pub mod pickle;
+mod pth;
+mod safetensors_io;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Device, Tensor, TensorData};
+
+pub use error::WeightError;
+pub use pth::read_pth;
+pub use safetensors_io::{HostTensor, TensorFile, read_bytes, read_file, to_bytes, write_atomic};
+
+use crate::config::LelanConfig;
+use crate::policy::LelanPolicy;
+use official::{Layout, expected_file_shape, official_key, unused_reason};
+
+/// `__metadata__` key/value marking our native files.
+pub const NATIVE_FORMAT: (&str, &str) = ("format", "lelan-rs/native-v1");
+/// `__metadata__` key holding the config JSON in native files.
+pub const CONFIG_KEY: &str = "lelan_config";
+
+/// What a load did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LoadReport {
+    /// Parameters assigned.
+    pub loaded: usize,
+    /// Parameters converted from 16-bit floats.
+    pub from_half: usize,
+    /// File tensors accepted but not used, with the reason.
+    pub ignored: Vec<(String, &'static str)>,
+}
+
+/// Which naming a file uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Naming {
+    /// PyTorch names of the official code.
+    Official,
+    /// Our module paths.
+    Native,
+}
+
+/// Native path, burn shape and whether it is a `Linear` weight, for every parameter.
+pub fn parameter_paths(policy: &LelanPolicy) -> Vec<(String, Vec<usize>, bool)> {
+    struct Paths {
+        path: Vec<String>,
+        containers: Vec<String>,
+        out: Vec<(String, Vec<usize>, bool)>,
+    }
+    impl ModuleVisitor for Paths {
+        fn enter_module(&mut self, name: &str, container_type: &str) {
+            self.path.push(name.to_owned());
+            self.containers.push(container_type.to_owned());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+            self.containers.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let linear = self.containers.last().is_some_and(|c| c == "Struct:Linear")
+                && self.path.last().is_some_and(|p| p == "weight");
+            self.out.push((self.path.join("."), param.lazy_shape().to_vec(), linear));
+        }
+    }
+    let mut v = Paths { path: Vec::new(), containers: Vec::new(), out: Vec::new() };
+    policy.visit(&mut v);
+    v.out
+}
+
+/// Assigns `values` (native path → our-layout f32 tensor) to the parameters; shapes were
+/// checked by the caller.
+fn assign(policy: LelanPolicy, mut values: BTreeMap<String, HostTensor>, device: &Device) -> LelanPolicy {
+    struct Assign<'a> {
+        path: Vec<String>,
+        values: &'a mut BTreeMap<String, HostTensor>,
+        device: &'a Device,
+    }
+    impl ModuleMapper for Assign<'_> {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let Some(t) = self.values.remove(&self.path.join(".")) else { return param };
+            let data = TensorData::new(t.data, t.shape);
+            let tensor = Tensor::<D>::from_data(data, self.device);
+            let id = param.id;
+            param.transform_for_load(tensor, id)
+        }
+    }
+    policy.map(&mut Assign { path: Vec::new(), values: &mut values, device })
+}
+
+fn check_finite(path: &Path, key: &str, data: &[f32]) -> Result<(), WeightError> {
+    let mut bad = data.iter().enumerate().filter(|(_, v)| !v.is_finite());
+    if let Some((index, value)) = bad.next() {
+        return Err(WeightError::NonFinite {
+            path: path.to_owned(),
+            key: key.to_owned(),
+            index,
+            value: *value,
+            count: 1 + bad.count(),
+        });
+    }
+    Ok(())
+}
+
+/// Maps file tensors onto a fresh policy of `config`, checking keys, shapes and values.
+pub fn apply(
+    config: &LelanConfig,
+    file: &BTreeMap<String, HostTensor>,
+    naming: Naming,
+    path: &Path,
+    device: &Device,
+) -> Result<(LelanPolicy, LoadReport), WeightError> {
+    config.validate().map_err(|reason| WeightError::BadConfig { path: path.to_owned(), reason })?;
+    let policy = config.init(device);
+    let mut report = LoadReport::default();
+    let mut used = BTreeSet::new();
+    let mut values = BTreeMap::new();
+    for (native, shape, linear) in parameter_paths(&policy) {
+        let (key, layout) = match naming {
+            Naming::Native => (native.clone(), Layout::Same),
+            Naming::Official => official_key(&native, linear, config.d_model)
+                .unwrap_or_else(|| panic!("parameter `{native}` has no official name: the mapping table is incomplete")),
+        };
+        let expected = expected_file_shape(&shape, layout);
+        let Some(t) = file.get(&key) else {
+            let hint = missing_hint(&key, file);
+            return Err(WeightError::MissingKey { path: path.to_owned(), key, expected, hint });
+        };
+        if t.shape != expected {
+            return Err(WeightError::ShapeMismatch { path: path.to_owned(), key, expected, found: t.shape.clone() });
+        }
+        if used.insert(key.clone()) {
+            check_finite(path, &key, &t.data)?;
+            if t.stored_dtype == "F16" || t.stored_dtype == "BF16" {
+                report.from_half += 1;
+            }
+        }
+        let data = official::convert(&t.data, &t.shape, layout);
+        values.insert(native, HostTensor { shape, data, stored_dtype: t.stored_dtype.clone() });
+        report.loaded += 1;
+    }
+    let mut unexpected = Vec::new();
+    for key in file.keys().filter(|k| !used.contains(*k)) {
+        match (naming, unused_reason(key)) {
+            (Naming::Official, Some(why)) => report.ignored.push((key.clone(), why)),
+            _ => unexpected.push(key.clone()),
+        }
+    }
+    if !unexpected.is_empty() {
+        let hint = if unexpected.iter().any(|k| k.contains("obs_encoder") || k.contains("compress_obs_enc")) {
+            "; the file has a history encoder: is it a lelan_col checkpoint? use the official_col config".to_owned()
+        } else {
+            String::new()
+        };
+        return Err(WeightError::UnexpectedKeys { path: path.to_owned(), config: config.name.clone(), keys: unexpected, hint });
+    }
+    Ok((assign(policy, values, device), report))
+}
+
+fn missing_hint(key: &str, file: &BTreeMap<String, HostTensor>) -> String {
+    if key.contains("obs_encoder") || key.contains("compress_obs_enc") {
+        return "; the file has no history encoder: is it a `lelan` checkpoint? use the official config".into();
+    }
+    if !file.keys().any(|k| k.starts_with("vision_encoder.") || k.starts_with("dist_pred_net.")) {
+        if file.keys().any(|k| k.starts_with("module.")) {
+            return "; keys start with `module.` (a DataParallel checkpoint): strip that prefix".into();
+        }
+        return "; the file has no official LeLaN keys at all".into();
+    }
+    String::new()
+}
+
+/// Loads an official checkpoint (`.safetensors` converted from the released `.pth`, or the
+/// `.pth` itself) into a policy of `config` (`official()` or `official_col()`).
+pub fn load_official(config: &LelanConfig, path: &Path, device: &Device) -> Result<(LelanPolicy, LoadReport), WeightError> {
+    let tensors = if is_pth(path) { read_pth(path)? } else { read_file(path)?.tensors };
+    apply(config, &tensors, Naming::Official, path, device)
+}
+
+/// Whether a path names a PyTorch checkpoint (by extension, then by the zip magic).
+pub fn is_pth(path: &Path) -> bool {
+    let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("");
+    if matches!(ext, "pth" | "pt" | "ckpt" | "bin") {
+        return true;
+    }
+    let mut magic = [0u8; 4];
+    std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut magic))
+        .is_ok_and(|_| magic == *b"PK\x03\x04")
+}
+
+/// All parameters as native-named host tensors.
+pub fn native_tensors(policy: &LelanPolicy) -> BTreeMap<String, HostTensor> {
+    struct Collect {
+        path: Vec<String>,
+        out: BTreeMap<String, HostTensor>,
+    }
+    impl ModuleVisitor for Collect {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let t = param.val();
+            let shape = t.dims().to_vec();
+            let data = t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
+            self.out.insert(self.path.join("."), HostTensor::new(shape, data));
+        }
+    }
+    let mut c = Collect { path: Vec::new(), out: BTreeMap::new() };
+    policy.visit(&mut c);
+    c.out
+}
+
+/// Saves a policy in the native format, atomically (a failed write keeps the old file).
+pub fn save_native(policy: &LelanPolicy, config: &LelanConfig, path: &Path) -> Result<(), WeightError> {
+    let mut meta = BTreeMap::new();
+    meta.insert(NATIVE_FORMAT.0.to_owned(), NATIVE_FORMAT.1.to_owned());
+    let json = serde_json::to_string(config).map_err(|e| WeightError::BadConfig { path: path.to_owned(), reason: e.to_string() })?;
+    meta.insert(CONFIG_KEY.to_owned(), json);
+    write_atomic(path, &to_bytes(&native_tensors(policy), &meta))
+}
+
+/// The config stored in a native file's metadata, if it is one.
+pub fn native_config(file: &TensorFile, path: &Path) -> Result<Option<LelanConfig>, WeightError> {
+    if file.metadata.get(NATIVE_FORMAT.0).map(String::as_str) != Some(NATIVE_FORMAT.1) {
+        return Ok(None);
+    }
+    let json = file.metadata.get(CONFIG_KEY).ok_or_else(|| WeightError::BadConfig {
+        path: path.to_owned(),
+        reason: format!("native file without `{CONFIG_KEY}` metadata"),
+    })?;
+    serde_json::from_str(json)
+        .map(Some)
+        .map_err(|e| WeightError::BadConfig { path: path.to_owned(), reason: format!("bad `{CONFIG_KEY}` metadata: {e}") })
+}
+
+/// Loads a native file: its own config, its own weights.
+pub fn load_native(path: &Path, device: &Device) -> Result<(LelanConfig, LelanPolicy), WeightError> {
+    let file = read_file(path)?;
+    let config = native_config(&file, path)?.ok_or_else(|| WeightError::BadConfig {
+        path: path.to_owned(),
+        reason: format!("not a native lelan-rs file (metadata `{}` is not `{}`)", NATIVE_FORMAT.0, NATIVE_FORMAT.1),
+    })?;
+    let (policy, _) = apply(&config, &file.tensors, Naming::Native, path, device)?;
+    Ok((config, policy))
+}
+
+/// Loads any weight file: native files bring their config; official files (`.pth` or
+/// safetensors with PyTorch names) use `official_config`, or `official()` / `official_col()`
+/// chosen by whether the file has a history encoder.
+pub fn load_any(
+    path: &Path,
+    official_config: Option<&LelanConfig>,
+    device: &Device,
+) -> Result<(LelanConfig, LelanPolicy, LoadReport), WeightError> {
+    let tensors = if is_pth(path) {
+        read_pth(path)?
+    } else {
+        let file = read_file(path)?;
+        if let Some(config) = native_config(&file, path)? {
+            let (policy, report) = apply(&config, &file.tensors, Naming::Native, path, device)?;
+            return Ok((config, policy, report));
+        }
+        file.tensors
+    };
+    let config = match official_config {
+        Some(c) => c.clone(),
+        None if tensors.keys().any(|k| k.starts_with("vision_encoder.obs_encoder.")) => LelanConfig::official_col(),
+        None => LelanConfig::official(),
+    };
+    let (policy, report) = apply(&config, &tensors, Naming::Official, path, device)?;
+    Ok((config, policy, report))
+}
+
+/// Converts a `.pth` checkpoint to safetensors with the same names, every tensor contiguous
+/// f32. Returns the number of tensors written.
+pub fn convert_pth(input: &Path, output: &Path) -> Result<usize, WeightError> {
+    let tensors = read_pth(input)?;
+    let mut meta = BTreeMap::new();
+    meta.insert("format".to_owned(), "pt".to_owned());
+    write_atomic(output, &to_bytes(&tensors, &meta))?;
+    Ok(tensors.len())
+}
