@@ -1,1 +1,101 @@
-//! test helpers
+//! Helpers shared by the cross-crate tests: where the parity fixtures are, how to rebuild
+//! their formula weights, and how to compare tensors.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Tensor, TensorData};
+use lelan_model::weights::{HostTensor, read_file};
+
+/// The parity fixture directory: `LELAN_PARITY_FIXTURES`, else `../shared/fixtures/parity`
+/// beside the repository.
+pub fn parity_dir() -> PathBuf {
+    match std::env::var_os("LELAN_PARITY_FIXTURES") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/parity"),
+    }
+}
+
+/// The device every test runs on (flex, the pure-Rust CPU backend).
+pub fn device() -> Device {
+    Device::flex()
+}
+
+/// A fresh scratch directory under the system temp dir, unique per test name and process.
+pub fn scratch_dir(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("lelan-tests-{}-{test}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("create {}: {e}", dir.display()));
+    dir
+}
+
+/// Rebuilds the weights a `*_weights_manifest.json` describes:
+/// `w[i] = offset + scale · sin(phase + step · i)` in f64, cast to f32; buffers are skipped.
+pub fn formula_weights(manifest: &Path) -> BTreeMap<String, HostTensor> {
+    let text =
+        std::fs::read_to_string(manifest).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
+    let json: serde_json::Value =
+        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
+    let step = json["step"].as_f64().expect("manifest step");
+    let mut out = BTreeMap::new();
+    for t in json["tensors"].as_array().expect("manifest tensors") {
+        if t.get("kind").and_then(|k| k.as_str()) == Some("buffer") {
+            continue;
+        }
+        let key = t["key"].as_str().expect("key").to_owned();
+        let shape: Vec<usize> = t["shape"]
+            .as_array()
+            .expect("shape")
+            .iter()
+            .map(|d| d.as_u64().expect("dim") as usize)
+            .collect();
+        let (offset, scale, phase) = (
+            t["offset"].as_f64().expect("offset"),
+            t["scale"].as_f64().expect("scale"),
+            t["phase"].as_f64().expect("phase"),
+        );
+        let n: usize = shape.iter().product();
+        let data = (0..n)
+            .map(|i| (offset + scale * (phase + step * i as f64).sin()) as f32)
+            .collect();
+        out.insert(key, HostTensor::new(shape, data));
+    }
+    out
+}
+
+/// All tensors of a safetensors fixture, as f32.
+pub fn read_fixture(name: &str) -> BTreeMap<String, HostTensor> {
+    let path = parity_dir().join(name);
+    read_file(&path)
+        .unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()))
+        .tensors
+}
+
+/// A host tensor on the device, with rank `D`.
+pub fn to_device<const D: usize>(t: &HostTensor, device: &Device) -> Tensor<D> {
+    assert_eq!(
+        t.shape.len(),
+        D,
+        "tensor of shape {:?} is not rank {D}",
+        t.shape
+    );
+    Tensor::from_data(TensorData::new(t.data.clone(), t.shape.clone()), device)
+}
+
+/// Values of a tensor as f64.
+pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f64> {
+    t.into_data()
+        .try_into_vec_as::<f64>()
+        .expect("float tensor")
+}
+
+/// ‖a − b‖ / ‖b‖ over all elements (panics on a length mismatch).
+pub fn relative_error(actual: &[f64], reference: &[f32]) -> f64 {
+    assert_eq!(actual.len(), reference.len(), "lengths differ");
+    let (mut diff, mut norm) = (0.0, 0.0);
+    for (a, r) in actual.iter().zip(reference) {
+        diff += (a - *r as f64).powi(2);
+        norm += (*r as f64).powi(2);
+    }
+    (diff / norm.max(f64::MIN_POSITIVE)).sqrt()
+}

@@ -27,7 +27,10 @@ impl VelocityHeadConfig {
         widths.extend(&self.hidden);
         widths.push(2 * self.horizon);
         VelocityHead {
-            layers: widths.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect(),
+            layers: widths
+                .windows(2)
+                .map(|w| LinearConfig::new(w[0], w[1]).init(device))
+                .collect(),
             horizon: self.horizon,
             v_max_mps: self.v_max_mps,
             w_max_radps: self.w_max_radps,
@@ -56,7 +59,11 @@ impl VelocityHead {
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
-            x = if i < last { activation::relu(x) } else { activation::sigmoid(x) };
+            x = if i < last {
+                activation::relu(x)
+            } else {
+                activation::sigmoid(x)
+            };
         }
         let n = self.horizon;
         let v = x.clone().narrow(1, 0, n) * self.v_max_mps;

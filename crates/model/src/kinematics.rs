@@ -24,7 +24,13 @@ impl CameraTrajectory {
     /// Final position `[batch, 2]` as `(x, z)` metres, the pose J_pose compares to the label.
     pub fn final_position(&self) -> Tensor<2> {
         let [_, n] = self.x_m.dims();
-        Tensor::cat(vec![self.x_m.clone().narrow(1, n - 1, 1), self.z_m.clone().narrow(1, n - 1, 1)], 1)
+        Tensor::cat(
+            vec![
+                self.x_m.clone().narrow(1, n - 1, 1),
+                self.z_m.clone().narrow(1, n - 1, 1),
+            ],
+            1,
+        )
     }
 
     /// The first `steps` positions in the robot convention `[batch, steps, 2]` as
@@ -52,7 +58,11 @@ pub fn sinc(a: Tensor<2>) -> Tensor<2> {
 
 /// Integrates `v [batch, N]` (m/s) and `ω [batch, N]` (rad/s, + = left) over `dt_s` steps.
 pub fn integrate(v_mps: Tensor<2>, w_radps: Tensor<2>, dt_s: f64) -> CameraTrajectory {
-    assert_eq!(v_mps.dims(), w_radps.dims(), "v and ω must have the same [batch, horizon] shape");
+    assert_eq!(
+        v_mps.dims(),
+        w_radps.dims(),
+        "v and ω must have the same [batch, horizon] shape"
+    );
     let angle = w_radps * dt_s;
     let step = v_mps * dt_s;
     // Arc displacement of one step in the frame at its start.
@@ -66,7 +76,11 @@ pub fn integrate(v_mps: Tensor<2>, w_radps: Tensor<2>, dt_s: f64) -> CameraTraje
     let (cos, sin) = (heading_before.clone().cos(), heading_before.sin());
     let dx = cos.clone() * x_local.clone() + sin.clone() * z_local.clone();
     let dz = cos * z_local - sin * x_local;
-    CameraTrajectory { x_m: dx.cumsum(1), z_m: dz.cumsum(1), heading_rad: heading_after }
+    CameraTrajectory {
+        x_m: dx.cumsum(1),
+        z_m: dz.cumsum(1),
+        heading_rad: heading_after,
+    }
 }
 
 #[cfg(test)]
@@ -94,7 +108,11 @@ mod tests {
                 ((v / w) * (w * dt).sin(), -(v / w) * (1.0 - (w * dt).cos()))
             };
             // Rotation about y by th: x' = cos x + sin z, z' = −sin x + cos z.
-            let local = [[th.cos(), th.sin(), xk], [-th.sin(), th.cos(), zk], [0.0, 0.0, 1.0]];
+            let local = [
+                [th.cos(), th.sin(), xk],
+                [-th.sin(), th.cos(), zk],
+                [0.0, 0.0, 1.0],
+            ];
             let mut next = [[0.0; 3]; 3];
             for (i, row) in next.iter_mut().enumerate() {
                 for (j, cell) in row.iter_mut().enumerate() {
@@ -112,19 +130,55 @@ mod tests {
         // Reference §10: (v, ω) constant over 24 steps; (X, Z) after steps 1, 8, 24.
         let cases = [
             (0.5, 0.0, [(0.0, 0.1665), (0.0, 1.332), (0.0, 3.996)]),
-            (0.5, 1.0, [(-0.027467, 0.163440), (-0.944052, 0.229821), (-0.568790, 0.495245)]),
-            (0.5, -0.5, [(0.013829, 0.165732), (0.763467, 0.971623), (1.656666, -0.754182)]),
-            (0.25, 0.3, [(-0.004155, 0.083112), (-0.252266, 0.597332), (-1.446475, 0.564359)]),
+            (
+                0.5,
+                1.0,
+                [
+                    (-0.027467, 0.163440),
+                    (-0.944052, 0.229821),
+                    (-0.568790, 0.495245),
+                ],
+            ),
+            (
+                0.5,
+                -0.5,
+                [
+                    (0.013829, 0.165732),
+                    (0.763467, 0.971623),
+                    (1.656666, -0.754182),
+                ],
+            ),
+            (
+                0.25,
+                0.3,
+                [
+                    (-0.004155, 0.083112),
+                    (-0.252266, 0.597332),
+                    (-1.446475, 0.564359),
+                ],
+            ),
         ];
         let device = Device::flex();
         for (v, w, expected) in cases {
-            let traj = integrate(tensor(vec![v; 24], [1, 24], &device), tensor(vec![w; 24], [1, 24], &device), 0.333);
+            let traj = integrate(
+                tensor(vec![v; 24], [1, 24], &device),
+                tensor(vec![w; 24], [1, 24], &device),
+                0.333,
+            );
             let (x, z) = (values(traj.x_m), values(traj.z_m));
             for (step, (ex, ez)) in [0, 7, 23].into_iter().zip(expected) {
                 // The table has 6 decimals; ours is the exact arc (the official sinc uses
                 // π ≈ 3.141592, a 2e-7 relative difference).
-                assert!((x[step] - ex).abs() < 1e-5, "v={v} w={w} step {step}: x {} vs {ex}", x[step]);
-                assert!((z[step] - ez).abs() < 1e-5, "v={v} w={w} step {step}: z {} vs {ez}", z[step]);
+                assert!(
+                    (x[step] - ex).abs() < 1e-5,
+                    "v={v} w={w} step {step}: x {} vs {ex}",
+                    x[step]
+                );
+                assert!(
+                    (z[step] - ez).abs() < 1e-5,
+                    "v={v} w={w} step {step}: z {} vs {ez}",
+                    z[step]
+                );
             }
         }
     }
@@ -133,19 +187,42 @@ mod tests {
     fn matches_matrix_composition_for_varying_commands() {
         let device = Device::flex();
         let n = 24;
-        let v: Vec<f64> = (0..n).map(|k| 0.25 + 0.2 * (0.7 * k as f64).sin()).collect();
-        let w: Vec<f64> = (0..n).map(|k| if k % 5 == 0 { 0.0 } else { 0.9 * (1.3 * k as f64).cos() }).collect();
-        let traj = integrate(tensor(v.clone(), [1, n], &device), tensor(w.clone(), [1, n], &device), 0.333);
+        let v: Vec<f64> = (0..n)
+            .map(|k| 0.25 + 0.2 * (0.7 * k as f64).sin())
+            .collect();
+        let w: Vec<f64> = (0..n)
+            .map(|k| {
+                if k % 5 == 0 {
+                    0.0
+                } else {
+                    0.9 * (1.3 * k as f64).cos()
+                }
+            })
+            .collect();
+        let traj = integrate(
+            tensor(v.clone(), [1, n], &device),
+            tensor(w.clone(), [1, n], &device),
+            0.333,
+        );
         let (x, z) = (values(traj.x_m), values(traj.z_m));
         for (k, (rx, rz)) in reference_matrix_loop(&v, &w, 0.333).into_iter().enumerate() {
-            assert!((x[k] - rx).abs() < 1e-12 && (z[k] - rz).abs() < 1e-12, "step {k}: ({}, {}) vs ({rx}, {rz})", x[k], z[k]);
+            assert!(
+                (x[k] - rx).abs() < 1e-12 && (z[k] - rz).abs() < 1e-12,
+                "step {k}: ({}, {}) vs ({rx}, {rz})",
+                x[k],
+                z[k]
+            );
         }
     }
 
     /// Final pose (x + 2z, to mix both coordinates) as a scalar function of the commands.
     fn final_objective(v: &[f64], w: &[f64], device: &Device) -> f64 {
         let n = v.len();
-        let traj = integrate(tensor(v.to_vec(), [1, n], device), tensor(w.to_vec(), [1, n], device), 0.333);
+        let traj = integrate(
+            tensor(v.to_vec(), [1, n], device),
+            tensor(w.to_vec(), [1, n], device),
+            0.333,
+        );
         let p = values(traj.final_position());
         p[0] + 2.0 * p[1]
     }
@@ -174,18 +251,28 @@ mod tests {
                     plus_w[k] += eps;
                     minus_w[k] -= eps;
                 }
-                let fd = (final_objective(&plus_v, &plus_w, &plain) - final_objective(&minus_v, &minus_w, &plain)) / (2.0 * eps);
+                let fd = (final_objective(&plus_v, &plus_w, &plain)
+                    - final_objective(&minus_v, &minus_w, &plain))
+                    / (2.0 * eps);
                 assert!(grad[k].is_finite(), "∂/∂{which}_{k} is not finite");
                 let rel = (grad[k] - fd).abs() / fd.abs().max(1e-3);
-                assert!(rel <= 1e-6, "∂/∂{which}_{k}: autodiff {} vs finite difference {fd} (rel {rel:e})", grad[k]);
+                assert!(
+                    rel <= 1e-6,
+                    "∂/∂{which}_{k}: autodiff {} vs finite difference {fd} (rel {rel:e})",
+                    grad[k]
+                );
             }
         }
     }
 
     #[test]
     fn gradients_match_central_finite_differences_f64() {
-        let v: Vec<f64> = (0..24).map(|k| 0.3 + 0.15 * (0.4 * k as f64).cos()).collect();
-        let w: Vec<f64> = (0..24).map(|k| 0.8 * (0.9 * k as f64 + 0.3).sin()).collect();
+        let v: Vec<f64> = (0..24)
+            .map(|k| 0.3 + 0.15 * (0.4 * k as f64).cos())
+            .collect();
+        let w: Vec<f64> = (0..24)
+            .map(|k| 0.8 * (0.9 * k as f64 + 0.3).sin())
+            .collect();
         check_gradients(v, w);
     }
 

@@ -44,7 +44,9 @@ pub fn pose_objective(trajectory: &CameraTrajectory, target_m: Tensor<2>) -> Ten
 pub fn smooth_objective(v_mps: Tensor<2>, w_radps: Tensor<2>) -> Tensor<1> {
     let step_change = |t: Tensor<2>| {
         let [_, n] = t.dims();
-        (t.clone().narrow(1, 0, n - 1) - t.narrow(1, 1, n - 1)).square().mean()
+        (t.clone().narrow(1, 0, n - 1) - t.narrow(1, 1, n - 1))
+            .square()
+            .mean()
     };
     step_change(v_mps) + step_change(w_radps)
 }
@@ -52,11 +54,22 @@ pub fn smooth_objective(v_mps: Tensor<2>, w_radps: Tensor<2>) -> Tensor<1> {
 /// J_col: `teacher` is `[batch, steps, 2]` in normalised (forward, left) units; it is scaled
 /// by 0.12 m and compared with the first `steps` poses. Samples with target z ≤ 1 m are masked;
 /// the result is the mean over the unmasked samples' values, 0 when all are masked.
-pub fn collision_objective(trajectory: &CameraTrajectory, target_m: Tensor<2>, teacher: Tensor<3>) -> Tensor<1> {
+pub fn collision_objective(
+    trajectory: &CameraTrajectory,
+    target_m: Tensor<2>,
+    teacher: Tensor<3>,
+) -> Tensor<1> {
     let [batch, steps, two] = teacher.dims();
-    assert_eq!(two, 2, "teacher waypoints are (forward, left) pairs, got {two} values");
+    assert_eq!(
+        two, 2,
+        "teacher waypoints are (forward, left) pairs, got {two} values"
+    );
     let policy = trajectory.robot_forward_left(steps);
-    let per_sample = (policy - teacher * TEACHER_WAYPOINT_SPACING_M).square().sum_dim(2).sum_dim(1).reshape([batch]);
+    let per_sample = (policy - teacher * TEACHER_WAYPOINT_SPACING_M)
+        .square()
+        .sum_dim(2)
+        .sum_dim(1)
+        .reshape([batch]);
     let z = target_m.narrow(1, 1, 1).reshape([batch]);
     let keep = z.greater_elem(COLLISION_MASK_MAX_Z_M).float();
     let kept = keep.clone().sum();
@@ -103,11 +116,17 @@ mod tests {
         let teacher = Tensor::<3>::from_data(TensorData::new(teacher, [2, 8, 2]), &Device::flex());
         // Both targets 2 m ahead: both kept, mean over 32 values.
         let col = scalar(collision_objective(&traj, target, teacher.clone()));
-        assert!((col - 8.0 * 0.12f64.powi(2) / 32.0).abs() < 1e-7, "J_col {col}");
+        assert!(
+            (col - 8.0 * 0.12f64.powi(2) / 32.0).abs() < 1e-7,
+            "J_col {col}"
+        );
         // Sample 1's target 0.5 m ahead: masked, mean over sample 0's 16 values only.
         let one_near = t2(vec![1.0, 2.0, 1.0, 0.5], [2, 2]);
         let col = scalar(collision_objective(&traj, one_near, teacher.clone()));
-        assert!((col - 8.0 * 0.12f64.powi(2) / 16.0).abs() < 1e-7, "J_col {col}");
+        assert!(
+            (col - 8.0 * 0.12f64.powi(2) / 16.0).abs() < 1e-7,
+            "J_col {col}"
+        );
         // Both targets within 1 m ahead: everything masked, J_col = 0.
         let near = t2(vec![1.0, 0.5, 1.0, 1.0], [2, 2]);
         assert_eq!(scalar(collision_objective(&traj, near, teacher)), 0.0);

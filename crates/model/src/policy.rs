@@ -75,7 +75,10 @@ impl LelanConfig {
         if let Err(e) = self.validate() {
             panic!("invalid LelanConfig `{}`: {e}", self.name);
         }
-        let feature_dim = self.film.feature_dim(self.image_size_px).unwrap_or_default();
+        let feature_dim = self
+            .film
+            .feature_dim(self.image_size_px)
+            .unwrap_or_default();
         let layer = EncoderLayerConfig::new(self.d_model, self.num_heads, self.d_ff);
         LelanPolicy {
             film: self.film.init(device),
@@ -86,8 +89,14 @@ impl LelanConfig {
                 frames: h.context_frames + 1,
             }),
             layers: (0..self.num_layers).map(|_| layer.init(device)).collect(),
-            head: VelocityHeadConfig::new(self.d_model, self.head_hidden.clone(), self.horizon, self.v_max_mps, self.w_max_radps)
-                .init(device),
+            head: VelocityHeadConfig::new(
+                self.d_model,
+                self.head_hidden.clone(),
+                self.horizon,
+                self.v_max_mps,
+                self.w_max_radps,
+            )
+            .init(device),
             image_size_px: self.image_size_px,
             dt_s: self.dt_s,
         }
@@ -111,7 +120,9 @@ impl HistoryEncoder {
             .reshape([self.frames * batch, 3, h, w]);
         let tokens = self.projection.forward(self.encoder.forward(stacked));
         let [_, d_model] = tokens.dims();
-        tokens.reshape([self.frames, batch, d_model]).swap_dims(0, 1)
+        tokens
+            .reshape([self.frames, batch, d_model])
+            .swap_dims(0, 1)
     }
 }
 
@@ -126,22 +137,37 @@ impl LelanPolicy {
             self.image_size_px
         );
         let film_features = self.film.forward(input.image, input.text);
-        let film_token = self.film_projection.forward(film_features.clone()).unsqueeze_dim(1);
+        let film_token = self
+            .film_projection
+            .forward(film_features.clone())
+            .unsqueeze_dim(1);
         let tokens = match (&self.history, input.history) {
-            (Some(history), Some(frames)) => Tensor::cat(vec![history.forward(frames), film_token], 1),
+            (Some(history), Some(frames)) => {
+                Tensor::cat(vec![history.forward(frames), film_token], 1)
+            }
             (None, _) => film_token,
             (Some(history), None) => {
-                panic!("this policy needs {} history frames, none were given", history.frames)
+                panic!(
+                    "this policy needs {} history frames, none were given",
+                    history.frames
+                )
             }
         };
         let [_, num_tokens, d_model] = tokens.dims();
-        let mut x = tokens.clone() + sinusoidal_positions(num_tokens, d_model, &tokens.device(), tokens.dtype());
+        let mut x = tokens.clone()
+            + sinusoidal_positions(num_tokens, d_model, &tokens.device(), tokens.dtype());
         for layer in &self.layers {
             x = layer.forward(x);
         }
         let embedding = x.mean_dim(1).reshape([batch, d_model]);
         let (v_mps, w_radps) = self.head.forward(embedding.clone());
         let trajectory = integrate(v_mps.clone(), w_radps.clone(), self.dt_s);
-        PolicyOutput { film_features, embedding, v_mps, w_radps, trajectory }
+        PolicyOutput {
+            film_features,
+            embedding,
+            v_mps,
+            w_radps,
+            trajectory,
+        }
     }
 }

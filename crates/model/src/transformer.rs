@@ -91,7 +91,9 @@ impl EncoderLayer {
     /// `[batch, tokens, d_model]` → same shape.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let x = x.clone() + self.attention.forward(self.norm1.forward(x));
-        let ff = self.linear2.forward(activation::gelu(self.linear1.forward(self.norm2.forward(x.clone()))));
+        let ff = self.linear2.forward(activation::gelu(
+            self.linear1.forward(self.norm2.forward(x.clone())),
+        ));
         x + ff
     }
 }
@@ -99,7 +101,12 @@ impl EncoderLayer {
 /// The sinusoidal table `[1, tokens, d_model]`: `pe[p, 2i] = sin(p·e^{−2i ln(10000)/d})`,
 /// `pe[p, 2i+1] = cos(…)` (visualnav-transformer `PositionalEncoding`; it is a checkpoint
 /// buffer there, computed here).
-pub fn sinusoidal_positions(tokens: usize, d_model: usize, device: &Device, dtype: DType) -> Tensor<3> {
+pub fn sinusoidal_positions(
+    tokens: usize,
+    d_model: usize,
+    device: &Device,
+    dtype: DType,
+) -> Tensor<3> {
     let mut table = vec![0f32; tokens * d_model];
     for p in 0..tokens {
         for i in 0..d_model.div_ceil(2) {
@@ -111,5 +118,8 @@ pub fn sinusoidal_positions(tokens: usize, d_model: usize, device: &Device, dtyp
             }
         }
     }
-    Tensor::from_data(TensorData::new(table, [1, tokens, d_model]), (device, dtype))
+    Tensor::from_data(
+        TensorData::new(table, [1, tokens, d_model]),
+        (device, dtype),
+    )
 }

@@ -2,8 +2,10 @@
 
 use burn::config::Config;
 use burn::module::Module;
+use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
+
+use super::group_norm::{GroupNorm, GroupNormConfig};
 use burn::tensor::{Device, Tensor, activation};
 
 /// Group count of the official `replace_bn_with_gn`: `C // 16`, at least 1 (our small presets

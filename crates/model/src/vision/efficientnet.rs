@@ -8,8 +8,10 @@
 
 use burn::config::Config;
 use burn::module::Module;
+use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
+
+use super::group_norm::{GroupNorm, GroupNormConfig};
 use burn::tensor::{Device, Tensor, activation};
 
 use super::conv_block::group_norm_groups;
@@ -29,7 +31,10 @@ impl SamePadding {
     pub fn for_nominal(nominal_px: usize, kernel: usize, stride: usize) -> Self {
         let out = nominal_px.div_ceil(stride);
         let total = ((out - 1) * stride + kernel).saturating_sub(nominal_px);
-        Self { before: total / 2, after: total - total / 2 }
+        Self {
+            before: total / 2,
+            after: total - total / 2,
+        }
     }
 
     fn config(&self) -> PaddingConfig2d {
@@ -71,9 +76,15 @@ impl MbConvConfig {
 
     fn init(&self, padding: SamePadding, device: &Device) -> MbConv {
         let e = self.expanded();
-        let gn = |c: usize| GroupNormConfig::new(group_norm_groups(c), c).with_epsilon(1e-5).init(device);
+        let gn = |c: usize| {
+            GroupNormConfig::new(group_norm_groups(c), c)
+                .with_epsilon(1e-5)
+                .init(device)
+        };
         let conv1x1 = |i: usize, o: usize, bias: bool| {
-            Conv2dConfig::new([i, o], [1, 1]).with_bias(bias).init(device)
+            Conv2dConfig::new([i, o], [1, 1])
+                .with_bias(bias)
+                .init(device)
         };
         let expand = (self.expand_ratio != 1).then(|| ConvNorm {
             conv: conv1x1(self.channels_in, e, false),
@@ -92,7 +103,10 @@ impl MbConvConfig {
             },
             se_reduce: conv1x1(e, self.squeeze(), true),
             se_expand: conv1x1(self.squeeze(), e, true),
-            project: ConvNorm { conv: conv1x1(e, self.channels_out, false), norm: gn(self.channels_out) },
+            project: ConvNorm {
+                conv: conv1x1(e, self.channels_out, false),
+                norm: gn(self.channels_out),
+            },
             skip: self.has_skip(),
         }
     }
@@ -129,7 +143,12 @@ impl EfficientNetConfig {
 
     /// Our small preset for `tiny_col()`: four blocks up to 48 channels, 128 features.
     pub fn tiny() -> Self {
-        let stages = [(1, 3, 1, 1, 16, 16), (1, 3, 2, 4, 16, 24), (1, 5, 2, 4, 24, 32), (1, 3, 2, 4, 32, 48)];
+        let stages = [
+            (1, 3, 1, 1, 16, 16),
+            (1, 3, 2, 4, 16, 24),
+            (1, 5, 2, 4, 24, 32),
+            (1, 3, 2, 4, 32, 48),
+        ];
         Self::new(16, Self::expand_stages(&stages), 128, 64)
     }
 
@@ -146,7 +165,11 @@ impl EfficientNetConfig {
 
     /// Builds the encoder with random weights.
     pub fn init(&self, device: &Device) -> EfficientNet {
-        let gn = |c: usize| GroupNormConfig::new(group_norm_groups(c), c).with_epsilon(1e-5).init(device);
+        let gn = |c: usize| {
+            GroupNormConfig::new(group_norm_groups(c), c)
+                .with_epsilon(1e-5)
+                .init(device)
+        };
         let mut nominal = self.nominal_image_px;
         let stem_pad = SamePadding::for_nominal(nominal, 3, 2);
         nominal = nominal.div_ceil(2);
@@ -167,12 +190,17 @@ impl EfficientNetConfig {
                 b.init(pad, device)
             })
             .collect();
-        let last = self.blocks.last().map_or(self.stem_channels, |b| b.channels_out);
+        let last = self
+            .blocks
+            .last()
+            .map_or(self.stem_channels, |b| b.channels_out);
         EfficientNet {
             stem,
             blocks,
             head: ConvNorm {
-                conv: Conv2dConfig::new([last, self.head_channels], [1, 1]).with_bias(false).init(device),
+                conv: Conv2dConfig::new([last, self.head_channels], [1, 1])
+                    .with_bias(false)
+                    .init(device),
                 norm: gn(self.head_channels),
             },
         }
@@ -220,7 +248,9 @@ impl MbConv {
         }
         x = activation::silu(self.depthwise.forward(x));
         let squeezed = x.clone().mean_dim(3).mean_dim(2);
-        let gate = self.se_expand.forward(activation::silu(self.se_reduce.forward(squeezed)));
+        let gate = self
+            .se_expand
+            .forward(activation::silu(self.se_reduce.forward(squeezed)));
         x = x * activation::sigmoid(gate);
         x = self.project.forward(x);
         if self.skip { x + input } else { x }
@@ -258,11 +288,41 @@ mod tests {
     #[test]
     fn static_padding_matches_reference_table() {
         // Reference §5: k3 s1 (1,1), k5 s1 (2,2), k3 s2 (0,1), k5 s2 (1,2) on the 224 chain.
-        assert_eq!(SamePadding::for_nominal(112, 3, 1), SamePadding { before: 1, after: 1 });
-        assert_eq!(SamePadding::for_nominal(28, 5, 1), SamePadding { before: 2, after: 2 });
-        assert_eq!(SamePadding::for_nominal(224, 3, 2), SamePadding { before: 0, after: 1 });
-        assert_eq!(SamePadding::for_nominal(56, 5, 2), SamePadding { before: 1, after: 2 });
-        assert_eq!(SamePadding::for_nominal(14, 1, 1), SamePadding { before: 0, after: 0 });
+        assert_eq!(
+            SamePadding::for_nominal(112, 3, 1),
+            SamePadding {
+                before: 1,
+                after: 1
+            }
+        );
+        assert_eq!(
+            SamePadding::for_nominal(28, 5, 1),
+            SamePadding {
+                before: 2,
+                after: 2
+            }
+        );
+        assert_eq!(
+            SamePadding::for_nominal(224, 3, 2),
+            SamePadding {
+                before: 0,
+                after: 1
+            }
+        );
+        assert_eq!(
+            SamePadding::for_nominal(56, 5, 2),
+            SamePadding {
+                before: 1,
+                after: 2
+            }
+        );
+        assert_eq!(
+            SamePadding::for_nominal(14, 1, 1),
+            SamePadding {
+                before: 0,
+                after: 0
+            }
+        );
     }
 
     #[test]
@@ -270,7 +330,10 @@ mod tests {
         let b0 = EfficientNetConfig::b0();
         assert_eq!(b0.blocks.len(), 16);
         let squeeze: Vec<usize> = b0.blocks.iter().map(|b| b.squeeze()).collect();
-        assert_eq!(squeeze, [8, 4, 6, 6, 10, 10, 20, 20, 20, 28, 28, 28, 48, 48, 48, 48]);
+        assert_eq!(
+            squeeze,
+            [8, 4, 6, 6, 10, 10, 20, 20, 20, 28, 28, 28, 48, 48, 48, 48]
+        );
         let skips = b0.blocks.iter().filter(|b| b.has_skip()).count();
         assert_eq!(skips, 9);
         assert_eq!(b0.blocks[15].expanded(), 1152);

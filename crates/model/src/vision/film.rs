@@ -8,7 +8,9 @@
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
+
+use super::group_norm::{GroupNorm, GroupNormConfig};
 use burn::tensor::{DType, Device, Tensor, TensorData, activation};
 
 use super::conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
@@ -154,8 +156,14 @@ impl FilmNetwork {
     pub fn forward(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
         let [batch, channels_in, _, _] = image.dims();
         let [text_batch, _] = text.dims();
-        assert_eq!(channels_in, 3, "FiLM network takes RGB images, got {channels_in} channels");
-        assert_eq!(batch, text_batch, "image batch {batch} != text batch {text_batch}");
+        assert_eq!(
+            channels_in, 3,
+            "FiLM network takes RGB images, got {channels_in} channels"
+        );
+        assert_eq!(
+            batch, text_batch,
+            "image batch {batch} != text batch {text_batch}"
+        );
         let c = self.channels;
         let blocks = self.residual.len();
         // [batch, blocks, 2, C]: slice 0 multiplies, slice 1 is added (reference §3: the
@@ -195,7 +203,9 @@ pub fn coordinate_maps(
         if d == 1 {
             return vec![-1.0];
         }
-        (0..d).map(|i| (-1.0 + i as f64 * 2.0 / (d - 1) as f64) as f32).collect()
+        (0..d)
+            .map(|i| (-1.0 + i as f64 * 2.0 / (d - 1) as f64) as f32)
+            .collect()
     };
     let (cx, cy) = (coords(w), coords(h));
     let mut x = Vec::with_capacity(h * w);

@@ -4,7 +4,9 @@
 mod conv_block;
 mod efficientnet;
 mod film;
+mod group_norm;
 
 pub use conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
 pub use efficientnet::{EfficientNet, EfficientNetConfig, MbConv, MbConvConfig, SamePadding};
 pub use film::{FilmNetwork, FilmNetworkConfig, FilmResidualBlock, coordinate_maps};
+pub use group_norm::{GroupNorm, GroupNormConfig};

@@ -65,7 +65,9 @@ pub enum WeightError {
         found: Vec<usize>,
     },
     /// A tensor's dtype cannot be turned into f32.
-    #[error("{path}: tensor `{key}` has dtype {dtype}, expected a float type (F16, BF16, F32, F64)")]
+    #[error(
+        "{path}: tensor `{key}` has dtype {dtype}, expected a float type (F16, BF16, F32, F64)"
+    )]
     UnsupportedDtype {
         /// The file.
         path: PathBuf,
@@ -75,7 +77,9 @@ pub enum WeightError {
         dtype: String,
     },
     /// A tensor holds NaN or infinity.
-    #[error("{path}: tensor `{key}` holds {value} at flat index {index} ({count} non-finite values in all)")]
+    #[error(
+        "{path}: tensor `{key}` holds {value} at flat index {index} ({count} non-finite values in all)"
+    )]
     NonFinite {
         /// The file.
         path: PathBuf,

@@ -71,17 +71,26 @@ pub fn parameter_paths(policy: &LelanPolicy) -> Vec<(String, Vec<usize>, bool)> 
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             let linear = self.containers.last().is_some_and(|c| c == "Struct:Linear")
                 && self.path.last().is_some_and(|p| p == "weight");
-            self.out.push((self.path.join("."), param.lazy_shape().to_vec(), linear));
+            self.out
+                .push((self.path.join("."), param.lazy_shape().to_vec(), linear));
         }
     }
-    let mut v = Paths { path: Vec::new(), containers: Vec::new(), out: Vec::new() };
+    let mut v = Paths {
+        path: Vec::new(),
+        containers: Vec::new(),
+        out: Vec::new(),
+    };
     policy.visit(&mut v);
     v.out
 }
 
 /// Assigns `values` (native path → our-layout f32 tensor) to the parameters; shapes were
 /// checked by the caller.
-fn assign(policy: LelanPolicy, mut values: BTreeMap<String, HostTensor>, device: &Device) -> LelanPolicy {
+fn assign(
+    policy: LelanPolicy,
+    mut values: BTreeMap<String, HostTensor>,
+    device: &Device,
+) -> LelanPolicy {
     struct Assign<'a> {
         path: Vec<String>,
         values: &'a mut BTreeMap<String, HostTensor>,
@@ -95,14 +104,20 @@ fn assign(policy: LelanPolicy, mut values: BTreeMap<String, HostTensor>, device:
             self.path.pop();
         }
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-            let Some(t) = self.values.remove(&self.path.join(".")) else { return param };
+            let Some(t) = self.values.remove(&self.path.join(".")) else {
+                return param;
+            };
             let data = TensorData::new(t.data, t.shape);
             let tensor = Tensor::<D>::from_data(data, self.device);
             let id = param.id;
             param.transform_for_load(tensor, id)
         }
     }
-    policy.map(&mut Assign { path: Vec::new(), values: &mut values, device })
+    policy.map(&mut Assign {
+        path: Vec::new(),
+        values: &mut values,
+        device,
+    })
 }
 
 fn check_finite(path: &Path, key: &str, data: &[f32]) -> Result<(), WeightError> {
@@ -127,7 +142,10 @@ pub fn apply(
     path: &Path,
     device: &Device,
 ) -> Result<(LelanPolicy, LoadReport), WeightError> {
-    config.validate().map_err(|reason| WeightError::BadConfig { path: path.to_owned(), reason })?;
+    config.validate().map_err(|reason| WeightError::BadConfig {
+        path: path.to_owned(),
+        reason,
+    })?;
     let policy = config.init(device);
     let mut report = LoadReport::default();
     let mut used = BTreeSet::new();
@@ -135,16 +153,31 @@ pub fn apply(
     for (native, shape, linear) in parameter_paths(&policy) {
         let (key, layout) = match naming {
             Naming::Native => (native.clone(), Layout::Same),
-            Naming::Official => official_key(&native, linear, config.d_model)
-                .unwrap_or_else(|| panic!("parameter `{native}` has no official name: the mapping table is incomplete")),
+            Naming::Official => {
+                official_key(&native, linear, config.d_model).unwrap_or_else(|| {
+                    panic!(
+                        "parameter `{native}` has no official name: the mapping table is incomplete"
+                    )
+                })
+            }
         };
         let expected = expected_file_shape(&shape, layout);
         let Some(t) = file.get(&key) else {
             let hint = missing_hint(&key, file);
-            return Err(WeightError::MissingKey { path: path.to_owned(), key, expected, hint });
+            return Err(WeightError::MissingKey {
+                path: path.to_owned(),
+                key,
+                expected,
+                hint,
+            });
         };
         if t.shape != expected {
-            return Err(WeightError::ShapeMismatch { path: path.to_owned(), key, expected, found: t.shape.clone() });
+            return Err(WeightError::ShapeMismatch {
+                path: path.to_owned(),
+                key,
+                expected,
+                found: t.shape.clone(),
+            });
         }
         if used.insert(key.clone()) {
             check_finite(path, &key, &t.data)?;
@@ -153,7 +186,14 @@ pub fn apply(
             }
         }
         let data = official::convert(&t.data, &t.shape, layout);
-        values.insert(native, HostTensor { shape, data, stored_dtype: t.stored_dtype.clone() });
+        values.insert(
+            native,
+            HostTensor {
+                shape,
+                data,
+                stored_dtype: t.stored_dtype.clone(),
+            },
+        );
         report.loaded += 1;
     }
     let mut unexpected = Vec::new();
@@ -164,12 +204,20 @@ pub fn apply(
         }
     }
     if !unexpected.is_empty() {
-        let hint = if unexpected.iter().any(|k| k.contains("obs_encoder") || k.contains("compress_obs_enc")) {
+        let hint = if unexpected
+            .iter()
+            .any(|k| k.contains("obs_encoder") || k.contains("compress_obs_enc"))
+        {
             "; the file has a history encoder: is it a lelan_col checkpoint? use the official_col config".to_owned()
         } else {
             String::new()
         };
-        return Err(WeightError::UnexpectedKeys { path: path.to_owned(), config: config.name.clone(), keys: unexpected, hint });
+        return Err(WeightError::UnexpectedKeys {
+            path: path.to_owned(),
+            config: config.name.clone(),
+            keys: unexpected,
+            hint,
+        });
     }
     Ok((assign(policy, values, device), report))
 }
@@ -178,9 +226,13 @@ fn missing_hint(key: &str, file: &BTreeMap<String, HostTensor>) -> String {
     if key.contains("obs_encoder") || key.contains("compress_obs_enc") {
         return "; the file has no history encoder: is it a `lelan` checkpoint? use the official config".into();
     }
-    if !file.keys().any(|k| k.starts_with("vision_encoder.") || k.starts_with("dist_pred_net.")) {
+    if !file
+        .keys()
+        .any(|k| k.starts_with("vision_encoder.") || k.starts_with("dist_pred_net."))
+    {
         if file.keys().any(|k| k.starts_with("module.")) {
-            return "; keys start with `module.` (a DataParallel checkpoint): strip that prefix".into();
+            return "; keys start with `module.` (a DataParallel checkpoint): strip that prefix"
+                .into();
         }
         return "; the file has no official LeLaN keys at all".into();
     }
@@ -189,8 +241,16 @@ fn missing_hint(key: &str, file: &BTreeMap<String, HostTensor>) -> String {
 
 /// Loads an official checkpoint (`.safetensors` converted from the released `.pth`, or the
 /// `.pth` itself) into a policy of `config` (`official()` or `official_col()`).
-pub fn load_official(config: &LelanConfig, path: &Path, device: &Device) -> Result<(LelanPolicy, LoadReport), WeightError> {
-    let tensors = if is_pth(path) { read_pth(path)? } else { read_file(path)?.tensors };
+pub fn load_official(
+    config: &LelanConfig,
+    path: &Path,
+    device: &Device,
+) -> Result<(LelanPolicy, LoadReport), WeightError> {
+    let tensors = if is_pth(path) {
+        read_pth(path)?
+    } else {
+        read_file(path)?.tensors
+    };
     apply(config, &tensors, Naming::Official, path, device)
 }
 
@@ -223,19 +283,30 @@ pub fn native_tensors(policy: &LelanPolicy) -> BTreeMap<String, HostTensor> {
             let t = param.val();
             let shape = t.dims().to_vec();
             let data = t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
-            self.out.insert(self.path.join("."), HostTensor::new(shape, data));
+            self.out
+                .insert(self.path.join("."), HostTensor::new(shape, data));
         }
     }
-    let mut c = Collect { path: Vec::new(), out: BTreeMap::new() };
+    let mut c = Collect {
+        path: Vec::new(),
+        out: BTreeMap::new(),
+    };
     policy.visit(&mut c);
     c.out
 }
 
 /// Saves a policy in the native format, atomically (a failed write keeps the old file).
-pub fn save_native(policy: &LelanPolicy, config: &LelanConfig, path: &Path) -> Result<(), WeightError> {
+pub fn save_native(
+    policy: &LelanPolicy,
+    config: &LelanConfig,
+    path: &Path,
+) -> Result<(), WeightError> {
     let mut meta = BTreeMap::new();
     meta.insert(NATIVE_FORMAT.0.to_owned(), NATIVE_FORMAT.1.to_owned());
-    let json = serde_json::to_string(config).map_err(|e| WeightError::BadConfig { path: path.to_owned(), reason: e.to_string() })?;
+    let json = serde_json::to_string(config).map_err(|e| WeightError::BadConfig {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    })?;
     meta.insert(CONFIG_KEY.to_owned(), json);
     write_atomic(path, &to_bytes(&native_tensors(policy), &meta))
 }
@@ -245,21 +316,33 @@ pub fn native_config(file: &TensorFile, path: &Path) -> Result<Option<LelanConfi
     if file.metadata.get(NATIVE_FORMAT.0).map(String::as_str) != Some(NATIVE_FORMAT.1) {
         return Ok(None);
     }
-    let json = file.metadata.get(CONFIG_KEY).ok_or_else(|| WeightError::BadConfig {
-        path: path.to_owned(),
-        reason: format!("native file without `{CONFIG_KEY}` metadata"),
-    })?;
+    let json = file
+        .metadata
+        .get(CONFIG_KEY)
+        .ok_or_else(|| WeightError::BadConfig {
+            path: path.to_owned(),
+            reason: format!("native file without `{CONFIG_KEY}` metadata"),
+        })?;
     serde_json::from_str(json)
         .map(Some)
-        .map_err(|e| WeightError::BadConfig { path: path.to_owned(), reason: format!("bad `{CONFIG_KEY}` metadata: {e}") })
+        .map_err(|e| WeightError::BadConfig {
+            path: path.to_owned(),
+            reason: format!("bad `{CONFIG_KEY}` metadata: {e}"),
+        })
 }
 
 /// Loads a native file: its own config, its own weights.
-pub fn load_native(path: &Path, device: &Device) -> Result<(LelanConfig, LelanPolicy), WeightError> {
+pub fn load_native(
+    path: &Path,
+    device: &Device,
+) -> Result<(LelanConfig, LelanPolicy), WeightError> {
     let file = read_file(path)?;
     let config = native_config(&file, path)?.ok_or_else(|| WeightError::BadConfig {
         path: path.to_owned(),
-        reason: format!("not a native lelan-rs file (metadata `{}` is not `{}`)", NATIVE_FORMAT.0, NATIVE_FORMAT.1),
+        reason: format!(
+            "not a native lelan-rs file (metadata `{}` is not `{}`)",
+            NATIVE_FORMAT.0, NATIVE_FORMAT.1
+        ),
     })?;
     let (policy, _) = apply(&config, &file.tensors, Naming::Native, path, device)?;
     Ok((config, policy))
@@ -285,7 +368,12 @@ pub fn load_any(
     };
     let config = match official_config {
         Some(c) => c.clone(),
-        None if tensors.keys().any(|k| k.starts_with("vision_encoder.obs_encoder.")) => LelanConfig::official_col(),
+        None if tensors
+            .keys()
+            .any(|k| k.starts_with("vision_encoder.obs_encoder.")) =>
+        {
+            LelanConfig::official_col()
+        }
         None => LelanConfig::official(),
     };
     let (policy, report) = apply(&config, &tensors, Naming::Official, path, device)?;

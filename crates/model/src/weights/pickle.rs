@@ -129,18 +129,30 @@ struct Machine<'a> {
 
 /// Decodes one pickle from `data` (trailing bytes after STOP are ignored).
 pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
-    let mut m = Machine { data, pos: 0, op_start: 0, stack: Vec::new(), memo: Default::default() };
+    let mut m = Machine {
+        data,
+        pos: 0,
+        op_start: 0,
+        stack: Vec::new(),
+        memo: Default::default(),
+    };
     m.run()
 }
 
 impl<'a> Machine<'a> {
     fn err<T>(&self, reason: impl Into<String>) -> Result<T, PickleError> {
-        Err(PickleError { offset: self.op_start, reason: reason.into() })
+        Err(PickleError {
+            offset: self.op_start,
+            reason: reason.into(),
+        })
     }
 
     fn take(&mut self, n: usize) -> Result<&'a [u8], PickleError> {
         if self.pos + n > self.data.len() {
-            return self.err(format!("needs {n} more bytes, stream ends at byte {}", self.data.len()));
+            return self.err(format!(
+                "needs {n} more bytes, stream ends at byte {}",
+                self.data.len()
+            ));
         }
         let s = &self.data[self.pos..self.pos + n];
         self.pos += n;
@@ -151,13 +163,19 @@ impl<'a> Machine<'a> {
         Ok(self.take(1)?[0])
     }
     fn u16(&mut self) -> Result<u16, PickleError> {
-        Ok(u16::from_le_bytes(self.take(2)?.try_into().unwrap_or_default()))
+        Ok(u16::from_le_bytes(
+            self.take(2)?.try_into().unwrap_or_default(),
+        ))
     }
     fn u32(&mut self) -> Result<u32, PickleError> {
-        Ok(u32::from_le_bytes(self.take(4)?.try_into().unwrap_or_default()))
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().unwrap_or_default(),
+        ))
     }
     fn u64(&mut self) -> Result<u64, PickleError> {
-        Ok(u64::from_le_bytes(self.take(8)?.try_into().unwrap_or_default()))
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().unwrap_or_default(),
+        ))
     }
     fn line(&mut self) -> Result<&'a str, PickleError> {
         let rest = &self.data[self.pos..];
@@ -197,7 +215,10 @@ impl<'a> Machine<'a> {
         let offset = self.op_start;
         match self.stack.last_mut() {
             Some(Item::Value(v)) => Ok(v),
-            _ => Err(PickleError { offset, reason: "no object on the stack".into() }),
+            _ => Err(PickleError {
+                offset,
+                reason: "no object on the stack".into(),
+            }),
         }
     }
 
@@ -228,7 +249,10 @@ impl<'a> Machine<'a> {
                 self.memo.insert(key, v.clone());
                 Ok(())
             }
-            _ => Err(PickleError { offset, reason: "memo put with no object".into() }),
+            _ => Err(PickleError {
+                offset,
+                reason: "memo put with no object".into(),
+            }),
         }
     }
 
@@ -239,7 +263,10 @@ impl<'a> Machine<'a> {
         let offset = self.op_start;
         let target = self.top()?;
         let Value::Dict(entries) = target else {
-            return Err(PickleError { offset, reason: "SETITEM(S) on an object that is not a dict".into() });
+            return Err(PickleError {
+                offset,
+                reason: "SETITEM(S) on an object that is not a dict".into(),
+            });
         };
         let mut it = pairs.into_iter();
         while let (Some(k), Some(v)) = (it.next(), it.next()) {
@@ -263,7 +290,10 @@ impl<'a> Machine<'a> {
                 set.extend(items);
                 Ok(())
             }
-            _ => Err(PickleError { offset, reason: "APPEND(S) on an object that is not a list".into() }),
+            _ => Err(PickleError {
+                offset,
+                reason: "APPEND(S) on an object that is not a list".into(),
+            }),
         }
     }
 
@@ -272,11 +302,17 @@ impl<'a> Machine<'a> {
         if let Value::Global { module, name } = &callable {
             let empty_args = matches!(&args, Value::Tuple(a) if a.is_empty());
             match (module.as_str(), name.as_str()) {
-                ("collections", "OrderedDict") | ("builtins", "dict") | ("__builtin__", "dict") if empty_args => {
+                ("collections", "OrderedDict") | ("builtins", "dict") | ("__builtin__", "dict")
+                    if empty_args =>
+                {
                     return Value::Dict(Vec::new());
                 }
-                ("builtins", "list") | ("__builtin__", "list") if empty_args => return Value::List(Vec::new()),
-                ("builtins", "set") | ("__builtin__", "set") if empty_args => return Value::Set(Vec::new()),
+                ("builtins", "list") | ("__builtin__", "list") if empty_args => {
+                    return Value::List(Vec::new());
+                }
+                ("builtins", "set") | ("__builtin__", "set") if empty_args => {
+                    return Value::Set(Vec::new());
+                }
                 ("_codecs", "encode") => {
                     // Protocol-2 bytes: _codecs.encode(latin-1 text, "latin1").
                     if let Value::Tuple(a) = &args
@@ -288,7 +324,10 @@ impl<'a> Machine<'a> {
                 _ => {}
             }
         }
-        Value::Call { callable: Box::new(callable), args: Box::new(args) }
+        Value::Call {
+            callable: Box::new(callable),
+            args: Box::new(args),
+        }
     }
 
     fn run(&mut self) -> Result<Value, PickleError> {
@@ -323,11 +362,19 @@ impl<'a> Machine<'a> {
                     self.push(Value::Int(v))
                 }
                 0x8a | 0x8b => {
-                    let n = if op == 0x8a { self.u8()? as u64 } else { self.u32()? as u64 };
+                    let n = if op == 0x8a {
+                        self.u8()? as u64
+                    } else {
+                        self.u32()? as u64
+                    };
                     let n = self.len(n)?;
                     let bytes = self.take(n)?;
                     let v = if n <= 8 {
-                        let mut buf = [if bytes.last().is_some_and(|b| b & 0x80 != 0) { 0xff } else { 0 }; 8];
+                        let mut buf = [if bytes.last().is_some_and(|b| b & 0x80 != 0) {
+                            0xff
+                        } else {
+                            0
+                        }; 8];
                         buf[..n].copy_from_slice(bytes);
                         Value::Int(i64::from_le_bytes(buf))
                     } else {
@@ -392,7 +439,11 @@ impl<'a> Machine<'a> {
                     self.push(Value::Str(text))
                 }
                 b'U' | b'T' => {
-                    let n = if op == b'U' { self.u8()? as u64 } else { self.u32()? as u64 };
+                    let n = if op == b'U' {
+                        self.u8()? as u64
+                    } else {
+                        self.u32()? as u64
+                    };
                     let n = self.len(n)?;
                     // Python 2 str: bytes; decoded as latin-1 text as Python 3 does by default.
                     let text = self.take(n)?.iter().map(|&b| b as char).collect();
@@ -505,7 +556,9 @@ impl<'a> Machine<'a> {
                     let name = self.pop()?;
                     let module = self.pop()?;
                     match (module, name) {
-                        (Value::Str(module), Value::Str(name)) => self.push(Value::Global { module, name }),
+                        (Value::Str(module), Value::Str(name)) => {
+                            self.push(Value::Global { module, name })
+                        }
                         _ => return self.err("STACK_GLOBAL needs two strings"),
                     }
                 }
@@ -532,7 +585,10 @@ impl<'a> Machine<'a> {
                     // sets attributes such as torch's `_metadata`).
                     let built = match object {
                         o @ (Value::Dict(_) | Value::List(_)) => o,
-                        o => Value::Build { object: Box::new(o), state: Box::new(state) },
+                        o => Value::Build {
+                            object: Box::new(o),
+                            state: Box::new(state),
+                        },
                     };
                     self.push(built)
                 }
@@ -573,8 +629,18 @@ mod tests {
         assert_eq!(
             v,
             Value::Dict(vec![
-                (Value::Str("a".into()), Value::List(vec![Value::Int(1), Value::Float(2.5), Value::Str("x".into())])),
-                (Value::Str("b".into()), Value::Tuple(vec![Value::Bool(true), Value::None])),
+                (
+                    Value::Str("a".into()),
+                    Value::List(vec![
+                        Value::Int(1),
+                        Value::Float(2.5),
+                        Value::Str("x".into())
+                    ])
+                ),
+                (
+                    Value::Str("b".into()),
+                    Value::Tuple(vec![Value::Bool(true), Value::None])
+                ),
             ])
         );
     }

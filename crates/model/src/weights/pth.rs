@@ -12,11 +12,26 @@ use super::safetensors_io::HostTensor;
 /// Reads every tensor of a `torch.save(state_dict)` file as contiguous f32 (fp16, bf16 and f64
 /// are converted; strided views are gathered).
 pub fn read_pth(path: &Path) -> Result<BTreeMap<String, HostTensor>, WeightError> {
-    let bad = |reason: String| WeightError::Pth { path: path.to_owned(), reason };
-    let file = std::fs::File::open(path).map_err(|source| WeightError::Io { path: path.to_owned(), source })?;
-    let mut zip = zip::ZipArchive::new(file)
-        .map_err(|e| bad(format!("not a zip archive ({e}); legacy non-zip torch.save files are not supported")))?;
-    let names: Vec<String> = (0..zip.len()).filter_map(|i| zip.name_for_index(i).and_then(|n| n.ok()).map(|n| n.to_string())).collect();
+    let bad = |reason: String| WeightError::Pth {
+        path: path.to_owned(),
+        reason,
+    };
+    let file = std::fs::File::open(path).map_err(|source| WeightError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut zip = zip::ZipArchive::new(file).map_err(|e| {
+        bad(format!(
+            "not a zip archive ({e}); legacy non-zip torch.save files are not supported"
+        ))
+    })?;
+    let names: Vec<String> = (0..zip.len())
+        .filter_map(|i| {
+            zip.name_for_index(i)
+                .and_then(|n| n.ok())
+                .map(|n| n.to_string())
+        })
+        .collect();
     let pkl = names
         .iter()
         .find(|n| n.ends_with("/data.pkl") || n.as_str() == "data.pkl")
@@ -24,44 +39,66 @@ pub fn read_pth(path: &Path) -> Result<BTreeMap<String, HostTensor>, WeightError
         .ok_or_else(|| bad("no data.pkl in the archive".into()))?;
     let prefix = pkl.trim_end_matches("data.pkl").to_owned();
     let mut read = |name: &str| -> Result<Vec<u8>, WeightError> {
-        let mut entry = zip.by_name(name).map_err(|e| bad(format!("entry {name}: {e}")))?;
+        let mut entry = zip
+            .by_name(name)
+            .map_err(|e| bad(format!("entry {name}: {e}")))?;
         let mut buf = Vec::with_capacity(entry.size() as usize);
-        entry.read_to_end(&mut buf).map_err(|e| bad(format!("entry {name}: {e}")))?;
+        entry
+            .read_to_end(&mut buf)
+            .map_err(|e| bad(format!("entry {name}: {e}")))?;
         Ok(buf)
     };
     if names.iter().any(|n| *n == format!("{prefix}byteorder")) {
         let order = read(&format!("{prefix}byteorder"))?;
         if order != b"little" {
-            return Err(bad(format!("byte order {:?} is not supported", String::from_utf8_lossy(&order))));
+            return Err(bad(format!(
+                "byte order {:?} is not supported",
+                String::from_utf8_lossy(&order)
+            )));
         }
     }
     let root = pickle::parse(&read(&pkl)?).map_err(|e| bad(format!("{pkl}: {e}")))?;
-    let entries = state_dict_entries(&root).ok_or_else(|| bad("data.pkl does not hold a state dict".into()))?;
+    let entries = state_dict_entries(&root)
+        .ok_or_else(|| bad("data.pkl does not hold a state dict".into()))?;
     let mut storages: BTreeMap<String, Vec<u8>> = BTreeMap::new();
     let mut out = BTreeMap::new();
     for (key, value) in entries {
         let Some(key) = key.as_str() else { continue };
-        let spec = TensorSpec::from_value(value).map_err(|r| bad(format!("tensor `{key}`: {r}")))?;
+        let spec =
+            TensorSpec::from_value(value).map_err(|r| bad(format!("tensor `{key}`: {r}")))?;
         if !storages.contains_key(&spec.storage) {
             let bytes = read(&format!("{prefix}data/{}", spec.storage))?;
             storages.insert(spec.storage.clone(), bytes);
         }
         let bytes = &storages[&spec.storage];
-        let data = spec.gather(bytes).map_err(|r| bad(format!("tensor `{key}`: {r}")))?;
-        out.insert(key.to_owned(), HostTensor { shape: spec.shape.clone(), data, stored_dtype: spec.dtype.name().into() });
+        let data = spec
+            .gather(bytes)
+            .map_err(|r| bad(format!("tensor `{key}`: {r}")))?;
+        out.insert(
+            key.to_owned(),
+            HostTensor {
+                shape: spec.shape.clone(),
+                data,
+                stored_dtype: spec.dtype.name().into(),
+            },
+        );
     }
     Ok(out)
 }
 
 fn state_dict_entries(root: &Value) -> Option<&[(Value, Value)]> {
-    let Value::Dict(entries) = root else { return None };
+    let Value::Dict(entries) = root else {
+        return None;
+    };
     let is_tensor = |v: &Value| TensorSpec::from_value(v).is_ok();
     if entries.iter().any(|(_, v)| is_tensor(v)) {
         return Some(entries);
     }
     // {"state_dict": {...}} or {"model": {...}} wrappers.
     entries.iter().find_map(|(k, v)| match (k.as_str(), v) {
-        (Some("state_dict" | "model" | "model_state_dict"), Value::Dict(inner)) => Some(inner.as_slice()),
+        (Some("state_dict" | "model" | "model_state_dict"), Value::Dict(inner)) => {
+            Some(inner.as_slice())
+        }
         _ => None,
     })
 }
@@ -104,7 +141,9 @@ impl StorageDtype {
             Self::F32 => f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
             Self::F16 => half::f16::from_le_bytes([b[0], b[1]]).to_f32(),
             Self::BF16 => half::bf16::from_le_bytes([b[0], b[1]]).to_f32(),
-            Self::F64 => f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32,
+            Self::F64 => {
+                f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32
+            }
         }
     }
 }
@@ -126,7 +165,11 @@ impl TensorSpec {
                 return Self::from_value(args.first().ok_or("empty _rebuild_parameter")?);
             }
             ("torch._utils", "_rebuild_tensor_v2" | "_rebuild_tensor") => {}
-            _ => return Err(format!("{module}.{name} is not a supported tensor constructor")),
+            _ => {
+                return Err(format!(
+                    "{module}.{name} is not a supported tensor constructor"
+                ));
+            }
         }
         let Some(Value::PersistentId(pid)) = args.first() else {
             return Err("tensor has no storage reference".into());
@@ -136,8 +179,13 @@ impl TensorSpec {
             Some(Value::Global { name, .. }) => name.as_str(),
             _ => return Err("storage reference has no storage type".into()),
         };
-        let dtype = StorageDtype::from_class(class).ok_or_else(|| format!("storage type {class} is not a float type"))?;
-        let storage = pid.get(2).and_then(Value::as_str).ok_or("storage key missing")?.to_owned();
+        let dtype = StorageDtype::from_class(class)
+            .ok_or_else(|| format!("storage type {class} is not a float type"))?;
+        let storage = pid
+            .get(2)
+            .and_then(Value::as_str)
+            .ok_or("storage key missing")?
+            .to_owned();
         let int = |v: Option<&Value>, what: &str| -> Result<usize, String> {
             v.and_then(Value::as_int)
                 .and_then(|i| usize::try_from(i).ok())
@@ -154,25 +202,47 @@ impl TensorSpec {
         let shape = dims(args.get(2), "size")?;
         let stride = dims(args.get(3), "stride")?;
         if shape.len() != stride.len() {
-            return Err(format!("size {shape:?} and stride {stride:?} differ in rank"));
+            return Err(format!(
+                "size {shape:?} and stride {stride:?} differ in rank"
+            ));
         }
-        Ok(Self { storage, dtype, offset, shape, stride })
+        Ok(Self {
+            storage,
+            dtype,
+            offset,
+            shape,
+            stride,
+        })
     }
 
     fn gather(&self, bytes: &[u8]) -> Result<Vec<f32>, String> {
         let n: usize = self.shape.iter().product();
         let elem = self.dtype.size();
-        let max_index = self.offset + self.shape.iter().zip(&self.stride).map(|(d, s)| d.saturating_sub(1) * s).sum::<usize>();
+        let max_index = self.offset
+            + self
+                .shape
+                .iter()
+                .zip(&self.stride)
+                .map(|(d, s)| d.saturating_sub(1) * s)
+                .sum::<usize>();
         if n > 0 && (max_index + 1) * elem > bytes.len() {
             return Err(format!(
                 "view (offset {}, size {:?}, stride {:?}) reads past its storage of {} bytes",
-                self.offset, self.shape, self.stride, bytes.len()
+                self.offset,
+                self.shape,
+                self.stride,
+                bytes.len()
             ));
         }
         let mut out = Vec::with_capacity(n);
         let mut index = vec![0usize; self.shape.len()];
         for _ in 0..n {
-            let flat = self.offset + index.iter().zip(&self.stride).map(|(i, s)| i * s).sum::<usize>();
+            let flat = self.offset
+                + index
+                    .iter()
+                    .zip(&self.stride)
+                    .map(|(i, s)| i * s)
+                    .sum::<usize>();
             out.push(self.dtype.read(&bytes[flat * elem..(flat + 1) * elem]));
             for axis in (0..index.len()).rev() {
                 index[axis] += 1;

@@ -21,8 +21,17 @@ pub struct HostTensor {
 impl HostTensor {
     /// A tensor from f32 values; panics if the length does not match the shape.
     pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
-        assert_eq!(shape.iter().product::<usize>(), data.len(), "shape {shape:?} vs {} values", data.len());
-        Self { shape, data, stored_dtype: "F32".into() }
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            data.len(),
+            "shape {shape:?} vs {} values",
+            data.len()
+        );
+        Self {
+            shape,
+            data,
+            stored_dtype: "F32".into(),
+        }
     }
 }
 
@@ -37,15 +46,24 @@ pub struct TensorFile {
 
 /// Reads a safetensors file from disk.
 pub fn read_file(path: &Path) -> Result<TensorFile, WeightError> {
-    let bytes = std::fs::read(path).map_err(|source| WeightError::Io { path: path.to_owned(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| WeightError::Io {
+        path: path.to_owned(),
+        source,
+    })?;
     read_bytes(&bytes, path)
 }
 
 /// Parses safetensors bytes; `path` is only used in messages.
 pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<TensorFile, WeightError> {
-    let not = |reason: String| WeightError::NotSafetensors { path: path.to_owned(), reason };
+    let not = |reason: String| WeightError::NotSafetensors {
+        path: path.to_owned(),
+        reason,
+    };
     if bytes.len() < 8 {
-        return Err(not(format!("{} bytes, shorter than the 8-byte header length", bytes.len())));
+        return Err(not(format!(
+            "{} bytes, shorter than the 8-byte header length",
+            bytes.len()
+        )));
     }
     let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap_or_default());
     if header_len > 100_000_000 || 8 + header_len as usize > bytes.len() {
@@ -55,8 +73,12 @@ pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<TensorFile, WeightError> 
         )));
     }
     let header_end = 8 + header_len as usize;
-    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..header_end])
-        .map_err(|e| not(format!("header (bytes 8..{header_end}) is not a JSON object: {e}")))?;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..header_end]).map_err(|e| {
+            not(format!(
+                "header (bytes 8..{header_end}) is not a JSON object: {e}"
+            ))
+        })?;
     // Check every declared range before handing the buffer to the safetensors crate, so a
     // truncated download is reported with the tensor and offsets that do not fit.
     let data_len = bytes.len() - header_end;
@@ -70,7 +92,9 @@ pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<TensorFile, WeightError> 
             offsets.and_then(|o| o.first()).and_then(|v| v.as_u64()),
             offsets.and_then(|o| o.get(1)).and_then(|v| v.as_u64()),
         ) else {
-            return Err(not(format!("tensor `{key}` has no valid data_offsets in the header")));
+            return Err(not(format!(
+                "tensor `{key}` has no valid data_offsets in the header"
+            )));
         };
         ranges.push((start as usize, end as usize, key.clone()));
     }
@@ -101,7 +125,14 @@ pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<TensorFile, WeightError> 
             dtype: format!("{:?}", view.dtype()),
         })?;
         let stored_dtype = format!("{:?}", view.dtype());
-        file.tensors.insert(key, HostTensor { shape: view.shape().to_vec(), data, stored_dtype });
+        file.tensors.insert(
+            key,
+            HostTensor {
+                shape: view.shape().to_vec(),
+                data,
+                stored_dtype,
+            },
+        );
     }
     Ok(file)
 }
@@ -109,9 +140,18 @@ pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<TensorFile, WeightError> 
 fn to_f32(view: &TensorView<'_>) -> Option<Vec<f32>> {
     let b = view.data();
     Some(match view.dtype() {
-        Dtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-        Dtype::F16 => b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-        Dtype::BF16 => b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+        Dtype::F32 => b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::F16 => b
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => b
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
         Dtype::F64 => b
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap_or_default()) as f32)
@@ -121,29 +161,46 @@ fn to_f32(view: &TensorView<'_>) -> Option<Vec<f32>> {
 }
 
 /// Serialises f32 tensors (sorted by key) with string metadata.
-pub fn to_bytes(tensors: &BTreeMap<String, HostTensor>, metadata: &BTreeMap<String, String>) -> Vec<u8> {
+pub fn to_bytes(
+    tensors: &BTreeMap<String, HostTensor>,
+    metadata: &BTreeMap<String, String>,
+) -> Vec<u8> {
     let raw: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
-        .map(|(k, t)| (k.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect(), t.shape.clone()))
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                t.shape.clone(),
+            )
+        })
         .collect();
     let views: Vec<(String, TensorView<'_>)> = raw
         .iter()
         .map(|(k, bytes, shape)| {
-            let view = TensorView::new(Dtype::F32, shape.clone(), bytes)
-                .unwrap_or_else(|e| panic!("tensor `{k}`: shape {shape:?} does not fit its data: {e}"));
+            let view = TensorView::new(Dtype::F32, shape.clone(), bytes).unwrap_or_else(|e| {
+                panic!("tensor `{k}`: shape {shape:?} does not fit its data: {e}")
+            });
             (k.clone(), view)
         })
         .collect();
     let meta: std::collections::HashMap<String, String> = metadata.clone().into_iter().collect();
-    safetensors::serialize(views, Some(meta)).unwrap_or_else(|e| panic!("safetensors serialisation failed: {e}"))
+    safetensors::serialize(views, Some(meta))
+        .unwrap_or_else(|e| panic!("safetensors serialisation failed: {e}"))
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, fsync, then rename, so an
 /// interrupted write leaves any previous file intact.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WeightError> {
     use std::io::Write;
-    let io = |source| WeightError::Io { path: path.to_owned(), source };
-    let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let io = |source| WeightError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    let file_name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp: PathBuf = path.with_file_name(format!(".{file_name}.tmp-{}", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
