@@ -29,38 +29,10 @@ pub fn scratch_dir(test: &str) -> PathBuf {
     dir
 }
 
-/// Rebuilds the weights a `*_weights_manifest.json` describes:
-/// `w[i] = offset + scale · sin(phase + step · i)` in f64, cast to f32; buffers are skipped.
+/// Rebuilds the formula weights of a `*_weights_manifest.json` (official names).
 pub fn formula_weights(manifest: &Path) -> BTreeMap<String, HostTensor> {
-    let text =
-        std::fs::read_to_string(manifest).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
-    let json: serde_json::Value =
-        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
-    let step = json["step"].as_f64().expect("manifest step");
-    let mut out = BTreeMap::new();
-    for t in json["tensors"].as_array().expect("manifest tensors") {
-        if t.get("kind").and_then(|k| k.as_str()) == Some("buffer") {
-            continue;
-        }
-        let key = t["key"].as_str().expect("key").to_owned();
-        let shape: Vec<usize> = t["shape"]
-            .as_array()
-            .expect("shape")
-            .iter()
-            .map(|d| d.as_u64().expect("dim") as usize)
-            .collect();
-        let (offset, scale, phase) = (
-            t["offset"].as_f64().expect("offset"),
-            t["scale"].as_f64().expect("scale"),
-            t["phase"].as_f64().expect("phase"),
-        );
-        let n: usize = shape.iter().product();
-        let data = (0..n)
-            .map(|i| (offset + scale * (phase + step * i as f64).sin()) as f32)
-            .collect();
-        out.insert(key, HostTensor::new(shape, data));
-    }
-    out
+    let text = std::fs::read_to_string(manifest).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
+    lelan_model::weights::formula::formula_weights(&text).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()))
 }
 
 /// All tensors of a safetensors fixture, as f32.

@@ -21,6 +21,7 @@
 //! ```
 
 pub mod config;
+pub mod flops;
 pub mod head;
 pub mod kinematics;
 pub mod objective;

@@ -156,26 +156,30 @@ impl FilmNetwork {
     pub fn forward(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
         let [batch, channels_in, _, _] = image.dims();
         let [text_batch, _] = text.dims();
-        assert_eq!(
-            channels_in, 3,
-            "FiLM network takes RGB images, got {channels_in} channels"
-        );
-        assert_eq!(
-            batch, text_batch,
-            "image batch {batch} != text batch {text_batch}"
-        );
-        let c = self.channels;
-        let blocks = self.residual.len();
-        // [batch, blocks, 2, C]: slice 0 multiplies, slice 1 is added (reference §3: the
-        // official code swaps the argument names, so `beta` = index 0 is the scale).
-        let film = self.generator.forward(text).reshape([batch, blocks, 2, c]);
+        assert_eq!(channels_in, 3, "FiLM network takes RGB images, got {channels_in} channels");
+        assert_eq!(batch, text_batch, "image batch {batch} != text batch {text_batch}");
+        let film = self.film_parameters(text);
+        self.deep_forward(self.residual_forward(self.stem_forward(image), film))
+    }
 
-        let mut x = image;
-        for block in &self.stem {
-            x = block.forward(x);
-        }
-        let [_, _, h, w] = x.dims();
+    /// The generator: `[batch, text_dim]` → `[batch, blocks, 2, C]`, where slice 0 multiplies
+    /// and slice 1 is added (reference §3: the official code swaps the argument names, so its
+    /// `beta` = index 0 is the scale).
+    pub fn film_parameters(&self, text: Tensor<2>) -> Tensor<4> {
+        let [batch, _] = text.dims();
+        self.generator.forward(text).reshape([batch, self.residual.len(), 2, self.channels])
+    }
+
+    /// The stride-2 stem: `[batch, 3, H, W]` → `[batch, C, H/8, W/8]`.
+    pub fn stem_forward(&self, image: Tensor<4>) -> Tensor<4> {
+        self.stem.iter().fold(image, |x, block| block.forward(x))
+    }
+
+    /// The FiLM residual blocks with coordinate maps: `[batch, C, h, w]` → same shape.
+    pub fn residual_forward(&self, x: Tensor<4>, film: Tensor<4>) -> Tensor<4> {
+        let [batch, c, h, w] = x.dims();
         let (coord_x, coord_y) = coordinate_maps(batch, h, w, &x.device(), x.dtype());
+        let mut x = x;
         for (i, block) in self.residual.iter().enumerate() {
             let params = film.clone().narrow(1, i, 1);
             let scale = params.clone().narrow(2, 0, 1).reshape([batch, c]);
@@ -183,10 +187,13 @@ impl FilmNetwork {
             let input = Tensor::cat(vec![x, coord_x.clone(), coord_y.clone()], 1);
             x = block.forward(input, scale, shift);
         }
-        for block in &self.deep {
-            x = block.forward(x);
-        }
-        x.flatten(1, 3)
+        x
+    }
+
+    /// The stride-2 deep convs and the channel-major flatten: `[batch, C, h, w]` →
+    /// `[batch, C_deep · h' · w']`.
+    pub fn deep_forward(&self, x: Tensor<4>) -> Tensor<2> {
+        self.deep.iter().fold(x, |x, block| block.forward(x)).flatten(1, 3)
     }
 }
 

@@ -8,6 +8,7 @@
 //! and carry the [`LelanConfig`] as JSON metadata, so a file alone rebuilds its policy.
 
 mod error;
+pub mod formula;
 pub mod official;
 pub mod pickle;
 mod pth;

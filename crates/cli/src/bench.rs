@@ -1,0 +1,114 @@
+//! `lelan bench`: forward latency and achieved GFLOP/s, per stage, median after warm-up.
+//! Timings are printed, never asserted: the machines are shared and noisy.
+
+use std::time::Instant;
+
+use burn::tensor::{Device, Tensor};
+use lelan_model::flops::forward_flops;
+use lelan_model::{LelanConfig, LelanPolicy, PolicyInput};
+
+/// Arguments of `lelan bench`.
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Preset to time (official, official_col, tiny, tiny_col).
+    #[arg(long, default_value = "official")]
+    preset: String,
+    /// Batch sizes.
+    #[arg(long, value_delimiter = ',', default_value = "1,8")]
+    batch: Vec<usize>,
+    /// Backends (flex, ndarray, wgpu; those compiled in).
+    #[arg(long, value_delimiter = ',', default_value = "flex")]
+    backend: Vec<String>,
+    /// Timed runs per measurement (the median is reported).
+    #[arg(long, default_value_t = 20)]
+    runs: usize,
+    /// Untimed warm-up runs.
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    /// Also time each stage of the network separately.
+    #[arg(long)]
+    stages: bool,
+}
+
+fn median_ms(runs: usize, warmup: usize, device: &Device, mut f: impl FnMut()) -> (f64, f64) {
+    for _ in 0..warmup {
+        f();
+    }
+    let mut times: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            let _ = device.sync();
+            t.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    (times[times.len() / 2], times[0])
+}
+
+/// Forces a lazy backend to finish by reading one value back.
+fn finish<const D: usize>(t: Tensor<D>) {
+    let _ = t.flatten::<1>(0, D - 1).narrow(0, 0, 1).into_data();
+}
+
+fn input(config: &LelanConfig, batch: usize, device: &Device) -> PolicyInput {
+    let s = config.image_size_px;
+    PolicyInput {
+        image: Tensor::random([batch, 3, s, s], burn::tensor::Distribution::Normal(0.0, 1.0), device),
+        text: Tensor::random([batch, config.text_dim], burn::tensor::Distribution::Normal(0.0, 0.3), device),
+        history: config.history.as_ref().map(|h| {
+            let f = h.context_frames + 1;
+            Tensor::random([batch, 3 * f, h.image_size_px, h.image_size_px], burn::tensor::Distribution::Normal(0.0, 1.0), device)
+        }),
+    }
+}
+
+fn stages(policy: &LelanPolicy, config: &LelanConfig, batch: usize, args: &BenchArgs, device: &Device) {
+    let flops = forward_flops(config);
+    let x = input(config, batch, device);
+    let film = policy.film.film_parameters(x.text.clone());
+    let stem = policy.film.stem_forward(x.image.clone());
+    let res = policy.film.residual_forward(stem.clone(), film.clone());
+    let rows: Vec<(&str, f64, Box<dyn Fn()>)> = vec![
+        ("FiLM generator", flops.film_generator, Box::new(|| finish(policy.film.film_parameters(x.text.clone())))),
+        ("FiLM stem (3 convs)", flops.film_stem, Box::new(|| finish(policy.film.stem_forward(x.image.clone())))),
+        ("FiLM residual blocks", flops.film_residual, Box::new(|| finish(policy.film.residual_forward(stem.clone(), film.clone())))),
+        ("FiLM deep convs + token", flops.film_deep, Box::new(|| finish(policy.film_projection.forward(policy.film.deep_forward(res.clone()))))),
+    ];
+    for (name, f, run) in rows {
+        let (med, _) = median_ms(args.runs, args.warmup, device, || run());
+        println!("    {name:<26} {:>8.2} ms/frame  {:>6.1} GFLOP/s", med / batch as f64, f * batch as f64 / (med * 1e6));
+    }
+    let rest = flops.history + flops.transformer + flops.head;
+    println!("    {:<26} {:>8} {:>17.3} GFLOP/frame", "history+transformer+head", "", rest / 1e9);
+}
+
+/// Runs the command.
+pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    let config = LelanConfig::preset(&args.preset)
+        .ok_or_else(|| anyhow::anyhow!("unknown preset `{}` (one of {:?})", args.preset, LelanConfig::PRESETS))?;
+    anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
+    let flops = forward_flops(&config).total();
+    println!(
+        "preset {} ({}×{} input), {:.3} GFLOP per frame; median of {} runs after {} warm-up",
+        config.name, config.image_size_px, config.image_size_px, flops / 1e9, args.runs, args.warmup
+    );
+    for backend in &args.backend {
+        let device = crate::backend::device(backend)?;
+        let policy = config.init(&device);
+        for &batch in &args.batch {
+            let x = input(&config, batch, &device);
+            let (med, min) = median_ms(args.runs, args.warmup, &device, || finish(policy.forward(x.clone()).v_mps));
+            println!(
+                "{backend:<8} batch {batch:>3}: {:>8.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s",
+                med / batch as f64,
+                min / batch as f64,
+                flops * batch as f64 / (med * 1e6)
+            );
+            if args.stages {
+                stages(&policy, &config, batch, &args, &device);
+            }
+        }
+    }
+    Ok(())
+}
