@@ -31,8 +31,10 @@ pub fn scratch_dir(test: &str) -> PathBuf {
 
 /// Rebuilds the formula weights of a `*_weights_manifest.json` (official names).
 pub fn formula_weights(manifest: &Path) -> BTreeMap<String, HostTensor> {
-    let text = std::fs::read_to_string(manifest).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
-    lelan_model::weights::formula::formula_weights(&text).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()))
+    let text =
+        std::fs::read_to_string(manifest).unwrap_or_else(|e| panic!("{}: {e}", manifest.display()));
+    lelan_model::weights::formula::formula_weights(&text)
+        .unwrap_or_else(|e| panic!("{}: {e}", manifest.display()))
 }
 
 /// All tensors of a safetensors fixture, as f32.

@@ -54,51 +54,115 @@ fn finish<const D: usize>(t: Tensor<D>) {
 fn input(config: &LelanConfig, batch: usize, device: &Device) -> PolicyInput {
     let s = config.image_size_px;
     PolicyInput {
-        image: Tensor::random([batch, 3, s, s], burn::tensor::Distribution::Normal(0.0, 1.0), device),
-        text: Tensor::random([batch, config.text_dim], burn::tensor::Distribution::Normal(0.0, 0.3), device),
+        image: Tensor::random(
+            [batch, 3, s, s],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            device,
+        ),
+        text: Tensor::random(
+            [batch, config.text_dim],
+            burn::tensor::Distribution::Normal(0.0, 0.3),
+            device,
+        ),
         history: config.history.as_ref().map(|h| {
             let f = h.context_frames + 1;
-            Tensor::random([batch, 3 * f, h.image_size_px, h.image_size_px], burn::tensor::Distribution::Normal(0.0, 1.0), device)
+            Tensor::random(
+                [batch, 3 * f, h.image_size_px, h.image_size_px],
+                burn::tensor::Distribution::Normal(0.0, 1.0),
+                device,
+            )
         }),
     }
 }
 
-fn stages(policy: &LelanPolicy, config: &LelanConfig, batch: usize, args: &BenchArgs, device: &Device) {
+/// A named stage, its FLOPs per sample, and a closure that runs it once.
+type Stage<'a> = (&'static str, f64, Box<dyn Fn() + 'a>);
+
+fn stages(
+    policy: &LelanPolicy,
+    config: &LelanConfig,
+    batch: usize,
+    args: &BenchArgs,
+    device: &Device,
+) {
     let flops = forward_flops(config);
     let x = input(config, batch, device);
     let film = policy.film.film_parameters(x.text.clone());
     let stem = policy.film.stem_forward(x.image.clone());
     let res = policy.film.residual_forward(stem.clone(), film.clone());
-    let rows: Vec<(&str, f64, Box<dyn Fn()>)> = vec![
-        ("FiLM generator", flops.film_generator, Box::new(|| finish(policy.film.film_parameters(x.text.clone())))),
-        ("FiLM stem (3 convs)", flops.film_stem, Box::new(|| finish(policy.film.stem_forward(x.image.clone())))),
-        ("FiLM residual blocks", flops.film_residual, Box::new(|| finish(policy.film.residual_forward(stem.clone(), film.clone())))),
-        ("FiLM deep convs + token", flops.film_deep, Box::new(|| finish(policy.film_projection.forward(policy.film.deep_forward(res.clone()))))),
+    let rows: Vec<Stage<'_>> = vec![
+        (
+            "FiLM generator",
+            flops.film_generator,
+            Box::new(|| finish(policy.film.film_parameters(x.text.clone()))),
+        ),
+        (
+            "FiLM stem (3 convs)",
+            flops.film_stem,
+            Box::new(|| finish(policy.film.stem_forward(x.image.clone()))),
+        ),
+        (
+            "FiLM residual blocks",
+            flops.film_residual,
+            Box::new(|| finish(policy.film.residual_forward(stem.clone(), film.clone()))),
+        ),
+        (
+            "FiLM deep convs + token",
+            flops.film_deep,
+            Box::new(|| {
+                finish(
+                    policy
+                        .film_projection
+                        .forward(policy.film.deep_forward(res.clone())),
+                )
+            }),
+        ),
     ];
     for (name, f, run) in rows {
-        let (med, _) = median_ms(args.runs, args.warmup, device, || run());
-        println!("    {name:<26} {:>8.2} ms/frame  {:>6.1} GFLOP/s", med / batch as f64, f * batch as f64 / (med * 1e6));
+        let (med, _) = median_ms(args.runs, args.warmup, device, &run);
+        println!(
+            "    {name:<26} {:>8.2} ms/frame  {:>6.1} GFLOP/s",
+            med / batch as f64,
+            f * batch as f64 / (med * 1e6)
+        );
     }
     let rest = flops.history + flops.transformer + flops.head;
-    println!("    {:<26} {:>8} {:>17.3} GFLOP/frame", "history+transformer+head", "", rest / 1e9);
+    println!(
+        "    {:<26} {:>8} {:>17.3} GFLOP/frame",
+        "history+transformer+head",
+        "",
+        rest / 1e9
+    );
 }
 
 /// Runs the command.
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
-    let config = LelanConfig::preset(&args.preset)
-        .ok_or_else(|| anyhow::anyhow!("unknown preset `{}` (one of {:?})", args.preset, LelanConfig::PRESETS))?;
+    let config = LelanConfig::preset(&args.preset).ok_or_else(|| {
+        anyhow::anyhow!(
+            "unknown preset `{}` (one of {:?})",
+            args.preset,
+            LelanConfig::PRESETS
+        )
+    })?;
     anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
     let flops = forward_flops(&config).total();
     println!(
         "preset {} ({}×{} input), {:.3} GFLOP per frame; median of {} runs after {} warm-up",
-        config.name, config.image_size_px, config.image_size_px, flops / 1e9, args.runs, args.warmup
+        config.name,
+        config.image_size_px,
+        config.image_size_px,
+        flops / 1e9,
+        args.runs,
+        args.warmup
     );
     for backend in &args.backend {
         let device = crate::backend::device(backend)?;
         let policy = config.init(&device);
         for &batch in &args.batch {
             let x = input(&config, batch, &device);
-            let (med, min) = median_ms(args.runs, args.warmup, &device, || finish(policy.forward(x.clone()).v_mps));
+            let (med, min) = median_ms(args.runs, args.warmup, &device, || {
+                finish(policy.forward(x.clone()).v_mps)
+            });
             println!(
                 "{backend:<8} batch {batch:>3}: {:>8.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s",
                 med / batch as f64,

@@ -145,7 +145,7 @@ impl LelanConfig {
 
     /// Checks the relations between fields that the graph needs; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
-        if self.d_model % self.num_heads != 0 {
+        if !self.d_model.is_multiple_of(self.num_heads) {
             return Err(format!(
                 "d_model {} is not divisible by num_heads {}",
                 self.d_model, self.num_heads

@@ -26,7 +26,13 @@ pub struct StageFlops {
 impl StageFlops {
     /// Sum over stages.
     pub fn total(&self) -> f64 {
-        self.film_generator + self.film_stem + self.film_residual + self.film_deep + self.history + self.transformer + self.head
+        self.film_generator
+            + self.film_stem
+            + self.film_residual
+            + self.film_deep
+            + self.history
+            + self.transformer
+            + self.head
     }
 }
 
@@ -42,7 +48,10 @@ fn linear(i: usize, o: usize) -> f64 {
 pub fn forward_flops(config: &LelanConfig) -> StageFlops {
     let f = &config.film;
     let c = f.channels;
-    let mut s = StageFlops { film_generator: linear(config.text_dim, f.num_residual_blocks * 2 * c), ..Default::default() };
+    let mut s = StageFlops {
+        film_generator: linear(config.text_dim, f.num_residual_blocks * 2 * c),
+        ..Default::default()
+    };
     let mut side = config.image_size_px;
     let mut c_in = 3;
     for &k in &f.stem_kernels {
@@ -50,7 +59,8 @@ pub fn forward_flops(config: &LelanConfig) -> StageFlops {
         s.film_stem += conv(c_in, c, k, 1, side);
         c_in = c;
     }
-    s.film_residual = f.num_residual_blocks as f64 * (conv(c + 2, c, 1, 1, side) + conv(c, c, 3, 1, side));
+    s.film_residual =
+        f.num_residual_blocks as f64 * (conv(c + 2, c, 1, 1, side) + conv(c, c, 3, 1, side));
     for &c_out in &f.deep_channels {
         side = (side + 2 - 3) / 2 + 1;
         s.film_deep += conv(c_in, c_out, 3, 1, side);
@@ -67,14 +77,19 @@ pub fn forward_flops(config: &LelanConfig) -> StageFlops {
                 per_frame += conv(b.channels_in, x, 1, 1, side);
             }
             side = side.div_ceil(b.stride);
-            per_frame += conv(x, x, b.kernel, x, side) + 2.0 * linear(x, b.squeeze()) + conv(x, b.channels_out, 1, 1, side);
+            per_frame += conv(x, x, b.kernel, x, side)
+                + 2.0 * linear(x, b.squeeze())
+                + conv(x, b.channels_out, 1, 1, side);
         }
         let last = e.blocks.last().map_or(e.stem_channels, |b| b.channels_out);
-        per_frame += conv(last, e.head_channels, 1, 1, side) + linear(e.head_channels, config.d_model);
+        per_frame +=
+            conv(last, e.head_channels, 1, 1, side) + linear(e.head_channels, config.d_model);
         s.history = per_frame * (h.context_frames + 1) as f64;
     }
     let (d, t) = (config.d_model, config.num_tokens());
-    let per_layer = t as f64 * (linear(d, 3 * d) + linear(d, d) + linear(d, config.d_ff) + linear(config.d_ff, d)) + 2.0 * 2.0 * (t * t * d) as f64;
+    let per_layer = t as f64
+        * (linear(d, 3 * d) + linear(d, d) + linear(d, config.d_ff) + linear(config.d_ff, d))
+        + 2.0 * 2.0 * (t * t * d) as f64;
     s.transformer = per_layer * config.num_layers as f64;
     let mut widths = vec![d];
     widths.extend(&config.head_hidden);

@@ -156,8 +156,14 @@ impl FilmNetwork {
     pub fn forward(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
         let [batch, channels_in, _, _] = image.dims();
         let [text_batch, _] = text.dims();
-        assert_eq!(channels_in, 3, "FiLM network takes RGB images, got {channels_in} channels");
-        assert_eq!(batch, text_batch, "image batch {batch} != text batch {text_batch}");
+        assert_eq!(
+            channels_in, 3,
+            "FiLM network takes RGB images, got {channels_in} channels"
+        );
+        assert_eq!(
+            batch, text_batch,
+            "image batch {batch} != text batch {text_batch}"
+        );
         let film = self.film_parameters(text);
         self.deep_forward(self.residual_forward(self.stem_forward(image), film))
     }
@@ -167,7 +173,9 @@ impl FilmNetwork {
     /// `beta` = index 0 is the scale).
     pub fn film_parameters(&self, text: Tensor<2>) -> Tensor<4> {
         let [batch, _] = text.dims();
-        self.generator.forward(text).reshape([batch, self.residual.len(), 2, self.channels])
+        self.generator
+            .forward(text)
+            .reshape([batch, self.residual.len(), 2, self.channels])
     }
 
     /// The stride-2 stem: `[batch, 3, H, W]` → `[batch, C, H/8, W/8]`.
@@ -193,7 +201,10 @@ impl FilmNetwork {
     /// The stride-2 deep convs and the channel-major flatten: `[batch, C, h, w]` →
     /// `[batch, C_deep · h' · w']`.
     pub fn deep_forward(&self, x: Tensor<4>) -> Tensor<2> {
-        self.deep.iter().fold(x, |x, block| block.forward(x)).flatten(1, 3)
+        self.deep
+            .iter()
+            .fold(x, |x, block| block.forward(x))
+            .flatten(1, 3)
     }
 }
 

@@ -43,7 +43,7 @@ impl GroupNormConfig {
     /// channels.
     pub fn init(&self, device: &Device) -> GroupNorm {
         assert!(
-            self.num_groups > 0 && self.num_channels % self.num_groups == 0,
+            self.num_groups > 0 && self.num_channels.is_multiple_of(self.num_groups),
             "{} groups do not divide {} channels",
             self.num_groups,
             self.num_channels
