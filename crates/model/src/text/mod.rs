@@ -2,6 +2,12 @@
 
 mod clean;
 mod tokenizer;
+mod tower;
+mod weights;
 
 pub use clean::{clean, fix_text, html_unescape};
 pub use tokenizer::{CONTEXT_LENGTH, ClipTokenizer, EOT, SOT, Tokens};
+pub use tower::{
+    CausalSelfAttention, ClipBlock, ClipTextConfig, ClipTextTower, Padding, quick_gelu,
+};
+pub use weights::{ClipNaming, apply_clip, load_clip};

@@ -54,7 +54,7 @@ pub enum Naming {
 }
 
 /// Native path, burn shape and whether it is a `Linear` weight, for every parameter.
-pub fn parameter_paths(policy: &LelanPolicy) -> Vec<(String, Vec<usize>, bool)> {
+pub fn parameter_paths<M: Module>(module: &M) -> Vec<(String, Vec<usize>, bool)> {
     struct Paths {
         path: Vec<String>,
         containers: Vec<String>,
@@ -81,17 +81,13 @@ pub fn parameter_paths(policy: &LelanPolicy) -> Vec<(String, Vec<usize>, bool)> 
         containers: Vec::new(),
         out: Vec::new(),
     };
-    policy.visit(&mut v);
+    module.visit(&mut v);
     v.out
 }
 
 /// Assigns `values` (native path → our-layout f32 tensor) to the parameters; shapes were
 /// checked by the caller.
-fn assign(
-    policy: LelanPolicy,
-    mut values: BTreeMap<String, HostTensor>,
-    device: &Device,
-) -> LelanPolicy {
+fn assign<M: Module>(module: M, mut values: BTreeMap<String, HostTensor>, device: &Device) -> M {
     struct Assign<'a> {
         path: Vec<String>,
         values: &'a mut BTreeMap<String, HostTensor>,
@@ -114,7 +110,7 @@ fn assign(
             param.transform_for_load(tensor, id)
         }
     }
-    policy.map(&mut Assign {
+    module.map(&mut Assign {
         path: Vec::new(),
         values: &mut values,
         device,
@@ -135,41 +131,43 @@ fn check_finite(path: &Path, key: &str, data: &[f32]) -> Result<(), WeightError>
     Ok(())
 }
 
-/// Maps file tensors onto a fresh policy of `config`, checking keys, shapes and values.
-pub fn apply(
-    config: &LelanConfig,
+/// How a family of weight files names our parameters.
+pub struct KeyMap<'a> {
+    /// File key and layout of a native parameter path (`linear_weight`: it is the weight of a
+    /// burn `Linear`); `None` if the path has no counterpart (a programming error).
+    pub key_of: &'a dyn Fn(&str, bool) -> Option<(String, Layout)>,
+    /// Why a file key that no parameter uses may be ignored; `None` makes it an error.
+    pub ignorable: &'a dyn Fn(&str) -> Option<&'static str>,
+    /// Name of the graph, for messages.
+    pub graph: &'a str,
+}
+
+/// Maps file tensors onto `module`, checking keys, shapes and values; on any error the module
+/// is dropped and nothing is half-loaded.
+pub fn apply_module<M: Module>(
+    module: M,
     file: &BTreeMap<String, HostTensor>,
-    naming: Naming,
+    keys: &KeyMap<'_>,
     path: &Path,
     device: &Device,
-) -> Result<(LelanPolicy, LoadReport), WeightError> {
-    config.validate().map_err(|reason| WeightError::BadConfig {
-        path: path.to_owned(),
-        reason,
-    })?;
-    let policy = config.init(device);
+) -> Result<(M, LoadReport), WeightError> {
     let mut report = LoadReport::default();
     let mut used = BTreeSet::new();
     let mut values = BTreeMap::new();
-    for (native, shape, linear) in parameter_paths(&policy) {
-        let (key, layout) = match naming {
-            Naming::Native => (native.clone(), Layout::Same),
-            Naming::Official => {
-                official_key(&native, linear, config.d_model).unwrap_or_else(|| {
-                    panic!(
-                        "parameter `{native}` has no official name: the mapping table is incomplete"
-                    )
-                })
-            }
-        };
+    for (native, shape, linear) in parameter_paths(&module) {
+        let (key, layout) = (keys.key_of)(&native, linear).unwrap_or_else(|| {
+            panic!(
+                "parameter `{native}` of {} has no file name: the key map is incomplete",
+                keys.graph
+            )
+        });
         let expected = expected_file_shape(&shape, layout);
         let Some(t) = file.get(&key) else {
-            let hint = missing_hint(&key, file);
             return Err(WeightError::MissingKey {
                 path: path.to_owned(),
                 key,
                 expected,
-                hint,
+                hint: String::new(),
             });
         };
         if t.shape != expected {
@@ -178,6 +176,13 @@ pub fn apply(
                 key,
                 expected,
                 found: t.shape.clone(),
+            });
+        }
+        if !safetensors_io::is_float_dtype(&t.stored_dtype) {
+            return Err(WeightError::UnsupportedDtype {
+                path: path.to_owned(),
+                key,
+                dtype: t.stored_dtype.clone(),
             });
         }
         if used.insert(key.clone()) {
@@ -199,28 +204,64 @@ pub fn apply(
     }
     let mut unexpected = Vec::new();
     for key in file.keys().filter(|k| !used.contains(*k)) {
-        match (naming, unused_reason(key)) {
-            (Naming::Official, Some(why)) => report.ignored.push((key.clone(), why)),
-            _ => unexpected.push(key.clone()),
+        match (keys.ignorable)(key) {
+            Some(why) => report.ignored.push((key.clone(), why)),
+            None => unexpected.push(key.clone()),
         }
     }
     if !unexpected.is_empty() {
-        let hint = if unexpected
-            .iter()
-            .any(|k| k.contains("obs_encoder") || k.contains("compress_obs_enc"))
-        {
-            "; the file has a history encoder: is it a lelan_col checkpoint? use the official_col config".to_owned()
-        } else {
-            String::new()
-        };
         return Err(WeightError::UnexpectedKeys {
             path: path.to_owned(),
-            config: config.name.clone(),
+            config: keys.graph.to_owned(),
             keys: unexpected,
-            hint,
+            hint: String::new(),
         });
     }
-    Ok((assign(policy, values, device), report))
+    Ok((assign(module, values, device), report))
+}
+
+/// Maps file tensors onto a fresh policy of `config`, checking keys, shapes and values.
+pub fn apply(
+    config: &LelanConfig,
+    file: &BTreeMap<String, HostTensor>,
+    naming: Naming,
+    path: &Path,
+    device: &Device,
+) -> Result<(LelanPolicy, LoadReport), WeightError> {
+    config.validate().map_err(|reason| WeightError::BadConfig {
+        path: path.to_owned(),
+        reason,
+    })?;
+    let d_model = config.d_model;
+    let official = move |native: &str, linear: bool| official_key(native, linear, d_model);
+    let native = |native: &str, _: bool| Some((native.to_owned(), Layout::Same));
+    let keys = match naming {
+        Naming::Official => KeyMap {
+            key_of: &official,
+            ignorable: &unused_reason,
+            graph: &config.name,
+        },
+        Naming::Native => KeyMap {
+            key_of: &native,
+            ignorable: &|_| None,
+            graph: &config.name,
+        },
+    };
+    apply_module(config.init(device), file, &keys, path, device).map_err(|e| match e {
+        WeightError::MissingKey { path, key, expected, .. } => {
+            let hint = missing_hint(&key, file);
+            WeightError::MissingKey { path, key, expected, hint }
+        }
+        WeightError::UnexpectedKeys { path, config, keys, .. } => {
+            let hint = if keys.iter().any(|k| k.contains("obs_encoder") || k.contains("compress_obs_enc")) {
+                "; the file has a history encoder: is it a lelan_col checkpoint? use the official_col config".to_owned()
+            } else {
+                String::new()
+            };
+            WeightError::UnexpectedKeys { path, config, keys, hint }
+        }
+        other => other,
+    })
 }
 
 fn missing_hint(key: &str, file: &BTreeMap<String, HostTensor>) -> String {

@@ -156,8 +156,29 @@ fn to_f32(view: &TensorView<'_>) -> Option<Vec<f32>> {
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap_or_default()) as f32)
             .collect(),
+        // Integer and bool tensors (e.g. Hugging Face `position_ids`) are read as values so a
+        // file that holds them still opens; a parameter loaded from one is refused later.
+        Dtype::I64 => b
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap_or_default()) as f32)
+            .collect(),
+        Dtype::I32 => b
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32)
+            .collect(),
+        Dtype::I16 => b
+            .chunks_exact(2)
+            .map(|c| i16::from_le_bytes([c[0], c[1]]) as f32)
+            .collect(),
+        Dtype::I8 => b.iter().map(|&v| v as i8 as f32).collect(),
+        Dtype::U8 | Dtype::BOOL => b.iter().map(|&v| v as f32).collect(),
         _ => return None,
     })
+}
+
+/// Whether a stored dtype holds floating-point values.
+pub fn is_float_dtype(stored: &str) -> bool {
+    matches!(stored, "F16" | "BF16" | "F32" | "F64")
 }
 
 /// Serialises f32 tensors (sorted by key) with string metadata.
