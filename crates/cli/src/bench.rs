@@ -28,6 +28,47 @@ pub struct BenchArgs {
     /// Also time each stage of the network separately.
     #[arg(long)]
     stages: bool,
+    /// Time the CLIP ViT-B/32 text tower instead (random weights): real-length vs 77 tokens vs
+    /// the prompt cache, on this prompt.
+    #[arg(long, num_args = 0..=1, default_missing_value = "go to the white and grey chair")]
+    text: Option<String>,
+}
+
+fn text(prompt: &str, args: &BenchArgs) -> anyhow::Result<()> {
+    use lelan_model::text::{ClipTextConfig, ClipTokenizer, Padding, PromptEncoder};
+    for backend in &args.backend {
+        let device = crate::backend::device(backend)?;
+        let tower = ClipTextConfig::vit_b32().init(&device);
+        let encoder = PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone());
+        let tokens = encoder.tokenizer().tokenize(prompt);
+        println!(
+            "CLIP ViT-B/32 text tower on {backend}, prompt {prompt:?} ({} tokens), median of {} runs",
+            tokens.ids.len(),
+            args.runs
+        );
+        let one = std::slice::from_ref(&tokens);
+        let (real, _) = median_ms(args.runs, args.warmup, &device, || {
+            finish(encoder.tower().forward(one, Padding::RealLength, &device))
+        });
+        let (full, _) = median_ms(args.runs, args.warmup, &device, || {
+            finish(encoder.tower().forward(one, Padding::FullContext, &device))
+        });
+        let (cached, _) = median_ms(args.runs, args.warmup, &device, || {
+            if let Ok(e) = encoder.encode(prompt) {
+                finish(e.feature)
+            }
+        });
+        println!(
+            "  real length ({:>2} tokens): {real:>8.2} ms per prompt",
+            tokens.ids.len()
+        );
+        println!(
+            "  full context (77 tokens): {full:>8.2} ms per prompt   ({:.1}x the real-length time)",
+            full / real
+        );
+        println!("  prompt cache hit:        {cached:>8.3} ms per prompt");
+    }
+    Ok(())
 }
 
 fn median_ms(runs: usize, warmup: usize, device: &Device, mut f: impl FnMut()) -> (f64, f64) {
@@ -137,6 +178,10 @@ fn stages(
 
 /// Runs the command.
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
+    if let Some(prompt) = &args.text {
+        return text(prompt, &args);
+    }
     let config = LelanConfig::preset(&args.preset).ok_or_else(|| {
         anyhow::anyhow!(
             "unknown preset `{}` (one of {:?})",
@@ -144,7 +189,6 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             LelanConfig::PRESETS
         )
     })?;
-    anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
     let flops = forward_flops(&config).total();
     println!(
         "preset {} ({}×{} input), {:.3} GFLOP per frame; median of {} runs after {} warm-up",

@@ -33,6 +33,18 @@ enum Command {
     },
     /// Forward latency of a preset at 224×224 (or its own size), with achieved GFLOP/s.
     Bench(bench::BenchArgs),
+    /// Encode a prompt with a CLIP text tower from a weight file (OpenAI, LeLaN or Hugging
+    /// Face names; safetensors or .pth) and print its feature.
+    Encode {
+        /// CLIP weights, or a LeLaN checkpoint that holds them under `text_encoder.`.
+        #[arg(long)]
+        clip: PathBuf,
+        /// The prompt, e.g. "go to the white and grey chair".
+        prompt: String,
+        /// Backend to run on.
+        #[arg(long, default_value = "flex")]
+        backend: String,
+    },
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -44,7 +56,45 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(args) => bench::run(args),
+        Command::Encode {
+            clip,
+            prompt,
+            backend,
+        } => encode(&clip, &prompt, &backend),
     }
+}
+
+fn encode(clip: &std::path::Path, prompt: &str, backend: &str) -> anyhow::Result<()> {
+    use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder, load_clip};
+    let device = backend::device(backend)?;
+    let (tower, report) = load_clip(&ClipTextConfig::vit_b32(), clip, &device)?;
+    eprintln!(
+        "loaded {} CLIP parameters ({} other tensors ignored)",
+        report.loaded,
+        report.ignored.len()
+    );
+    let encoder = PromptEncoder::new(ClipTokenizer::openai(), tower, device);
+    let tokens = encoder.tokenizer().tokenize(prompt);
+    let out = encoder.encode(prompt)?;
+    if out.dropped_tokens > 0 {
+        eprintln!(
+            "warning: the prompt is {} BPE tokens over CLIP's 77-token context; they were dropped",
+            out.dropped_tokens
+        );
+    }
+    let values = out
+        .feature
+        .into_data()
+        .try_into_vec_as::<f32>()
+        .map_err(|e| anyhow::anyhow!("read-back: {e:?}"))?;
+    let norm = values.iter().map(|v| v * v).sum::<f32>().sqrt();
+    println!("tokens {:?}", tokens.ids);
+    println!(
+        "feature [{}], L2 norm {norm:.4}, first 8: {:?}",
+        values.len(),
+        &values[..8.min(values.len())]
+    );
+    Ok(())
 }
 
 fn main() -> ExitCode {

@@ -16,9 +16,9 @@ pub fn read_pth(path: &Path) -> Result<BTreeMap<String, HostTensor>, WeightError
         path: path.to_owned(),
         reason,
     };
-    let file = std::fs::File::open(path).map_err(|source| WeightError::Io {
+    let file = std::fs::File::open(path).map_err(|error| WeightError::Io {
         path: path.to_owned(),
-        source,
+        error,
     })?;
     let mut zip = zip::ZipArchive::new(file).map_err(|e| {
         bad(format!(

@@ -46,9 +46,9 @@ pub struct TensorFile {
 
 /// Reads a safetensors file from disk.
 pub fn read_file(path: &Path) -> Result<TensorFile, WeightError> {
-    let bytes = std::fs::read(path).map_err(|source| WeightError::Io {
+    let bytes = std::fs::read(path).map_err(|error| WeightError::Io {
         path: path.to_owned(),
-        source,
+        error,
     })?;
     read_bytes(&bytes, path)
 }
@@ -214,9 +214,9 @@ pub fn to_bytes(
 /// interrupted write leaves any previous file intact.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WeightError> {
     use std::io::Write;
-    let io = |source| WeightError::Io {
+    let io = |error| WeightError::Io {
         path: path.to_owned(),
-        source,
+        error,
     };
     let file_name = path
         .file_name()

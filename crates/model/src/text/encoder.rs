@@ -1,0 +1,256 @@
+//! Prompt → text feature, with the checks a policy API needs and a per-prompt cache, so a
+//! robot encodes its prompt once; and a feature cache stored beside a dataset for training
+//! with the frozen tower.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use std::sync::Mutex;
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::tokenizer::{ClipTokenizer, Tokens};
+use super::tower::{ClipTextTower, Padding};
+use crate::weights::{
+    HostTensor, WeightError, parameter_fingerprint, read_file, to_bytes, write_atomic,
+};
+
+/// Why a prompt cannot be encoded.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PromptError {
+    /// Nothing is left after cleaning (empty, whitespace or control characters only).
+    #[error(
+        "prompt {prompt:?} is empty after cleaning; say what to go to, e.g. \"go to the chair\""
+    )]
+    Empty {
+        /// The prompt as given.
+        prompt: String,
+    },
+}
+
+/// One encoded prompt.
+#[derive(Debug, Clone)]
+pub struct EncodedPrompt {
+    /// Text feature `[1, embed_dim]`.
+    pub feature: Tensor<2>,
+    /// BPE tokens cut to fit the 77-token context (0 unless the prompt was too long): the
+    /// caller should warn when this is not 0.
+    pub dropped_tokens: usize,
+}
+
+/// Tokenizer + tower + cache: what a policy calls with the user's prompt.
+#[derive(Debug)]
+pub struct PromptEncoder {
+    tokenizer: ClipTokenizer,
+    tower: ClipTextTower,
+    device: Device,
+    cache: Mutex<HashMap<String, (Vec<f32>, usize)>>,
+}
+
+impl PromptEncoder {
+    /// An encoder running `tower` on `device`.
+    pub fn new(tokenizer: ClipTokenizer, tower: ClipTextTower, device: Device) -> Self {
+        Self {
+            tokenizer,
+            tower,
+            device,
+            cache: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// The tower (for training it, or fingerprinting it).
+    pub fn tower(&self) -> &ClipTextTower {
+        &self.tower
+    }
+
+    /// The tokenizer.
+    pub fn tokenizer(&self) -> &ClipTokenizer {
+        &self.tokenizer
+    }
+
+    fn tokens(&self, prompt: &str) -> Result<Tokens, PromptError> {
+        let tokens = self.tokenizer.tokenize(prompt);
+        if tokens.ids.len() <= 2 {
+            return Err(PromptError::Empty {
+                prompt: prompt.to_owned(),
+            });
+        }
+        Ok(tokens)
+    }
+
+    /// Encodes one prompt; a prompt seen before is answered from the cache.
+    pub fn encode(&self, prompt: &str) -> Result<EncodedPrompt, PromptError> {
+        let hit = self.cache.lock().ok().and_then(|c| c.get(prompt).cloned());
+        let (values, dropped) = match hit {
+            Some(entry) => entry,
+            None => {
+                let tokens = self.tokens(prompt)?;
+                let feature = self.tower.forward(
+                    std::slice::from_ref(&tokens),
+                    Padding::RealLength,
+                    &self.device,
+                );
+                let values = feature
+                    .into_data()
+                    .try_into_vec_as::<f32>()
+                    .unwrap_or_default();
+                let entry = (values, tokens.dropped);
+                if let Ok(mut c) = self.cache.lock() {
+                    c.insert(prompt.to_owned(), entry.clone());
+                }
+                entry
+            }
+        };
+        let dim = values.len();
+        let feature = Tensor::from_data(TensorData::new(values, [1, dim]), &self.device);
+        Ok(EncodedPrompt {
+            feature,
+            dropped_tokens: dropped,
+        })
+    }
+
+    /// Features `[prompts, embed_dim]` of many prompts in one real-length batch, uncached.
+    pub fn encode_batch(&self, prompts: &[&str]) -> Result<Tensor<2>, PromptError> {
+        let tokens: Vec<Tokens> = prompts
+            .iter()
+            .map(|p| self.tokens(p))
+            .collect::<Result<_, _>>()?;
+        Ok(self
+            .tower
+            .forward(&tokens, Padding::RealLength, &self.device))
+    }
+}
+
+/// Text features by prompt, for training with a frozen tower: computed once per distinct
+/// prompt, saved beside a dataset, and discarded when the tower's weights change.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FeatureCache {
+    /// Fingerprint of the tower weights the features were computed with.
+    pub fingerprint: String,
+    /// Feature width.
+    pub dim: usize,
+    entries: BTreeMap<String, Vec<f32>>,
+}
+
+/// What [`FeatureCache::open`] found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CacheState {
+    /// No file yet: an empty cache.
+    New,
+    /// A file made with the same weights: its entries are kept.
+    Reused,
+    /// A file made with other weights: its entries were dropped.
+    Invalidated,
+}
+
+impl FeatureCache {
+    /// The fingerprint of a tower's weights (hash of every parameter's bits and shape).
+    pub fn fingerprint_of(tower: &ClipTextTower) -> String {
+        format!("{:016x}", parameter_fingerprint(tower))
+    }
+
+    /// Opens the cache file at `path` for `tower`: reuses it if it was made with the same
+    /// weights, starts empty otherwise.
+    pub fn open(path: &Path, tower: &ClipTextTower) -> Result<(Self, CacheState), WeightError> {
+        let fingerprint = Self::fingerprint_of(tower);
+        let dim = tower.text_projection.val().dims()[1];
+        let empty = Self {
+            fingerprint: fingerprint.clone(),
+            dim,
+            entries: BTreeMap::new(),
+        };
+        if !path.exists() {
+            return Ok((empty, CacheState::New));
+        }
+        let file = read_file(path)?;
+        if file.metadata.get("fingerprint") != Some(&fingerprint) {
+            return Ok((empty, CacheState::Invalidated));
+        }
+        let bad = |reason: String| WeightError::BadConfig {
+            path: path.to_owned(),
+            reason,
+        };
+        let prompts: Vec<String> = serde_json::from_str(
+            file.metadata
+                .get("prompts")
+                .map(String::as_str)
+                .unwrap_or("[]"),
+        )
+        .map_err(|e| bad(format!("bad `prompts` metadata: {e}")))?;
+        let features = file
+            .tensors
+            .get("features")
+            .ok_or_else(|| bad("no `features` tensor".into()))?;
+        if features.shape != [prompts.len(), dim] {
+            return Err(bad(format!(
+                "features have shape {:?}, expected [{}, {dim}]",
+                features.shape,
+                prompts.len()
+            )));
+        }
+        let entries = prompts
+            .into_iter()
+            .zip(features.data.chunks(dim.max(1)))
+            .map(|(p, f)| (p, f.to_vec()))
+            .collect();
+        Ok((Self { entries, ..empty }, CacheState::Reused))
+    }
+
+    /// The cached feature of a prompt.
+    pub fn get(&self, prompt: &str) -> Option<&[f32]> {
+        self.entries.get(prompt).map(Vec::as_slice)
+    }
+
+    /// Number of cached prompts.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether nothing is cached.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Encodes the prompts not cached yet, in batches of `batch`; returns how many were new.
+    pub fn fill<'a>(
+        &mut self,
+        prompts: impl IntoIterator<Item = &'a str>,
+        encoder: &PromptEncoder,
+        batch: usize,
+    ) -> Result<usize, PromptError> {
+        let mut missing: Vec<&str> = prompts
+            .into_iter()
+            .filter(|p| !self.entries.contains_key(*p))
+            .collect();
+        missing.sort_unstable();
+        missing.dedup();
+        for chunk in missing.chunks(batch.max(1)) {
+            let features = encoder
+                .encode_batch(chunk)?
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .unwrap_or_default();
+            for (p, f) in chunk.iter().zip(features.chunks(self.dim.max(1))) {
+                self.entries.insert((*p).to_owned(), f.to_vec());
+            }
+        }
+        Ok(missing.len())
+    }
+
+    /// Writes the cache atomically.
+    pub fn save(&self, path: &Path) -> Result<(), WeightError> {
+        let prompts: Vec<&String> = self.entries.keys().collect();
+        let data: Vec<f32> = self.entries.values().flatten().copied().collect();
+        let mut tensors = BTreeMap::new();
+        tensors.insert(
+            "features".to_owned(),
+            HostTensor::new(vec![prompts.len(), self.dim], data),
+        );
+        let mut meta = BTreeMap::new();
+        meta.insert("fingerprint".to_owned(), self.fingerprint.clone());
+        meta.insert(
+            "prompts".to_owned(),
+            serde_json::to_string(&prompts).unwrap_or_default(),
+        );
+        write_atomic(path, &to_bytes(&tensors, &meta))
+    }
+}
