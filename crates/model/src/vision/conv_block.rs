@@ -61,9 +61,103 @@ impl ConvReluNormConfig {
     }
 }
 
+/// Output maps at most this many pixels on a side go through [`conv_as_matmul`]: burn 0.22's
+/// flex conv re-lays the whole weight out on every call, which dominates when the map is
+/// small and the weight large (the FiLM net's 14×14 … 2×2 layers).
+pub const MATMUL_CONV_MAX_SIDE: usize = 16;
+
+/// A dense convolution as `unfold` + one matrix product with the OIHW weight read as
+/// `[C_out, C_in·k·k]` (a free reshape), plus bias. Same result as `conv.forward` (checked in
+/// the tests), gradients included.
+pub fn conv_as_matmul(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [batch, c_in, h, w] = x.dims();
+    let [c_out, _, kh, kw] = conv.weight.val().dims();
+    let PaddingConfig2d::Explicit(top, left, bottom, right) = conv.padding else {
+        return conv.forward(x);
+    };
+    let x = x.pad(
+        [(0, 0), (0, 0), (top, bottom), (left, right)],
+        burn::tensor::ops::PadMode::Constant(0.0),
+    );
+    let ho = (h + top + bottom - kh) / conv.stride[0] + 1;
+    let wo = (w + left + right - kw) / conv.stride[1] + 1;
+    let cols = burn::tensor::module::unfold4d(
+        x,
+        [kh, kw],
+        burn::tensor::ops::UnfoldOptions::new(conv.stride, [0, 0], [1, 1]),
+    );
+    let weight = conv.weight.val().reshape([1, c_out, c_in * kh * kw]);
+    let mut y = weight.matmul(cols);
+    if let Some(bias) = &conv.bias {
+        y = y + bias.val().reshape([1, c_out, 1]);
+    }
+    y.reshape([batch, c_out, ho, wo])
+}
+
 impl ConvReluNorm {
     /// `[batch, channels_in, height, width]` → `[batch, channels_out, height', width']`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.norm.forward(activation::relu(self.conv.forward(x)))
+        let [_, _, h, _] = x.dims();
+        let small =
+            self.conv.groups == 1 && h.div_ceil(self.conv.stride[0]) <= MATMUL_CONV_MAX_SIDE;
+        let y = if small {
+            conv_as_matmul(&self.conv, x)
+        } else {
+            self.conv.forward(x)
+        };
+        self.norm.forward(activation::relu(y))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn matmul_lowering_equals_burn_conv_with_gradients() {
+        let device = Device::flex().autodiff();
+        for (c_in, c_out, k, stride, pad, side, batch) in [
+            (8, 16, 3, 2, 1, 14, 3),
+            (5, 7, 3, 1, 1, 9, 2),
+            (4, 6, 5, 2, 2, 7, 1),
+        ] {
+            let conv = Conv2dConfig::new([c_in, c_out], [k, k])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+                .init(&device);
+            let x = Tensor::<4>::random(
+                [batch, c_in, side, side],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            )
+            .require_grad();
+            let stock = conv.forward(x.clone());
+            let ours = conv_as_matmul(&conv, x.clone());
+            assert_eq!(stock.dims(), ours.dims());
+            let rel = |a: Tensor<4>, b: Tensor<4>| -> f32 {
+                let d = (a - b.clone()).square().sum().into_scalar::<f32>().sqrt();
+                d / b.square().sum().into_scalar::<f32>().sqrt()
+            };
+            let forward = rel(ours.clone(), stock.clone());
+            assert!(forward < 1e-5, "forward relative error {forward:e}");
+            let g_stock = stock.square().sum().backward();
+            let g_ours = ours.square().sum().backward();
+            let (a, b) = (
+                x.grad(&g_ours).expect("grad"),
+                x.grad(&g_stock).expect("grad"),
+            );
+            let backward = rel(a, b);
+            assert!(
+                backward < 1e-5,
+                "input gradient relative error {backward:e}"
+            );
+            let (a, b) = (
+                conv.weight.grad(&g_ours).expect("grad"),
+                conv.weight.grad(&g_stock).expect("grad"),
+            );
+            let weight = rel(a, b);
+            assert!(weight < 1e-5, "weight gradient relative error {weight:e}");
+        }
     }
 }

@@ -1,17 +1,18 @@
-//! GroupNorm with accurate f32 statistics.
+//! GroupNorm with careful f32 arithmetic.
 //!
-//! burn 0.22's `GroupNorm` sums each group (up to 8 × 112² = 100 352 values in the FiLM stem)
-//! in f32 and subtracts that mean once. The official network amplifies such rounding about a
-//! hundredfold (its 3×3 convs cancel ~35× in the sum), and with it the FiLM features drifted
-//! 2.4e-4 relative from the float64 reference on the parity fixtures, over the 1e-4 tolerance.
-//! Here the norm runs in f64 with the mean corrected by a second pass over the centred values
-//! (the corrected two-pass algorithm of Chan, Golub and LeVeque) and is rounded to the input
-//! dtype once, after the affine map. PyTorch's CPU GroupNorm is similarly careful (cascade
-//! sums). A fused single-pass kernel is the speed issue's business; this is the reference.
+//! The official network amplifies every rounding in its early layers about a hundredfold (its
+//! 3×3 convs cancel ~35× in their sums), and with burn 0.22's `GroupNorm` the FiLM features of
+//! the parity fixtures drifted 2.4e-4 relative from the float64 reference, over the 1e-4
+//! tolerance. Here the sums run in two levels (blocks of about √n values, then the blocks), the
+//! variance is taken around a first mean (the corrected two-pass algorithm of Chan, Golub and
+//! LeVeque), and the elementwise pass centres before it scales: `(x − μ)·(γ/σ) + β`. All in
+//! the input dtype, so it runs on every backend (f64 is unreliable on wgpu). Measured on the
+//! fixtures: 8.1e-5 (`lelan`) and 3.7e-5 (`lelan_col`), at burn's speed (2.7 ms for 128×112²;
+//! burn 2.5 ms). Doing the whole norm in f64 gave 7.3e-5 / 4.0e-5 but cost 19 ms at 112².
 
 use burn::config::Config;
 use burn::module::{Module, Param};
-use burn::tensor::{DType, Device, Tensor};
+use burn::tensor::{Device, Tensor};
 
 /// Configuration of a [`GroupNorm`].
 #[derive(Config, Debug, PartialEq)]
@@ -57,6 +58,16 @@ impl GroupNormConfig {
     }
 }
 
+/// The largest divisor of `n` not above √n (1 for primes): how many blocks each group's sums
+/// are split into.
+fn block_count(n: usize) -> usize {
+    let mut k = (n as f64).sqrt() as usize;
+    while k > 1 && n % k != 0 {
+        k -= 1;
+    }
+    k.max(1)
+}
+
 impl GroupNorm {
     /// `[batch, channels, h, w]` → same shape.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
@@ -67,35 +78,29 @@ impl GroupNorm {
             "GroupNorm over {expected} channels got {channels}"
         );
         let groups = self.num_groups;
-        // Statistics and the affine map in f64, one rounding back to the input dtype at the end:
-        // every f32 rounding here is amplified by the cancelling convs that follow.
-        let dtype = x.dtype();
-        let wide = if dtype == DType::F64 {
-            x
-        } else {
-            x.cast(DType::F64)
+        let n = channels / groups * h * w;
+        let blocks = block_count(n);
+        // Sums in two levels (blocks of about √n values, then the blocks), so no f32
+        // accumulation runs over more than about √n terms.
+        let mean = |t: Tensor<4>| t.mean_dim(3).mean_dim(2);
+        let grouped = x.clone().reshape([batch, groups, blocks, n / blocks]);
+        let rough = mean(grouped.clone());
+        // Shifted by the rough mean, the sums below see the spread, not the offset.
+        let shifted = grouped - rough.clone();
+        let correction = mean(shifted.clone());
+        let var = mean(shifted.square()) - correction.clone().square();
+        // Per-group mean and 1/σ become per-channel coefficients; the elementwise pass is then
+        // `(x − μ)·(γ/σ) + β`, centring before scaling so the offset never meets the scale.
+        let per_channel = |t: Tensor<4>| {
+            t.reshape([batch, groups, 1])
+                .expand([batch, groups, channels / groups])
+                .reshape([batch, channels, 1, 1])
         };
-        let grouped = wide.reshape([batch, groups, channels / groups * h * w]);
-        let shifted = grouped.clone() - grouped.mean_dim(2);
-        let centered = shifted.clone() - shifted.mean_dim(2);
-        let var = centered.clone().square().mean_dim(2);
-        let normalised = (centered / (var + self.epsilon).sqrt()).reshape([batch, channels, h, w]);
-        let gamma = self
-            .gamma
-            .val()
-            .cast(DType::F64)
-            .reshape([1, channels, 1, 1]);
-        let beta = self
-            .beta
-            .val()
-            .cast(DType::F64)
-            .reshape([1, channels, 1, 1]);
-        let out = normalised * gamma + beta;
-        if dtype == DType::F64 {
-            out
-        } else {
-            out.cast(dtype)
-        }
+        let inv_std = (var + self.epsilon).sqrt().recip();
+        let scale = per_channel(inv_std) * self.gamma.val().reshape([1, channels, 1, 1]);
+        let mean_c = per_channel(rough + correction);
+        let beta = self.beta.val().reshape([1, channels, 1, 1]);
+        (x - mean_c) * scale + beta
     }
 }
 
@@ -113,43 +118,43 @@ mod tests {
         (diff / total).sqrt()
     }
 
-    #[test]
-    fn matches_a_float64_reference_on_a_large_offset_group() {
-        // One group of 2 × 112² values around 3.0 with sd ≈ 0.01: the case where a one-pass
-        // f32 mean loses digits. The reference is computed in f64 from the same f32 inputs.
+    /// Relative error of our norm of one group `[1, channels, side, side]` against f64.
+    fn error_of(inputs: Vec<f32>, channels: usize, side: usize) -> f64 {
         let device = Device::flex();
-        let n = 2 * 112 * 112;
-        let inputs: Vec<f32> = (0..n)
-            .map(|i| (3.0 + 0.01 * (0.37 * i as f64).sin()) as f32)
-            .collect();
         let values: Vec<f64> = inputs.iter().map(|v| *v as f64).collect();
-        let mean = values.iter().sum::<f64>() / n as f64;
-        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
         let expected: Vec<f64> = values
             .iter()
             .map(|v| (v - mean) / (var + 1e-5).sqrt())
             .collect();
-        let x = Tensor::<4>::from_data(
-            TensorData::new(inputs, [1, 2, 112, 112]),
-            (&device, DType::F32),
-        );
-        let ours = GroupNormConfig::new(1, 2).init(&device).forward(x.clone());
-        let stock = burn::nn::GroupNormConfig::new(1, 2)
-            .init(&device)
-            .forward(x);
-        let ours = relative_error(
+        let x = Tensor::<4>::from_data(TensorData::new(inputs, [1, channels, side, side]), &device);
+        let ours = GroupNormConfig::new(1, channels).init(&device).forward(x);
+        relative_error(
             &ours.into_data().try_into_vec_as::<f32>().expect("f32"),
             &expected,
-        );
-        let stock = relative_error(
-            &stock.into_data().try_into_vec_as::<f32>().expect("f32"),
-            &expected,
-        );
-        eprintln!("relative error: corrected two-pass {ours:e}, burn GroupNorm {stock:e}");
-        assert!(ours < 1e-6, "corrected two-pass relative error {ours:e}");
-        assert!(
-            ours < stock,
-            "corrected two-pass {ours:e} is not better than burn's {stock:e}"
-        );
+        )
+    }
+
+    #[test]
+    fn matches_a_float64_reference() {
+        // 8 × 112² rectified values, as after the FiLM stem's first conv + ReLU.
+        let rectified: Vec<f32> = (0..8 * 112 * 112)
+            .map(|i| {
+                (0.8 * (0.37 * i as f64).sin() + 0.3 * (0.011 * i as f64).cos() + 0.2).max(0.0)
+                    as f32
+            })
+            .collect();
+        let e = error_of(rectified, 8, 112);
+        assert!(e < 3e-7, "rectified group: relative error {e:e}");
+        // 2 × 112² values at 3.0 ± 0.01: f32 rounding of the inputs alone is ~1e-5 of the spread.
+        let offset: Vec<f32> = (0..2 * 112 * 112)
+            .map(|i| (3.0 + 0.01 * (0.37 * i as f64).sin()) as f32)
+            .collect();
+        let e = error_of(offset, 2, 112);
+        assert!(e < 1e-5, "offset group: relative error {e:e}");
+        assert_eq!(block_count(100_352), 256);
+        assert_eq!(block_count(13), 1);
     }
 }
