@@ -62,7 +62,7 @@ impl GroupNormConfig {
 /// are split into.
 fn block_count(n: usize) -> usize {
     let mut k = (n as f64).sqrt() as usize;
-    while k > 1 && n % k != 0 {
+    while k > 1 && !n.is_multiple_of(k) {
         k -= 1;
     }
     k.max(1)

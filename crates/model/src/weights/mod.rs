@@ -131,11 +131,14 @@ fn check_finite(path: &Path, key: &str, data: &[f32]) -> Result<(), WeightError>
     Ok(())
 }
 
+/// File key and layout of a native parameter path (`linear_weight`: it is the weight of a
+/// burn `Linear`); `None` if the path has no counterpart (a programming error).
+pub type KeyOf<'a> = &'a dyn Fn(&str, bool) -> Option<(String, Layout)>;
+
 /// How a family of weight files names our parameters.
 pub struct KeyMap<'a> {
-    /// File key and layout of a native parameter path (`linear_weight`: it is the weight of a
-    /// burn `Linear`); `None` if the path has no counterpart (a programming error).
-    pub key_of: &'a dyn Fn(&str, bool) -> Option<(String, Layout)>,
+    /// Where each parameter is in the file.
+    pub key_of: KeyOf<'a>,
     /// Why a file key that no parameter uses may be ignored; `None` makes it an error.
     pub ignorable: &'a dyn Fn(&str) -> Option<&'static str>,
     /// Name of the graph, for messages.
