@@ -1,2 +1,31 @@
-//! lelan-infer: the no-python runtime a robot embeds — load weights, act, control
-//! (DESIGN.md). Not yet filled: the runtime issue builds it on `lelan-model`.
+//! lelan-infer: the runtime a robot embeds. Load a policy file, act on a camera image and a
+//! prompt, and turn the prediction into a safe velocity command at a fixed rate. It depends
+//! on the model crate, burn and `image` only: no training, simulator or dataset code.
+//!
+//! ```no_run
+//! use burn::tensor::Device;
+//! use lelan_infer::{Controller, ControllerConfig, ImageRef, Observation, PixelLayout, Policy};
+//!
+//! # fn main() -> Result<(), lelan_infer::InferError> {
+//! let device = Device::flex();
+//! let policy = Policy::load("weights/default.safetensors".as_ref(), None, &device)?;
+//! let mut controller = Controller::new(ControllerConfig::default());
+//! let frame = vec![0u8; 640 * 480 * 3]; // from the camera, BGR as OpenCV gives it
+//! let image = ImageRef::new(&frame, 640, 480, PixelLayout::Bgr8)?;
+//! let action = policy.act(&Observation { current: image, history: None }, "go to the red chair")?;
+//! let command = controller.tick(0.0, Some(&action.prediction(0.0)));
+//! println!("v = {} m/s, ω = {} rad/s", command.v_mps, command.w_radps);
+//! # Ok(()) }
+//! ```
+
+pub mod controller;
+mod error;
+pub mod image;
+mod policy;
+
+pub use controller::{
+    Command, Controller, ControllerConfig, Prediction, StopReason, clamp_keep_radius,
+};
+pub use error::InferError;
+pub use image::{ImageRef, PixelLayout};
+pub use policy::{Action, Observation, Policy};

@@ -32,6 +32,10 @@ use official::{Layout, expected_file_shape, official_key, unused_reason};
 pub const NATIVE_FORMAT: (&str, &str) = ("format", "lelan-rs/native-v1");
 /// `__metadata__` key holding the config JSON in native files.
 pub const CONFIG_KEY: &str = "lelan_config";
+/// `__metadata__` key holding the text tower's config JSON in native files that carry one.
+pub const TEXT_CONFIG_KEY: &str = "text_config";
+/// Prefix of the text tower's tensors inside a native file.
+pub const TEXT_PREFIX: &str = "text.";
 
 /// What a load did.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -246,7 +250,10 @@ pub fn apply(
         },
         Naming::Native => KeyMap {
             key_of: &native,
-            ignorable: &|_| None,
+            ignorable: &|k: &str| {
+                k.starts_with(TEXT_PREFIX)
+                    .then_some("text tower of a native bundle")
+            },
             graph: &config.name,
         },
     };
@@ -311,8 +318,8 @@ pub fn is_pth(path: &Path) -> bool {
         .is_ok_and(|_| magic == *b"PK\x03\x04")
 }
 
-/// All parameters as native-named host tensors.
-pub fn native_tensors(policy: &LelanPolicy) -> BTreeMap<String, HostTensor> {
+/// All parameters of a module as native-named host tensors.
+pub fn native_tensors<M: Module>(module: &M) -> BTreeMap<String, HostTensor> {
     struct Collect {
         path: Vec<String>,
         out: BTreeMap<String, HostTensor>,
@@ -336,7 +343,7 @@ pub fn native_tensors(policy: &LelanPolicy) -> BTreeMap<String, HostTensor> {
         path: Vec::new(),
         out: BTreeMap::new(),
     };
-    policy.visit(&mut c);
+    module.visit(&mut c);
     c.out
 }
 
@@ -377,6 +384,60 @@ pub fn parameter_fingerprint<M: Module>(module: &M) -> u64 {
     };
     module.visit(&mut h);
     h.state
+}
+
+/// Saves a policy and the text tower it was trained with in one native file, atomically.
+pub fn save_native_bundle(
+    policy: &LelanPolicy,
+    config: &LelanConfig,
+    text: &crate::text::ClipTextTower,
+    text_config: &crate::text::ClipTextConfig,
+    path: &Path,
+) -> Result<(), WeightError> {
+    let bad = |e: serde_json::Error| WeightError::BadConfig {
+        path: path.to_owned(),
+        reason: e.to_string(),
+    };
+    let mut meta = BTreeMap::new();
+    meta.insert(NATIVE_FORMAT.0.to_owned(), NATIVE_FORMAT.1.to_owned());
+    meta.insert(
+        CONFIG_KEY.to_owned(),
+        serde_json::to_string(config).map_err(bad)?,
+    );
+    meta.insert(
+        TEXT_CONFIG_KEY.to_owned(),
+        serde_json::to_string(text_config).map_err(bad)?,
+    );
+    let mut tensors = native_tensors(policy);
+    for (k, t) in native_tensors(text) {
+        tensors.insert(format!("{TEXT_PREFIX}{k}"), t);
+    }
+    write_atomic(path, &to_bytes(&tensors, &meta))
+}
+
+/// The text tower of a native bundle, if the file carries one.
+pub fn native_text(
+    file: &TensorFile,
+    path: &Path,
+    device: &Device,
+) -> Result<Option<(crate::text::ClipTextConfig, crate::text::ClipTextTower)>, WeightError> {
+    let Some(json) = file.metadata.get(TEXT_CONFIG_KEY) else {
+        return Ok(None);
+    };
+    let config: crate::text::ClipTextConfig =
+        serde_json::from_str(json).map_err(|e| WeightError::BadConfig {
+            path: path.to_owned(),
+            reason: format!("bad `{TEXT_CONFIG_KEY}` metadata: {e}"),
+        })?;
+    let key_of = |native: &str, _: bool| Some((format!("{TEXT_PREFIX}{native}"), Layout::Same));
+    let ignorable = |key: &str| (!key.starts_with(TEXT_PREFIX)).then_some("policy tensor");
+    let keys = KeyMap {
+        key_of: &key_of,
+        ignorable: &ignorable,
+        graph: "text tower",
+    };
+    let (tower, _) = apply_module(config.init(device), &file.tensors, &keys, path, device)?;
+    Ok(Some((config, tower)))
 }
 
 /// Saves a policy in the native format, atomically (a failed write keeps the old file).

@@ -1,0 +1,221 @@
+//! `Policy`: a weight file in, `act(image, prompt)` out.
+
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor};
+use image::{ImageBuffer, Rgb};
+use lelan_model::text::{
+    ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
+};
+use lelan_model::weights::{
+    Naming, apply, is_pth, native_config, native_text, read_file, read_pth,
+};
+use lelan_model::{LelanConfig, LelanPolicy, PolicyInput};
+
+use crate::controller::Prediction;
+use crate::error::InferError;
+use crate::image::{ImageRef, normalised_tensor, resize_square};
+
+/// What the robot sees now, and (for `lelan_col`) about one second before.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// The current frame, any size, channel order explicit.
+    pub current: ImageRef<'a>,
+    /// The history frame (the official node uses the frame 10 ticks ≈ 1 s old); needed by
+    /// policies with a history encoder, ignored by the others.
+    pub history: Option<ImageRef<'a>>,
+}
+
+/// The policy's answer for one observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Action {
+    /// Linear velocity commands, m/s, one per `dt` step (24 for the released models).
+    pub v_mps: Vec<f32>,
+    /// Angular velocity commands, rad/s, + = left.
+    pub w_radps: Vec<f32>,
+    /// Predicted lateral positions after each step, metres (+x = right, camera frame).
+    pub x_m: Vec<f32>,
+    /// Predicted forward positions after each step, metres (+z = forward).
+    pub z_m: Vec<f32>,
+    /// Prompt tokens dropped to fit CLIP's context (warn the user when not 0).
+    pub dropped_tokens: usize,
+}
+
+impl Action {
+    /// The predicted end point `(x, z)`, metres.
+    pub fn final_position_m(&self) -> (f32, f32) {
+        (
+            self.x_m.last().copied().unwrap_or(0.0),
+            self.z_m.last().copied().unwrap_or(0.0),
+        )
+    }
+
+    /// What the controller needs, for an image taken at `image_time_s`.
+    pub fn prediction(&self, image_time_s: f64) -> Prediction {
+        let (x, z) = self.final_position_m();
+        Prediction {
+            first_command: (
+                self.v_mps.first().copied().unwrap_or(f32::NAN) as f64,
+                self.w_radps.first().copied().unwrap_or(f32::NAN) as f64,
+            ),
+            final_position_m: (x as f64, z as f64),
+            image_time_s,
+        }
+    }
+}
+
+/// A loaded policy with its text encoder.
+#[derive(Debug)]
+pub struct Policy {
+    config: LelanConfig,
+    network: LelanPolicy,
+    text: PromptEncoder,
+    device: Device,
+}
+
+impl Policy {
+    /// Loads a policy file: a native file (config in its metadata; text tower inside it or
+    /// given as `clip`), or an official checkpoint (`.pth` or converted safetensors, whose
+    /// `text_encoder.*` CLIP weights are used unless `clip` is given).
+    pub fn load(path: &Path, clip: Option<&Path>, device: &Device) -> Result<Self, InferError> {
+        let text_from_clip = || -> Result<PromptEncoder, InferError> {
+            let clip = clip.ok_or_else(|| InferError::NoTextEncoder {
+                path: path.to_owned(),
+            })?;
+            let (tower, _) = load_clip(&ClipTextConfig::vit_b32(), clip, device)?;
+            Ok(PromptEncoder::new(
+                ClipTokenizer::openai(),
+                tower,
+                device.clone(),
+            ))
+        };
+        if !is_pth(path) {
+            let file = read_file(path)?;
+            if let Some(config) = native_config(&file, path)? {
+                let (network, _) = apply(&config, &file.tensors, Naming::Native, path, device)?;
+                let text = match (clip, native_text(&file, path, device)?) {
+                    (None, Some((_, tower))) => {
+                        PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone())
+                    }
+                    _ => text_from_clip()?,
+                };
+                return Self::from_parts(config, network, text, device);
+            }
+            return Self::from_official(path, &file.tensors, clip, device);
+        }
+        let tensors = read_pth(path)?;
+        Self::from_official(path, &tensors, clip, device)
+    }
+
+    fn from_official(
+        path: &Path,
+        tensors: &std::collections::BTreeMap<String, lelan_model::weights::HostTensor>,
+        clip: Option<&Path>,
+        device: &Device,
+    ) -> Result<Self, InferError> {
+        let config = if tensors
+            .keys()
+            .any(|k| k.starts_with("vision_encoder.obs_encoder."))
+        {
+            LelanConfig::official_col()
+        } else {
+            LelanConfig::official()
+        };
+        let (network, _) = apply(&config, tensors, Naming::Official, path, device)?;
+        let text = match clip {
+            Some(clip) => load_clip(&ClipTextConfig::vit_b32(), clip, device)?.0,
+            None if tensors.contains_key("text_encoder.token_embedding.weight") => {
+                let naming = ClipNaming::OpenAi {
+                    prefix: "text_encoder.".into(),
+                };
+                apply_clip(&ClipTextConfig::vit_b32(), tensors, &naming, path, device)?.0
+            }
+            None => {
+                return Err(InferError::NoTextEncoder {
+                    path: path.to_owned(),
+                });
+            }
+        };
+        Self::from_parts(
+            config,
+            network,
+            PromptEncoder::new(ClipTokenizer::openai(), text, device.clone()),
+            device,
+        )
+    }
+
+    /// A policy from parts already built (e.g. just trained).
+    pub fn from_parts(
+        config: LelanConfig,
+        network: LelanPolicy,
+        text: PromptEncoder,
+        device: &Device,
+    ) -> Result<Self, InferError> {
+        let found = text.tower().text_projection.val().dims()[1];
+        if found != config.text_dim {
+            return Err(InferError::TextWidth {
+                expected: config.text_dim,
+                found,
+            });
+        }
+        Ok(Self {
+            config,
+            network,
+            text,
+            device: device.clone(),
+        })
+    }
+
+    /// The policy's config.
+    pub fn config(&self) -> &LelanConfig {
+        &self.config
+    }
+
+    /// Acts on an observation; the prompt is encoded once and cached.
+    pub fn act(&self, observation: &Observation<'_>, prompt: &str) -> Result<Action, InferError> {
+        let current = observation.current.to_rgb();
+        let history = observation.history.map(|h| h.to_rgb());
+        self.act_rgb(&current, history.as_ref(), prompt)
+    }
+
+    /// [`Policy::act`] on decoded RGB images.
+    pub fn act_rgb(
+        &self,
+        current: &ImageBuffer<Rgb<u8>, Vec<u8>>,
+        history: Option<&ImageBuffer<Rgb<u8>, Vec<u8>>>,
+        prompt: &str,
+    ) -> Result<Action, InferError> {
+        let encoded = self.text.encode(prompt)?;
+        let image = normalised_tensor(
+            &resize_square(current, self.config.image_size_px),
+            &self.device,
+        );
+        let history = match &self.config.history {
+            None => None,
+            Some(h) => {
+                let past = history.ok_or_else(|| InferError::NoHistory {
+                    config: self.config.name.clone(),
+                })?;
+                // Oldest first; with one history frame the official stack is [t − 1 s, t].
+                let frames: Vec<Tensor<4>> = std::iter::repeat_n(past, h.context_frames)
+                    .chain(std::iter::once(current))
+                    .map(|f| normalised_tensor(&resize_square(f, h.image_size_px), &self.device))
+                    .collect();
+                Some(Tensor::cat(frames, 1))
+            }
+        };
+        let out = self.network.forward(PolicyInput {
+            image,
+            text: encoded.feature,
+            history,
+        });
+        let host = |t: Tensor<2>| t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
+        Ok(Action {
+            v_mps: host(out.v_mps),
+            w_radps: host(out.w_radps),
+            x_m: host(out.trajectory.x_m),
+            z_m: host(out.trajectory.z_m),
+            dropped_tokens: encoded.dropped_tokens,
+        })
+    }
+}

@@ -1,0 +1,202 @@
+//! The robot runtime: `Policy::load` of native bundles and official checkpoints, `act` equal
+//! to the network run by hand, explicit channel order, and the errors of missing parts.
+
+use burn::tensor::Tensor;
+use image::{ImageBuffer, Rgb};
+use lelan_infer::image::{normalised_tensor, resize_square};
+use lelan_infer::{ImageRef, InferError, Observation, PixelLayout, Policy};
+use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
+use lelan_model::weights::{
+    HostTensor, formula::formula_weights, save_native, save_native_bundle, to_bytes, write_atomic,
+};
+use lelan_model::{LelanConfig, PolicyInput};
+use lelan_tests::{device, parity_dir, scratch_dir, values};
+
+/// A 160×120 test picture with structure in every channel.
+fn picture() -> ImageBuffer<Rgb<u8>, Vec<u8>> {
+    ImageBuffer::from_fn(160, 120, |x, y| {
+        Rgb([
+            (x * 3 % 256) as u8,
+            (y * 5 % 256) as u8,
+            ((x + y) % 256) as u8,
+        ])
+    })
+}
+
+#[test]
+fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
+    let dir = scratch_dir("runtime-native");
+    let device = device();
+    let (config, text_config) = (LelanConfig::tiny(), ClipTextConfig::tiny());
+    let network = config.init(&device);
+    let tower = text_config.init(&device);
+    let path = dir.join("tiny.safetensors");
+    save_native_bundle(&network, &config, &tower, &text_config, &path).expect("save");
+    let policy = Policy::load(&path, None, &device).expect("load");
+
+    let rgb = picture();
+    let prompt = "go to the blue sofa";
+    let action = policy
+        .act(
+            &Observation {
+                current: ImageRef::new(rgb.as_raw(), 160, 120, PixelLayout::Rgb8).expect("rgb"),
+                history: None,
+            },
+            prompt,
+        )
+        .expect("act");
+    // By hand: resize to 96, normalise, CLIP feature, forward.
+    let encoder = PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone());
+    let out = network.forward(PolicyInput {
+        image: normalised_tensor(&resize_square(&rgb, 96), &device),
+        text: encoder.encode(prompt).expect("encode").feature,
+        history: None,
+    });
+    let as_f32 = |t: Tensor<2>| values(t).iter().map(|v| *v as f32).collect::<Vec<_>>();
+    assert_eq!(action.v_mps, as_f32(out.v_mps));
+    assert_eq!(action.w_radps, as_f32(out.w_radps));
+    assert_eq!(action.z_m, as_f32(out.trajectory.z_m));
+    assert_eq!(action.v_mps.len(), 24);
+
+    // The same picture as BGR bytes, declared as BGR: the same action.
+    let bgr: Vec<u8> = rgb
+        .as_raw()
+        .chunks(3)
+        .flat_map(|p| [p[2], p[1], p[0]])
+        .collect();
+    let from_bgr = policy
+        .act(
+            &Observation {
+                current: ImageRef::new(&bgr, 160, 120, PixelLayout::Bgr8).expect("bgr"),
+                history: None,
+            },
+            prompt,
+        )
+        .expect("act");
+    assert_eq!(from_bgr, action);
+    // Declared as RGB by mistake (the official node's bug): a different action.
+    let swapped = policy
+        .act(
+            &Observation {
+                current: ImageRef::new(&bgr, 160, 120, PixelLayout::Rgb8).expect("rgb"),
+                history: None,
+            },
+            prompt,
+        )
+        .expect("act");
+    assert_ne!(swapped.v_mps, action.v_mps);
+
+    assert!(matches!(
+        policy.act(
+            &Observation {
+                current: ImageRef::new(rgb.as_raw(), 160, 120, PixelLayout::Rgb8).expect("rgb"),
+                history: None
+            },
+            "  "
+        ),
+        Err(InferError::Prompt(_))
+    ));
+}
+
+#[test]
+fn official_checkpoint_brings_its_own_clip() {
+    let dir = scratch_dir("runtime-official");
+    let device = device();
+    let mut tensors = formula_weights(
+        &std::fs::read_to_string(parity_dir().join("lelan_weights_manifest.json"))
+            .expect("manifest"),
+    )
+    .expect("weights");
+    let clip = formula_weights(
+        &std::fs::read_to_string(parity_dir().join("clip_text_weights_manifest.json"))
+            .expect("manifest"),
+    )
+    .expect("weights");
+    tensors.extend(
+        clip.into_iter()
+            .map(|(k, t)| (format!("text_encoder.{k}"), t)),
+    );
+    tensors.insert(
+        "text_encoder.logit_scale".into(),
+        HostTensor::new(vec![], vec![4.6]),
+    );
+    let path = dir.join("lelan_official.safetensors");
+    write_atomic(&path, &to_bytes(&tensors, &Default::default())).expect("write");
+    let policy =
+        Policy::load(&path, None, &device).expect("official checkpoint loads with its CLIP");
+    assert_eq!(policy.config().name, "official");
+    let action = policy
+        .act_rgb(&picture(), None, "go to the white and grey chair")
+        .expect("act");
+    assert_eq!(action.v_mps.len(), 24);
+    assert!(
+        action.v_mps.iter().all(|v| (0.0..=0.5).contains(v)),
+        "v within [0, 0.5]: {:?}",
+        action.v_mps
+    );
+    assert!(action.w_radps.iter().all(|w| (-1.0..=1.0).contains(w)));
+
+    // Without its text encoder and without --clip: a clear error.
+    tensors.retain(|k, _| !k.starts_with("text_encoder."));
+    let bare = dir.join("bare.safetensors");
+    write_atomic(&bare, &to_bytes(&tensors, &Default::default())).expect("write");
+    assert!(matches!(
+        Policy::load(&bare, None, &device),
+        Err(InferError::NoTextEncoder { .. })
+    ));
+}
+
+#[test]
+fn missing_parts_are_errors() {
+    let dir = scratch_dir("runtime-errors");
+    let device = device();
+    let config = LelanConfig::tiny_col();
+    let path = dir.join("tiny_col.safetensors");
+    save_native(&config.init(&device), &config, &path).expect("save");
+    assert!(matches!(
+        Policy::load(&path, None, &device),
+        Err(InferError::NoTextEncoder { .. })
+    ));
+    let text_config = ClipTextConfig::tiny();
+    save_native_bundle(
+        &config.init(&device),
+        &config,
+        &text_config.init(&device),
+        &text_config,
+        &path,
+    )
+    .expect("save");
+    let policy = Policy::load(&path, None, &device).expect("load");
+    let e = policy
+        .act_rgb(&picture(), None, "go to the door")
+        .expect_err("needs history");
+    assert!(matches!(e, InferError::NoHistory { .. }), "{e}");
+    assert_eq!(
+        policy
+            .act_rgb(&picture(), Some(&picture()), "go to the door")
+            .expect("with history")
+            .v_mps
+            .len(),
+        24
+    );
+    // A text tower of the wrong width for the policy.
+    let wide = ClipTextConfig {
+        embed_dim: 64,
+        ..ClipTextConfig::tiny()
+    };
+    save_native_bundle(
+        &config.init(&device),
+        &config,
+        &wide.init(&device),
+        &wide,
+        &path,
+    )
+    .expect("save");
+    assert!(matches!(
+        Policy::load(&path, None, &device),
+        Err(InferError::TextWidth {
+            expected: 128,
+            found: 64
+        })
+    ));
+}
