@@ -32,6 +32,54 @@ pub struct BenchArgs {
     /// the prompt cache, on this prompt.
     #[arg(long, num_args = 0..=1, default_missing_value = "go to the white and grey chair")]
     text: Option<String>,
+    /// Time `act` end to end instead (PNG decode → resize → cached prompt → network →
+    /// controller) for the presets given with --preset (comma-separated).
+    #[arg(long)]
+    act: bool,
+}
+
+fn act(args: &BenchArgs) -> anyhow::Result<()> {
+    use lelan_infer::{Controller, ControllerConfig, Policy};
+    use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
+    let frame = image::ImageBuffer::from_fn(640, 480, |x, y| {
+        image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x * y) % 256) as u8])
+    });
+    let mut png = Vec::new();
+    frame.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    let prompt = "go to the white and grey chair";
+    for backend in &args.backend {
+        let device = crate::backend::device(backend)?;
+        for name in args.preset.split(',') {
+            let config = LelanConfig::preset(name)
+                .ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
+            let text_config = if config.text_dim == 512 {
+                ClipTextConfig::vit_b32()
+            } else {
+                ClipTextConfig::tiny()
+            };
+            let text = PromptEncoder::new(
+                ClipTokenizer::openai(),
+                text_config.init(&device),
+                device.clone(),
+            );
+            let policy = Policy::from_parts(config.clone(), config.init(&device), text, &device)?;
+            let history = config.history.is_some().then(|| frame.clone());
+            let mut controller = Controller::new(ControllerConfig::default());
+            let (med, min) = median_ms(args.runs, args.warmup.max(1), &device, || {
+                let rgb = image::load_from_memory(&png).map(|i| i.to_rgb8());
+                if let Ok(rgb) = rgb
+                    && let Ok(action) = policy.act_rgb(&rgb, history.as_ref(), prompt)
+                {
+                    let _ = controller.tick(0.0, Some(&action.prediction(0.0)));
+                }
+            });
+            println!(
+                "act {name:<12} on {backend}: {med:>8.2} ms per call (median of {}; min {min:.2}), 640×480 PNG in, prompt cached",
+                args.runs
+            );
+        }
+    }
+    Ok(())
 }
 
 fn text(prompt: &str, args: &BenchArgs) -> anyhow::Result<()> {
@@ -181,6 +229,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
     if let Some(prompt) = &args.text {
         return text(prompt, &args);
+    }
+    if args.act {
+        return act(&args);
     }
     let config = LelanConfig::preset(&args.preset).ok_or_else(|| {
         anyhow::anyhow!(

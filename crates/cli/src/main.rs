@@ -1,6 +1,7 @@
 //! `lelan`: run, convert and benchmark LeLaN policies. A thin layer over the library crates:
 //! parse arguments, build the objects, report; exit codes are decided in `main` alone.
 
+mod act;
 mod backend;
 mod bench;
 mod fixture;
@@ -33,6 +34,9 @@ enum Command {
     },
     /// Forward latency of a preset at 224×224 (or its own size), with achieved GFLOP/s.
     Bench(bench::BenchArgs),
+    /// Run a policy on one image and prompt: print the command and the predicted path, and
+    /// write the image with the path drawn on it.
+    Act(act::ActArgs),
     /// Encode a prompt with a CLIP text tower from a weight file (OpenAI, LeLaN or Hugging
     /// Face names; safetensors or .pth) and print its feature.
     Encode {
@@ -56,6 +60,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(args) => bench::run(args),
+        Command::Act(args) => act::run(args),
         Command::Encode {
             clip,
             prompt,

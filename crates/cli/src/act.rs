@@ -1,0 +1,158 @@
+//! `lelan act`: one image, one prompt → the command, the predicted path, a picture.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use image::{ImageBuffer, Rgb};
+use lelan_infer::image::read_image;
+use lelan_infer::{Controller, ControllerConfig, Policy};
+
+/// Arguments of `lelan act`.
+#[derive(clap::Args, Debug)]
+pub struct ActArgs {
+    /// Policy file: native bundle, official `.pth`, or converted safetensors.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// CLIP weights, when the policy file has no text encoder.
+    #[arg(long)]
+    pub clip: Option<PathBuf>,
+    /// The current camera image (PNG or JPEG, any size, read as RGB).
+    #[arg(long)]
+    pub image: PathBuf,
+    /// The frame from about 1 s before (policies with a history encoder).
+    #[arg(long)]
+    pub history: Option<PathBuf>,
+    /// What to go to.
+    #[arg(long)]
+    pub prompt: String,
+    /// Where to write the image with the predicted path drawn on it.
+    #[arg(long, default_value = "act.png")]
+    pub out: PathBuf,
+    /// Horizontal field of view of the camera, degrees, for drawing the path.
+    #[arg(long, default_value_t = 90.0)]
+    pub fov_deg: f64,
+    /// Camera height above the floor, metres, for drawing the path.
+    #[arg(long, default_value_t = 0.5)]
+    pub camera_height_m: f64,
+    /// Backend to run on.
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+/// Projects a floor point `(x right, z forward)` metres into a pinhole image.
+pub fn project_floor(
+    x_m: f64,
+    z_m: f64,
+    width: u32,
+    height: u32,
+    fov_deg: f64,
+    camera_height_m: f64,
+) -> Option<(f64, f64)> {
+    if z_m <= 0.05 {
+        return None;
+    }
+    let f = width as f64 / 2.0 / (fov_deg.to_radians() / 2.0).tan();
+    Some((
+        width as f64 / 2.0 + f * x_m / z_m,
+        height as f64 / 2.0 + f * camera_height_m / z_m,
+    ))
+}
+
+/// Draws a filled disc.
+pub fn disc(img: &mut ImageBuffer<Rgb<u8>, Vec<u8>>, cx: f64, cy: f64, r: f64, colour: [u8; 3]) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let ri = r.ceil() as i64;
+    for dy in -ri..=ri {
+        for dx in -ri..=ri {
+            let (px, py) = (cx as i64 + dx, cy as i64 + dy);
+            if (dx * dx + dy * dy) as f64 <= r * r && px >= 0 && py >= 0 && px < w && py < h {
+                img.put_pixel(px as u32, py as u32, Rgb(colour));
+            }
+        }
+    }
+}
+
+/// Runs the command.
+pub fn run(args: ActArgs) -> anyhow::Result<()> {
+    let device = crate::backend::device(&args.backend)?;
+    let policy = Policy::load(&args.weights, args.clip.as_deref(), &device)?;
+    let current = read_image(&args.image)?;
+    let history = args.history.as_deref().map(read_image).transpose()?;
+    let action = policy.act_rgb(&current, history.as_ref(), &args.prompt)?;
+    if action.dropped_tokens > 0 {
+        eprintln!(
+            "warning: the prompt is {} BPE tokens over CLIP's 77-token context; they were dropped",
+            action.dropped_tokens
+        );
+    }
+    let mut controller = Controller::new(ControllerConfig::default());
+    let command = controller.tick(0.0, Some(&action.prediction(0.0)));
+    println!(
+        "policy {} on {}",
+        policy.config().name,
+        args.image.display()
+    );
+    println!(
+        "command: v = {:.3} m/s, ω = {:.3} rad/s (first step {:.3} / {:.3}, clamped to 0.3 m/s, 0.5 rad/s keeping the radius){}",
+        command.v_mps,
+        command.w_radps,
+        action.v_mps[0],
+        action.w_radps[0],
+        command
+            .stop
+            .as_ref()
+            .map(|s| format!("; stop: {s:?}"))
+            .unwrap_or_default()
+    );
+    println!("  step  v (m/s)  ω (rad/s)  x (m)   z (m)");
+    for k in 0..action.v_mps.len() {
+        println!(
+            "  {k:>4}  {:>7.3}  {:>9.3}  {:>6.3}  {:>6.3}",
+            action.v_mps[k], action.w_radps[k], action.x_m[k], action.z_m[k]
+        );
+    }
+    let (fx, fz) = action.final_position_m();
+    println!("predicted end point: x = {fx:.3} m (right), z = {fz:.3} m (forward)");
+    let mut picture = current.clone();
+    let (w, h) = (picture.width(), picture.height());
+    let r = (w.max(h) as f64 / 150.0).max(2.0);
+    for (k, (x, z)) in action.x_m.iter().zip(&action.z_m).enumerate() {
+        if let Some((u, v)) = project_floor(
+            *x as f64,
+            *z as f64,
+            w,
+            h,
+            args.fov_deg,
+            args.camera_height_m,
+        ) {
+            let t = k as f64 / action.x_m.len() as f64;
+            disc(&mut picture, u, v, r, [255, (220.0 * (1.0 - t)) as u8, 0]);
+        }
+    }
+    picture
+        .save(&args.out)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn floor_points_project_as_a_pinhole_does() {
+        // 90° FOV on 200 px: f = 100 px. A point 2 m ahead, 1 m right, camera 0.5 m up:
+        // u = 100 + 100·1/2 = 150, v = 75 + 100·0.5/2 = 100.
+        let (u, v) = project_floor(1.0, 2.0, 200, 150, 90.0, 0.5).expect("in front");
+        assert!(
+            (u - 150.0).abs() < 1e-9 && (v - 100.0).abs() < 1e-9,
+            "({u}, {v})"
+        );
+        assert_eq!(
+            project_floor(0.0, -1.0, 200, 150, 90.0, 0.5),
+            None,
+            "behind the camera"
+        );
+    }
+}
