@@ -1,2 +1,7 @@
-//! lelan-data: cameras, geometry, the labeling pipeline, dataset formats and batches
-//! (DESIGN.md). Not yet filled: the labeling issue builds it on `lelan-model`.
+//! lelan-data: dataset formats and, as the labeling issue fills it in, cameras, geometry, the
+//! labeling pipeline and batches (DESIGN.md).
+//!
+//! Today: [`format::official`], a reader of the released LeLaN dataset layout (per-frame
+//! pickles beside JPEGs) that needs no Python.
+
+pub mod format;

@@ -1,0 +1,87 @@
+//! The official LeLaN dataset layout: every pickle of the fixture (plain Python, NumPy arrays
+//! and scalars, protocols 2–5, an empty frame, a 0-byte file) decodes to exactly
+//! expected.json, and the folder scan finds every frame.
+
+use std::path::Path;
+
+use lelan_data::format::official::{read_frame, scan};
+
+fn fixture() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset")
+}
+
+#[test]
+fn every_pickle_decodes_to_expected_json() {
+    let root = fixture();
+    let text = std::fs::read_to_string(root.join("expected.json")).expect("expected.json");
+    let expected: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_str(&text).expect("JSON");
+    assert!(expected.len() >= 11);
+    for (rel, want) in &expected {
+        let got = read_frame(&root.join(rel)).unwrap_or_else(|e| panic!("{rel}: {e}"));
+        let got = serde_json::to_value(&got).expect("serialise");
+        assert_eq!(&got, want, "{rel}");
+    }
+}
+
+#[test]
+fn scan_reads_the_flat_and_the_sequence_layouts() {
+    let root = fixture();
+    let report = scan(&root, true).expect("no corrupt pickles in the fixture");
+    // 11 pickles: 2 empty (one 0-byte, one empty list is a frame without objects).
+    let n_pickles = walk_count(&root);
+    assert_eq!(report.frames.len() + report.empty.len(), n_pickles);
+    assert_eq!(report.empty.len(), 1, "{:?}", report.empty);
+    assert!(report.corrupt.is_empty() && report.missing_image.is_empty());
+    let sequences: std::collections::BTreeSet<&str> =
+        report.frames.iter().map(|f| f.sequence.as_str()).collect();
+    assert_eq!(
+        sequences.into_iter().collect::<Vec<_>>(),
+        vec!["flat", "walk_a", "walk_b"]
+    );
+    assert!(report.frames.iter().all(|f| f.image.exists()));
+}
+
+fn walk_count(dir: &Path) -> usize {
+    std::fs::read_dir(dir)
+        .map(|entries| {
+            entries
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .map(|p| {
+                    if p.is_dir() {
+                        walk_count(&p)
+                    } else {
+                        usize::from(p.extension().is_some_and(|e| e == "pkl"))
+                    }
+                })
+                .sum()
+        })
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_corrupt_pickle_is_counted_not_fatal_unless_strict() {
+    let dir = lelan_tests::scratch_dir("official-corrupt");
+    let seq = dir.join("seq");
+    std::fs::create_dir_all(seq.join("pickle")).expect("mkdir");
+    std::fs::create_dir_all(seq.join("image")).expect("mkdir");
+    std::fs::copy(
+        fixture().join("walk_a/pickle/00000000.pkl"),
+        seq.join("pickle/00000000.pkl"),
+    )
+    .expect("copy");
+    std::fs::copy(
+        fixture().join("walk_a/image/00000000.jpg"),
+        seq.join("image/00000000.jpg"),
+    )
+    .expect("copy");
+    std::fs::write(
+        seq.join("pickle/00000001.pkl"),
+        b"\x80\x04\x95\x10\x00\x00\x00not a pickle",
+    )
+    .expect("write");
+    let report = scan(&dir, false).expect("lenient scan");
+    assert_eq!((report.frames.len(), report.corrupt.len()), (1, 1));
+    assert!(report.corrupt[0].path.ends_with("00000001.pkl"));
+    assert!(scan(&dir, true).is_err());
+}
