@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use lelan_data::format::official::{read_frame, scan};
+use lelan_data::format::official_split::{OfficialDataset, Split, split_frames};
 
 fn fixture() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset")
@@ -84,4 +85,60 @@ fn a_corrupt_pickle_is_counted_not_fatal_unless_strict() {
     assert_eq!((report.frames.len(), report.corrupt.len()), (1, 1));
     assert!(report.corrupt[0].path.ends_with("00000001.pkl"));
     assert!(scan(&dir, true).is_err());
+}
+
+#[test]
+fn splits_follow_the_official_rules_on_the_fixture_folders() {
+    let root = fixture();
+    let report = scan(&root, true).expect("scan");
+    let walks: Vec<_> = report
+        .frames
+        .iter()
+        .filter(|f| f.sequence.starts_with("walk"))
+        .cloned()
+        .collect();
+    let names = |v: Vec<&lelan_data::format::official::Frame>| {
+        v.iter()
+            .map(|f| format!("{}/{}", f.sequence, f.index))
+            .collect::<Vec<_>>()
+    };
+    // walk_a has 3 pickles, walk_b 4 (one 0-byte): frames 0 … n_files − 4 keep walk_b/0 only.
+    // SACSoN: the last sequence (walk_b) is the test set.
+    assert_eq!(
+        names(split_frames(
+            OfficialDataset::Sacson,
+            &root,
+            &walks,
+            Split::Test
+        )),
+        ["walk_b/0"]
+    );
+    assert!(split_frames(OfficialDataset::Sacson, &root, &walks, Split::Train).is_empty());
+    // GO Stanford 2: int(0.1 · 2) = 0 test sequences.
+    assert!(split_frames(OfficialDataset::GoStanford2, &root, &walks, Split::Test).is_empty());
+    assert_eq!(
+        names(split_frames(
+            OfficialDataset::GoStanford2,
+            &root,
+            &walks,
+            Split::Train
+        )),
+        ["walk_b/0"]
+    );
+    // GO Stanford 4 on the flat folder: 4 image entries, usable n < 4 − 8: nothing, as coded.
+    let flat = scan(&root.join("flat"), true).expect("scan flat");
+    assert_eq!(
+        flat.frames.len(),
+        4,
+        "frame 3 is an empty list: a frame without objects"
+    );
+    assert!(
+        split_frames(
+            OfficialDataset::GoStanford4,
+            &root.join("flat"),
+            &flat.frames,
+            Split::Train
+        )
+        .is_empty()
+    );
 }

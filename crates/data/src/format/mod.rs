@@ -1,3 +1,4 @@
 //! Dataset formats.
 
 pub mod official;
+pub mod official_split;
