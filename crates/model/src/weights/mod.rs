@@ -350,40 +350,19 @@ pub fn native_tensors<M: Module>(module: &M) -> BTreeMap<String, HostTensor> {
 /// A 64-bit FNV-1a hash of every parameter's path, shape and f32 bits: changes whenever any
 /// weight does.
 pub fn parameter_fingerprint<M: Module>(module: &M) -> u64 {
-    struct Hash {
-        path: Vec<String>,
-        state: u64,
-    }
-    impl Hash {
-        fn eat(&mut self, bytes: &[u8]) {
-            for &b in bytes {
-                self.state = (self.state ^ b as u64).wrapping_mul(0x0100_0000_01b3);
-            }
+    let mut state: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            state = (state ^ b as u64).wrapping_mul(0x0100_0000_01b3);
         }
-    }
-    impl ModuleVisitor for Hash {
-        fn enter_module(&mut self, name: &str, _: &str) {
-            self.path.push(name.to_owned());
-        }
-        fn exit_module(&mut self, _: &str, _: &str) {
-            self.path.pop();
-        }
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let t = param.val();
-            let key = format!("{}{:?}", self.path.join("."), t.dims());
-            self.eat(key.as_bytes());
-            let data = t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
-            for v in data {
-                self.eat(&v.to_bits().to_le_bytes());
-            }
-        }
-    }
-    let mut h = Hash {
-        path: Vec::new(),
-        state: 0xcbf2_9ce4_8422_2325,
     };
-    module.visit(&mut h);
-    h.state
+    for (key, t) in native_tensors(module) {
+        eat(format!("{key}{:?}", t.shape).as_bytes());
+        for v in &t.data {
+            eat(&v.to_bits().to_le_bytes());
+        }
+    }
+    state
 }
 
 /// Saves a policy and the text tower it was trained with in one native file, atomically.
