@@ -142,3 +142,46 @@ fn splits_follow_the_official_rules_on_the_fixture_folders() {
         .is_empty()
     );
 }
+
+#[test]
+fn batches_from_the_fixture_have_the_policy_shapes_and_mirror_with_the_flip() {
+    use lelan_data::batch::{SampleRng, Sampler, SamplerConfig};
+    let root = fixture();
+    let report = scan(&root, true).expect("scan");
+    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let mut rng = SampleRng(11);
+    let draws: Vec<_> = (0..4)
+        .map(|_| sampler.draw(&mut rng).expect("draw"))
+        .collect();
+    let device = lelan_tests::device();
+    let batch = sampler
+        .assemble(&draws, Some(96), &device)
+        .expect("assemble");
+    assert_eq!(batch.image.dims(), [4, 3, 224, 224]);
+    assert_eq!(
+        batch.history.as_ref().map(|h| h.dims()),
+        Some([4, 6, 96, 96])
+    );
+    let targets = lelan_tests::values(batch.target_m.clone());
+    for (d, t) in draws.iter().zip(targets.chunks(2)) {
+        assert!((t[0] - d.target_m.0).abs() < 1e-6 && (t[1] - d.target_m.1).abs() < 1e-6);
+    }
+    // The same draw with the flip toggled: mirrored image, negated x.
+    let mut flipped = draws[0].clone();
+    flipped.flip = !flipped.flip;
+    flipped.target_m.0 = -flipped.target_m.0;
+    let a = sampler.assemble(&draws[..1], None, &device).expect("a");
+    let b = sampler.assemble(&[flipped], None, &device).expect("b");
+    let mirrored = lelan_tests::values(b.image.flip([3]));
+    let original = lelan_tests::values(a.image);
+    let worst = original
+        .iter()
+        .zip(&mirrored)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-6, "flipped image is not the mirror: {worst}");
+    assert_eq!(
+        lelan_tests::values(b.target_m)[0],
+        -lelan_tests::values(a.target_m)[0]
+    );
+}

@@ -6,5 +6,6 @@
 //! reader of the released LeLaN dataset layout (per-frame pickles beside JPEGs) that needs no
 //! Python.
 
+pub mod batch;
 pub mod camera;
 pub mod format;

@@ -46,11 +46,6 @@ pub struct ImageRef<'a> {
     pub layout: PixelLayout,
 }
 
-/// ImageNet mean and standard deviation of the official `Normalize` (RGB order).
-pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-/// See [`IMAGENET_MEAN`].
-pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
-
 impl<'a> ImageRef<'a> {
     /// A frame over `data`, checked against its size.
     pub fn new(
@@ -116,12 +111,7 @@ pub fn resize_square(
 /// `[1, 3, h, w]` ImageNet-normalised tensor of an RGB image (`ToTensor` + `Normalize`).
 pub fn normalised_tensor(rgb: &ImageBuffer<Rgb<u8>, Vec<u8>>, device: &Device) -> Tensor<4> {
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    let mut chw = vec![0f32; 3 * w * h];
-    for (i, px) in rgb.pixels().enumerate() {
-        for c in 0..3 {
-            chw[c * w * h + i] = (px.0[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
-        }
-    }
+    let chw = lelan_model::preprocess::normalise_rgb8_chw(rgb.as_raw(), w, h);
     Tensor::from_data(TensorData::new(chw, [1, 3, h, w]), device)
 }
 

@@ -26,6 +26,7 @@ pub mod head;
 pub mod kinematics;
 pub mod objective;
 pub mod policy;
+pub mod preprocess;
 pub mod text;
 pub mod transformer;
 pub mod vision;

@@ -1,0 +1,449 @@
+//! Training samples drawn as the official loader draws them (reference §13.4), with one bug
+//! fixed: the history frame is the previous frame of the same sequence (the official code's
+//! `range(context)` starts at 0, so its "history" is the current frame again).
+
+use image::imageops::FilterType;
+use image::{ImageBuffer, Rgb, RgbImage};
+
+use crate::format::official::Frame;
+
+/// SplitMix64: a small seeded generator, so a run's draws are reproducible everywhere.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SampleRng(pub u64);
+
+impl SampleRng {
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Uniform integer in `0..n` (`n > 0`).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.uniform() * n as f64) as usize % n.max(1)
+    }
+}
+
+/// How samples are drawn; defaults are the official loader's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SamplerConfig {
+    /// Side of the stored images and of the network input, pixels (224).
+    pub image_px: usize,
+    /// Objects farther than this are rejected, metres (10).
+    pub max_distance_m: f64,
+    /// Maximum symmetric crop as fractions of the side `(vertical, horizontal)`: (0.2, 0.1),
+    /// or (0.05, 0.05) for YouTube.
+    pub crop_fraction: (f64, f64),
+    /// Probability of a horizontal flip (0.5).
+    pub flip_probability: f64,
+    /// Rejections of one object's prompt/distance before another frame is drawn (5).
+    pub rejections_per_frame: usize,
+    /// Frames tried before giving up on a dataset with nothing valid (10 000).
+    pub max_frames_tried: usize,
+}
+
+impl Default for SamplerConfig {
+    fn default() -> Self {
+        Self {
+            image_px: 224,
+            max_distance_m: 10.0,
+            crop_fraction: (0.2, 0.1),
+            flip_probability: 0.5,
+            rejections_per_frame: 5,
+            max_frames_tried: 10_000,
+        }
+    }
+}
+
+/// One drawn sample, before any pixel is touched.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Draw {
+    /// Index of the frame in the sampler's list.
+    pub frame: usize,
+    /// Index of the previous frame of the same sequence (the frame itself if it is the first).
+    pub previous: usize,
+    /// Index of the object in the frame.
+    pub object: usize,
+    /// The prompt.
+    pub prompt: String,
+    /// Object crop `[top, bottom, left, right]` after the official clamping to [0, 223].
+    pub bbox_px: [usize; 4],
+    /// Target `(x right, z forward)`, metres, after the flip.
+    pub target_m: (f64, f64),
+    /// Symmetric crop `(rows, columns)` removed from each side, pixels.
+    pub crop_px: (usize, usize),
+    /// Whether the images are mirrored (and x negated).
+    pub flip: bool,
+}
+
+/// Why no sample could be drawn.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SampleError {
+    /// No frame is given.
+    #[error("no frames to sample from")]
+    NoFrames,
+    /// Many frames were tried and none had a valid object.
+    #[error(
+        "{tried} frames tried without a valid object (detected, in the front view, within {max_distance_m} m, with a string prompt)"
+    )]
+    NothingValid {
+        /// Frames tried.
+        tried: usize,
+        /// The distance limit.
+        max_distance_m: f64,
+    },
+}
+
+fn clamp_bbox(v: f64) -> usize {
+    // Official: values in [0, 223) truncated, negatives → 0, ≥ 223 → 223.
+    if v < 0.0 {
+        0
+    } else if v >= 223.0 {
+        223
+    } else {
+        v as usize
+    }
+}
+
+/// Draws samples from a list of frames.
+#[derive(Debug)]
+pub struct Sampler<'a> {
+    frames: Vec<&'a Frame>,
+    previous: Vec<usize>,
+    /// Its settings.
+    pub config: SamplerConfig,
+}
+
+impl<'a> Sampler<'a> {
+    /// A sampler over `frames` (e.g. one split of a dataset).
+    pub fn new(frames: Vec<&'a Frame>, config: SamplerConfig) -> Self {
+        let previous = frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| {
+                let want = f.index.checked_sub(1);
+                want.and_then(|w| {
+                    frames
+                        .iter()
+                        .position(|g| g.sequence == f.sequence && g.index == w)
+                })
+                .unwrap_or(i)
+            })
+            .collect();
+        Self {
+            frames,
+            previous,
+            config,
+        }
+    }
+
+    /// The frames.
+    pub fn frames(&self) -> &[&'a Frame] {
+        &self.frames
+    }
+
+    /// Draws one sample: random frame, random valid object (drawn with replacement as many
+    /// times as there are objects), random prompt, distance filter, crop and flip.
+    pub fn draw(&self, rng: &mut SampleRng) -> Result<Draw, SampleError> {
+        if self.frames.is_empty() {
+            return Err(SampleError::NoFrames);
+        }
+        let c = &self.config;
+        let side = c.image_px as f64;
+        for _ in 0..c.max_frames_tried {
+            let fi = rng.below(self.frames.len());
+            let frame = self.frames[fi];
+            let n = frame.objects.len();
+            let object = (0..n).map(|_| rng.below(n.max(1))).find(|&o| {
+                let obj = &frame.objects[o];
+                obj.obj_detect && obj.bbox[3] <= side
+            });
+            let Some(oi) = object else { continue };
+            let obj = &frame.objects[oi];
+            for _ in 0..c.rejections_per_frame {
+                let Some(prompt) = obj
+                    .prompt
+                    .get(rng.below(obj.prompt.len().max(1)))
+                    .cloned()
+                    .flatten()
+                else {
+                    continue;
+                };
+                let [x, _, z] = obj.pose_median;
+                if x * x + z * z > c.max_distance_m * c.max_distance_m {
+                    continue;
+                }
+                let crop_px = (
+                    (side * c.crop_fraction.0 * rng.uniform()) as usize,
+                    (side * c.crop_fraction.1 * rng.uniform()) as usize,
+                );
+                let flip = rng.uniform() < c.flip_probability;
+                return Ok(Draw {
+                    frame: fi,
+                    previous: self.previous[fi],
+                    object: oi,
+                    prompt,
+                    bbox_px: obj.bbox.map(clamp_bbox),
+                    target_m: (if flip { -x } else { x }, z),
+                    crop_px,
+                    flip,
+                });
+            }
+        }
+        Err(SampleError::NothingValid {
+            tried: c.max_frames_tried,
+            max_distance_m: c.max_distance_m,
+        })
+    }
+}
+
+/// The augmentation of one image: cut `crop_px` rows/columns from each side of the front view
+/// (the first `side` columns), resize back to `side`×`side` (bilinear), mirror if `flip`.
+pub fn augment(image: &RgbImage, crop_px: (usize, usize), flip: bool, side: usize) -> RgbImage {
+    let (v, h) = crop_px;
+    let width = (image.width() as usize).min(side);
+    let height = image.height() as usize;
+    let (w, hh) = (
+        width.saturating_sub(2 * h).max(1),
+        height.saturating_sub(2 * v).max(1),
+    );
+    let view = image::imageops::crop_imm(image, h as u32, v as u32, w as u32, hh as u32).to_image();
+    let resized = image::imageops::resize(&view, side as u32, side as u32, FilterType::Triangle);
+    if flip {
+        image::imageops::flip_horizontal(&resized)
+    } else {
+        resized
+    }
+}
+
+/// The object crop `[top, bottom, left, right]` resized to `side`×`side` (aspect not kept),
+/// mirrored with the frame.
+pub fn object_crop(image: &RgbImage, bbox_px: [usize; 4], flip: bool, side: usize) -> RgbImage {
+    let [top, bottom, left, right] = bbox_px;
+    let (h, w) = (
+        bottom.saturating_sub(top).max(1),
+        right.saturating_sub(left).max(1),
+    );
+    let crop =
+        image::imageops::crop_imm(image, left as u32, top as u32, w as u32, h as u32).to_image();
+    let resized: ImageBuffer<Rgb<u8>, Vec<u8>> =
+        image::imageops::resize(&crop, side as u32, side as u32, FilterType::Triangle);
+    if flip {
+        image::imageops::flip_horizontal(&resized)
+    } else {
+        resized
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::format::official::OfficialObject;
+    use std::path::PathBuf;
+
+    fn object(x: f64, z: f64, detect: bool, right: f64, prompt: Option<&str>) -> OfficialObject {
+        OfficialObject {
+            bbox: [10.0, 60.0, right - 50.0, right],
+            obj_detect: detect,
+            pose_median: [x, 0.3, z],
+            prompt: vec![prompt.map(str::to_owned)],
+        }
+    }
+
+    fn frame(seq: &str, index: usize, objects: Vec<OfficialObject>) -> Frame {
+        Frame {
+            sequence: seq.into(),
+            index,
+            image: PathBuf::new(),
+            objects,
+        }
+    }
+
+    #[test]
+    fn only_valid_objects_are_drawn_and_the_flip_negates_x() {
+        let frames = [
+            frame(
+                "a",
+                0,
+                vec![
+                    object(1.0, 2.0, true, 100.0, Some("go to the chair")),
+                    object(9.0, 9.0, true, 100.0, Some("too far")),
+                    object(0.5, 1.0, false, 100.0, Some("not detected")),
+                ],
+            ),
+            frame(
+                "a",
+                1,
+                vec![
+                    object(0.2, 3.0, true, 300.0, Some("back half")),
+                    object(0.7, 4.0, true, 224.0, None),
+                ],
+            ),
+        ];
+        let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
+        let mut rng = SampleRng(7);
+        let mut flips = 0;
+        for _ in 0..400 {
+            let d = sampler.draw(&mut rng).expect("a valid object exists");
+            assert_eq!(
+                (d.frame, d.object, d.prompt.as_str()),
+                (0, 0, "go to the chair")
+            );
+            assert_eq!(d.target_m, (if d.flip { -1.0 } else { 1.0 }, 2.0));
+            assert!(d.crop_px.0 <= 44 && d.crop_px.1 <= 22, "{:?}", d.crop_px);
+            flips += usize::from(d.flip);
+        }
+        assert!((150..250).contains(&flips), "flip rate {flips}/400");
+        // Same seed, same draws.
+        let (mut a, mut b) = (SampleRng(3), SampleRng(3));
+        assert_eq!(sampler.draw(&mut a), sampler.draw(&mut b));
+    }
+
+    #[test]
+    fn previous_frame_is_the_previous_frame_of_the_sequence() {
+        let frames = [
+            frame("a", 0, vec![]),
+            frame("a", 1, vec![]),
+            frame("b", 1, vec![]),
+            frame("b", 2, vec![]),
+        ];
+        let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
+        assert_eq!(sampler.previous, vec![0, 0, 2, 2]);
+        assert!(matches!(
+            sampler.draw(&mut SampleRng(1)),
+            Err(SampleError::NothingValid { .. })
+        ));
+        assert_eq!(clamp_bbox(-3.0), 0);
+        assert_eq!(clamp_bbox(222.7), 222);
+        assert_eq!(clamp_bbox(300.0), 223);
+    }
+
+    #[test]
+    fn augmentation_crops_resizes_and_mirrors() {
+        let img = ImageBuffer::from_fn(224, 224, |x, _| Rgb([x as u8, 0, 0]));
+        let plain = augment(&img, (0, 0), false, 224);
+        assert_eq!(plain, img, "no crop, no flip: unchanged");
+        let flipped = augment(&img, (0, 0), true, 224);
+        assert_eq!(flipped.get_pixel(0, 5).0[0], 223);
+        // Cropping 22 columns each side and resizing stretches the middle 180 columns.
+        let cropped = augment(&img, (0, 22), false, 224);
+        assert!(cropped.get_pixel(0, 0).0[0] >= 21 && cropped.get_pixel(0, 0).0[0] <= 23);
+        let c = object_crop(&img, [0, 50, 100, 150], false, 224);
+        assert_eq!((c.width(), c.height()), (224, 224));
+        assert!(c.get_pixel(0, 0).0[0] >= 99 && c.get_pixel(223, 0).0[0] <= 150);
+    }
+}
+
+/// A batch ready for the policy.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Current images `[batch, 3, S, S]`, augmented, ImageNet-normalised.
+    pub image: burn::tensor::Tensor<4>,
+    /// History stacks `[batch, 3·(context + 1), s, s]` (oldest first), when asked for.
+    pub history: Option<burn::tensor::Tensor<4>>,
+    /// Targets `[batch, 2]` as `(x, z)` metres.
+    pub target_m: burn::tensor::Tensor<2>,
+    /// The prompts, one per sample.
+    pub prompts: Vec<String>,
+}
+
+/// Why a batch could not be assembled.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BatchError {
+    /// An image file could not be decoded.
+    #[error("{path}: cannot decode image: {reason}")]
+    Image {
+        /// The image file.
+        path: std::path::PathBuf,
+        /// The decoder's message.
+        reason: String,
+    },
+    /// No samples were drawn.
+    #[error("a batch needs at least one sample")]
+    Empty,
+}
+
+fn load(path: &std::path::Path) -> Result<RgbImage, BatchError> {
+    image::open(path)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| BatchError::Image {
+            path: path.to_owned(),
+            reason: e.to_string(),
+        })
+}
+
+fn to_tensor(
+    images: &[RgbImage],
+    side: usize,
+    device: &burn::tensor::Device,
+) -> burn::tensor::Tensor<4> {
+    let channels = 3 * images.len();
+    let data: Vec<f32> = images
+        .iter()
+        .flat_map(|img| lelan_model::preprocess::normalise_rgb8_chw(img.as_raw(), side, side))
+        .collect();
+    burn::tensor::Tensor::from_data(
+        burn::tensor::TensorData::new(data, [1, channels, side, side]),
+        device,
+    )
+}
+
+impl Sampler<'_> {
+    /// Decodes, augments and stacks the draws. With `history_px`, each sample also gets its
+    /// `[previous, current]` frames at that side (the `lelan_col` input), augmented alike.
+    pub fn assemble(
+        &self,
+        draws: &[Draw],
+        history_px: Option<usize>,
+        device: &burn::tensor::Device,
+    ) -> Result<Batch, BatchError> {
+        if draws.is_empty() {
+            return Err(BatchError::Empty);
+        }
+        let side = self.config.image_px;
+        let (mut images, mut histories, mut targets, mut prompts) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for d in draws {
+            let current = load(&self.frames[d.frame].image)?;
+            let augmented = augment(&current, d.crop_px, d.flip, side);
+            images.push(to_tensor(std::slice::from_ref(&augmented), side, device));
+            if let Some(h) = history_px {
+                let previous = if d.previous == d.frame {
+                    current.clone()
+                } else {
+                    load(&self.frames[d.previous].image)?
+                };
+                let frames: Vec<RgbImage> = [previous, current]
+                    .iter()
+                    .map(|f| {
+                        image::imageops::resize(
+                            &augment(f, d.crop_px, d.flip, side),
+                            h as u32,
+                            h as u32,
+                            FilterType::Triangle,
+                        )
+                    })
+                    .collect();
+                histories.push(to_tensor(&frames, h, device));
+            }
+            targets.extend([d.target_m.0 as f32, d.target_m.1 as f32]);
+            prompts.push(d.prompt.clone());
+        }
+        let n = draws.len();
+        Ok(Batch {
+            image: burn::tensor::Tensor::cat(images, 0),
+            history: (!histories.is_empty()).then(|| burn::tensor::Tensor::cat(histories, 0)),
+            target_m: burn::tensor::Tensor::from_data(
+                burn::tensor::TensorData::new(targets, [n, 2]),
+                device,
+            ),
+            prompts,
+        })
+    }
+}
