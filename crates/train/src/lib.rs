@@ -1,2 +1,14 @@
-//! lelan-train: training on an autodiff device — objectives, optimiser, schedule, checkpoints
-//! (DESIGN.md). Not yet filled: the training issue builds it on `lelan-model`.
+//! lelan-train: training on an autodiff device — the objectives, AdamW with a linear warm-up
+//! and a cosine decay, and checkpoints that resume exactly (DESIGN.md).
+//!
+//! The schedule is stepped per optimiser step. The official code's quirks are not copied:
+//! its warm-up starts at lr 0 for a whole epoch and it steps the scheduler twice per epoch
+//! (reference §12).
+
+mod checkpoint;
+mod schedule;
+mod trainer;
+
+pub use checkpoint::CheckpointError;
+pub use schedule::learning_rate;
+pub use trainer::{StepStats, TrainModel, Trainer, TrainerConfig};

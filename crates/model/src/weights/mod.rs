@@ -17,7 +17,7 @@ mod safetensors_io;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::{Device, Tensor, TensorData};
 
 pub use error::WeightError;
@@ -91,10 +91,23 @@ pub fn parameter_paths<M: Module>(module: &M) -> Vec<(String, Vec<usize>, bool)>
 
 /// Assigns `values` (native path → our-layout f32 tensor) to the parameters; shapes were
 /// checked by the caller.
-fn assign<M: Module>(module: M, mut values: BTreeMap<String, HostTensor>, device: &Device) -> M {
+fn assign<M: Module>(module: M, values: BTreeMap<String, HostTensor>, device: &Device) -> M {
+    assign_with_ids(module, values, None, device)
+}
+
+/// Assigns `values` (native path → our-layout f32 tensor, shapes already checked) to the
+/// parameters; with `ids`, each parameter also takes the [`ParamId`] recorded for its path,
+/// so an optimiser state saved with the old module applies to the new one (training resume).
+pub fn assign_with_ids<M: Module>(
+    module: M,
+    mut values: BTreeMap<String, HostTensor>,
+    ids: Option<&BTreeMap<String, u64>>,
+    device: &Device,
+) -> M {
     struct Assign<'a> {
         path: Vec<String>,
         values: &'a mut BTreeMap<String, HostTensor>,
+        ids: Option<&'a BTreeMap<String, u64>>,
         device: &'a Device,
     }
     impl ModuleMapper for Assign<'_> {
@@ -105,20 +118,50 @@ fn assign<M: Module>(module: M, mut values: BTreeMap<String, HostTensor>, device
             self.path.pop();
         }
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-            let Some(t) = self.values.remove(&self.path.join(".")) else {
+            let key = self.path.join(".");
+            let Some(t) = self.values.remove(&key) else {
                 return param;
             };
             let data = TensorData::new(t.data, t.shape);
             let tensor = Tensor::<D>::from_data(data, self.device);
-            let id = param.id;
+            let id = match self.ids.and_then(|ids| ids.get(&key)) {
+                Some(&id) => ParamId::from(id),
+                None => param.id,
+            };
             param.transform_for_load(tensor, id)
         }
     }
     module.map(&mut Assign {
         path: Vec::new(),
         values: &mut values,
+        ids,
         device,
     })
+}
+
+/// The [`ParamId`] of every parameter by native path (see [`assign_with_ids`]).
+pub fn parameter_ids<M: Module>(module: &M) -> BTreeMap<String, u64> {
+    struct Ids {
+        path: Vec<String>,
+        out: BTreeMap<String, u64>,
+    }
+    impl ModuleVisitor for Ids {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.out.insert(self.path.join("."), param.id.val());
+        }
+    }
+    let mut v = Ids {
+        path: Vec::new(),
+        out: BTreeMap::new(),
+    };
+    module.visit(&mut v);
+    v.out
 }
 
 fn check_finite(path: &Path, key: &str, data: &[f32]) -> Result<(), WeightError> {

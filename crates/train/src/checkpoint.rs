@@ -1,0 +1,159 @@
+//! Checkpoints: model, optimiser state, step, sample generator and configs in one
+//! safetensors file, written atomically, so a killed run resumes exactly where it stopped.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Bytes, Device};
+use lelan_data::batch::SampleRng;
+use lelan_model::weights::{
+    HostTensor, WeightError, assign_with_ids, native_tensors, parameter_ids, read_bytes,
+    write_atomic,
+};
+use safetensors::tensor::{Dtype, TensorView};
+
+use crate::trainer::{TrainModel, Trainer, TrainerConfig, optimizer};
+
+/// Why a checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// The weight part failed.
+    #[error(transparent)]
+    Weights(#[from] WeightError),
+    /// Metadata is missing or malformed.
+    #[error("{path}: {reason}")]
+    Bad {
+        /// The checkpoint.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+const OPTIMIZER_KEY: &str = "__optimizer_burnpack";
+
+impl Trainer {
+    /// Writes the checkpoint atomically (a crash mid-write leaves the previous one intact).
+    pub fn save(&self, path: &Path) -> Result<(), CheckpointError> {
+        let bad = |reason: String| CheckpointError::Bad {
+            path: path.to_owned(),
+            reason,
+        };
+        let optimizer = self
+            .optimizer
+            .into_bytes()
+            .map_err(|e| bad(format!("optimizer state: {e:?}")))?;
+        let optimizer: Vec<u8> = optimizer.to_vec();
+        let tensors = native_tensors(&self.model);
+        let raw: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+            .iter()
+            .map(|(k, t)| {
+                (
+                    k.clone(),
+                    t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                    t.shape.clone(),
+                )
+            })
+            .collect();
+        let mut views: Vec<(String, TensorView<'_>)> = Vec::new();
+        for (k, bytes, shape) in &raw {
+            views.push((
+                k.clone(),
+                TensorView::new(Dtype::F32, shape.clone(), bytes)
+                    .map_err(|e| bad(format!("{k}: {e}")))?,
+            ));
+        }
+        views.push((
+            OPTIMIZER_KEY.to_owned(),
+            TensorView::new(Dtype::U8, vec![optimizer.len()], &optimizer)
+                .map_err(|e| bad(e.to_string()))?,
+        ));
+        let json = |v: &dyn erased::Json| v.json().map_err(|e| bad(e.to_string()));
+        let mut meta = std::collections::HashMap::new();
+        meta.insert("step".to_owned(), self.step.to_string());
+        meta.insert("rng".to_owned(), self.rng.0.to_string());
+        meta.insert("trainer_config".to_owned(), json(&self.config)?);
+        meta.insert("policy_config".to_owned(), json(&self.policy_config)?);
+        meta.insert("text_config".to_owned(), json(&self.text_config)?);
+        meta.insert("param_ids".to_owned(), json(&parameter_ids(&self.model))?);
+        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
+        write_atomic(path, &bytes)?;
+        Ok(())
+    }
+
+    /// Resumes a run from a checkpoint on `device` (an autodiff device).
+    pub fn resume(path: &Path, device: Device) -> Result<Self, CheckpointError> {
+        let bad = |reason: String| CheckpointError::Bad {
+            path: path.to_owned(),
+            reason,
+        };
+        let bytes = std::fs::read(path).map_err(|e| WeightError::Io {
+            path: path.to_owned(),
+            error: e,
+        })?;
+        let file = read_bytes(&bytes, path)?;
+        let meta = |k: &str| {
+            file.metadata
+                .get(k)
+                .ok_or_else(|| bad(format!("no `{k}` metadata")))
+        };
+        let parse = |k: &str| -> Result<serde_json::Value, CheckpointError> {
+            serde_json::from_str(meta(k)?).map_err(|e| bad(format!("`{k}`: {e}")))
+        };
+        let config: TrainerConfig =
+            serde_json::from_value(parse("trainer_config")?).map_err(|e| bad(e.to_string()))?;
+        let policy_config =
+            serde_json::from_value(parse("policy_config")?).map_err(|e| bad(e.to_string()))?;
+        let text_config =
+            serde_json::from_value(parse("text_config")?).map_err(|e| bad(e.to_string()))?;
+        let ids: BTreeMap<String, u64> =
+            serde_json::from_value(parse("param_ids")?).map_err(|e| bad(e.to_string()))?;
+        let step: usize = meta("step")?
+            .parse()
+            .map_err(|e| bad(format!("`step`: {e}")))?;
+        let rng: u64 = meta("rng")?
+            .parse()
+            .map_err(|e| bad(format!("`rng`: {e}")))?;
+        let mut trainer = Trainer::new(config, policy_config, text_config, device);
+        let fresh = native_tensors(&trainer.model);
+        let mut values: BTreeMap<String, HostTensor> = BTreeMap::new();
+        for (key, t) in &fresh {
+            let stored = file
+                .tensors
+                .get(key)
+                .ok_or_else(|| bad(format!("missing tensor `{key}`")))?;
+            if stored.shape != t.shape {
+                return Err(bad(format!(
+                    "tensor `{key}` has shape {:?}, the model {:?}",
+                    stored.shape, t.shape
+                )));
+            }
+            values.insert(key.clone(), stored.clone());
+        }
+        let model: TrainModel = assign_with_ids(trainer.model, values, Some(&ids), &trainer.device);
+        trainer.model = model;
+        // The optimiser state: the raw U8 tensor (read_bytes turned it into f32 values 0–255).
+        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+        let raw = st
+            .tensor(OPTIMIZER_KEY)
+            .map_err(|e| bad(format!("optimizer state: {e}")))?;
+        trainer.optimizer = optimizer(&trainer.config)
+            .from_bytes(Bytes::from_bytes_vec(raw.data().to_vec()))
+            .map_err(|e| bad(format!("optimizer state: {e:?}")))?;
+        trainer.step = step;
+        trainer.rng = SampleRng(rng);
+        Ok(trainer)
+    }
+}
+
+mod erased {
+    /// Object-safe serde_json serialisation for the metadata writer.
+    pub trait Json {
+        fn json(&self) -> Result<String, serde_json::Error>;
+    }
+    impl<T: serde::Serialize> Json for T {
+        fn json(&self) -> Result<String, serde_json::Error> {
+            serde_json::to_string(self)
+        }
+    }
+}

@@ -1,0 +1,183 @@
+//! The training step: batch → text features → policy → objectives → AdamW.
+
+use burn::module::Module;
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::Device;
+use lelan_data::batch::{SampleRng, Sampler};
+use lelan_model::text::{ClipTextConfig, ClipTextTower, ClipTokenizer, Padding};
+use lelan_model::{LelanConfig, LelanPolicy, PolicyInput, pose_objective, smooth_objective};
+
+use crate::schedule::learning_rate;
+
+/// What is trained: the policy and its small text tower (the `tiny()` recipe; the frozen-CLIP
+/// recipe uses the feature cache instead).
+#[derive(Module, Debug)]
+pub struct TrainModel {
+    /// The policy network.
+    pub policy: LelanPolicy,
+    /// The trainable text tower.
+    pub text: ClipTextTower,
+}
+
+/// Settings of a run; defaults are the official configs' where they exist.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainerConfig {
+    /// Policy preset name (`tiny` by default).
+    pub preset: String,
+    /// Samples per step (official 256).
+    pub batch_size: usize,
+    /// Peak learning rate (official 1e-4).
+    pub learning_rate: f64,
+    /// AdamW weight decay (official 0.01).
+    pub weight_decay: f64,
+    /// Warm-up steps.
+    pub warmup_steps: usize,
+    /// Steps of the whole run (the cosine ends here).
+    pub total_steps: usize,
+    /// Side of the history frames for `_col` presets, pixels.
+    pub history_px: Option<usize>,
+    /// Seed of the sample draws and of the initial weights.
+    pub seed: u64,
+}
+
+impl Default for TrainerConfig {
+    fn default() -> Self {
+        Self {
+            preset: "tiny".into(),
+            batch_size: 256,
+            learning_rate: 1e-4,
+            weight_decay: 0.01,
+            warmup_steps: 100,
+            total_steps: 10_000,
+            history_px: None,
+            seed: 0,
+        }
+    }
+}
+
+/// What one step measured.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepStats {
+    /// The step just taken (0-based).
+    pub step: usize,
+    /// Learning rate used.
+    pub learning_rate: f64,
+    /// J_pose of the batch.
+    pub pose: f64,
+    /// J_smooth of the batch.
+    pub smooth: f64,
+}
+
+/// A training run in memory.
+pub struct Trainer {
+    /// Its settings.
+    pub config: TrainerConfig,
+    /// The policy config.
+    pub policy_config: LelanConfig,
+    /// The text tower config.
+    pub text_config: ClipTextConfig,
+    /// What is trained.
+    pub model: TrainModel,
+    pub(crate) optimizer: ModuleOptimizer,
+    /// Steps taken so far.
+    pub step: usize,
+    /// The sample generator (saved with checkpoints so a resumed run draws the same batches).
+    pub rng: SampleRng,
+    pub(crate) tokenizer: ClipTokenizer,
+    /// The autodiff device.
+    pub device: Device,
+}
+
+impl std::fmt::Debug for Trainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Trainer")
+            .field("config", &self.config)
+            .field("step", &self.step)
+            .finish_non_exhaustive()
+    }
+}
+
+pub(crate) fn optimizer(config: &TrainerConfig) -> ModuleOptimizer {
+    // PyTorch's AdamW: betas (0.9, 0.999), eps 1e-8 (burn's default is 1e-5).
+    AdamWConfig::new()
+        .with_epsilon(1e-8)
+        .with_weight_decay(config.weight_decay as f32)
+        .init()
+}
+
+impl Trainer {
+    /// A fresh run; `device` must be an autodiff device.
+    pub fn new(
+        config: TrainerConfig,
+        policy_config: LelanConfig,
+        text_config: ClipTextConfig,
+        device: Device,
+    ) -> Self {
+        device.seed(config.seed);
+        let model = TrainModel {
+            policy: policy_config.init(&device),
+            text: text_config.init(&device),
+        };
+        Self {
+            optimizer: optimizer(&config),
+            rng: SampleRng(config.seed ^ 0x5eed),
+            config,
+            policy_config,
+            text_config,
+            model,
+            step: 0,
+            tokenizer: ClipTokenizer::openai(),
+            device,
+        }
+    }
+
+    /// One optimiser step on a batch drawn from `sampler`.
+    pub fn step(
+        &mut self,
+        sampler: &Sampler<'_>,
+    ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
+        let draws = (0..self.config.batch_size)
+            .map(|_| sampler.draw(&mut self.rng))
+            .collect::<Result<Vec<_>, _>>()?;
+        let history_px = self
+            .policy_config
+            .history
+            .as_ref()
+            .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
+        let batch = sampler.assemble(&draws, history_px, &self.device)?;
+        let tokens: Vec<_> = batch
+            .prompts
+            .iter()
+            .map(|p| self.tokenizer.tokenize(p))
+            .collect();
+        let text = self
+            .model
+            .text
+            .forward(&tokens, Padding::RealLength, &self.device);
+        let out = self.model.policy.forward(PolicyInput {
+            image: batch.image,
+            text,
+            history: batch.history,
+        });
+        let pose = pose_objective(&out.trajectory, batch.target_m);
+        let smooth = smooth_objective(out.v_mps, out.w_radps);
+        let loss = pose.clone() + smooth.clone();
+        let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        let lr = learning_rate(
+            self.step,
+            self.config.learning_rate,
+            self.config.warmup_steps,
+            self.config.total_steps,
+        );
+        // A module clone shares its tensors; the step returns the updated module.
+        self.model = self.optimizer.step(lr, self.model.clone(), grads);
+        let stats = StepStats {
+            step: self.step,
+            learning_rate: lr,
+            pose: pose.into_scalar::<f64>(),
+            smooth: smooth.into_scalar::<f64>(),
+        };
+        self.step += 1;
+        Ok(stats)
+    }
+}
