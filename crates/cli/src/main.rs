@@ -5,6 +5,7 @@ mod act;
 mod backend;
 mod bench;
 mod fixture;
+mod train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -37,6 +38,8 @@ enum Command {
     /// Run a policy on one image and prompt: print the command and the predicted path, and
     /// write the image with the path drawn on it.
     Act(act::ActArgs),
+    /// Train a policy on datasets in the official LeLaN layout (TOML run file).
+    Train(train::TrainArgs),
     /// Encode a prompt with a CLIP text tower from a weight file (OpenAI, LeLaN or Hugging
     /// Face names; safetensors or .pth) and print its feature.
     Encode {
@@ -61,6 +64,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Bench(args) => bench::run(args),
         Command::Act(args) => act::run(args),
+        Command::Train(args) => train::run(args),
         Command::Encode {
             clip,
             prompt,

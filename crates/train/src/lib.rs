@@ -11,4 +11,4 @@ mod trainer;
 
 pub use checkpoint::CheckpointError;
 pub use schedule::learning_rate;
-pub use trainer::{StepStats, TrainModel, Trainer, TrainerConfig};
+pub use trainer::{StepStats, TrainModel, Trainer, TrainerConfig, ValidationStats};

@@ -21,6 +21,7 @@ pub struct TrainModel {
 
 /// Settings of a run; defaults are the official configs' where they exist.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainerConfig {
     /// Policy preset name (`tiny` by default).
     pub preset: String,
@@ -66,6 +67,19 @@ pub struct StepStats {
     pub pose: f64,
     /// J_smooth of the batch.
     pub smooth: f64,
+}
+
+/// Held-out metrics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValidationStats {
+    /// Mean J_pose over the validation batches.
+    pub pose: f64,
+    /// Mean J_smooth.
+    pub smooth: f64,
+    /// Mean distance between the predicted end point and the target, metres.
+    pub final_error_m: f64,
+    /// Samples evaluated.
+    pub samples: usize,
 }
 
 /// A training run in memory.
@@ -129,6 +143,60 @@ impl Trainer {
             tokenizer: ClipTokenizer::openai(),
             device,
         }
+    }
+
+    /// Evaluates `batches` batches drawn from `sampler` with a generator seeded by `seed`
+    /// (the same held-out samples every time), without touching the weights.
+    pub fn validate(
+        &self,
+        sampler: &Sampler<'_>,
+        batches: usize,
+        seed: u64,
+    ) -> Result<ValidationStats, Box<dyn std::error::Error + Send + Sync>> {
+        let mut rng = SampleRng(seed);
+        let (mut pose, mut smooth, mut error, mut samples) = (0.0, 0.0, 0.0, 0usize);
+        let history_px = self
+            .policy_config
+            .history
+            .as_ref()
+            .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
+        for _ in 0..batches {
+            let draws = (0..self.config.batch_size)
+                .map(|_| sampler.draw(&mut rng))
+                .collect::<Result<Vec<_>, _>>()?;
+            let batch = sampler.assemble(&draws, history_px, &self.device)?;
+            let tokens: Vec<_> = batch
+                .prompts
+                .iter()
+                .map(|p| self.tokenizer.tokenize(p))
+                .collect();
+            let text = self
+                .model
+                .text
+                .forward(&tokens, Padding::RealLength, &self.device);
+            let out = self.model.policy.forward(PolicyInput {
+                image: batch.image,
+                text,
+                history: batch.history,
+            });
+            let n = draws.len();
+            pose += pose_objective(&out.trajectory, batch.target_m.clone()).into_scalar::<f64>()
+                * n as f64;
+            smooth += smooth_objective(out.v_mps, out.w_radps).into_scalar::<f64>() * n as f64;
+            let d = (out.trajectory.final_position() - batch.target_m)
+                .square()
+                .sum_dim(1)
+                .sqrt();
+            error += d.sum().into_scalar::<f64>();
+            samples += n;
+        }
+        let n = samples.max(1) as f64;
+        Ok(ValidationStats {
+            pose: pose / n,
+            smooth: smooth / n,
+            final_error_m: error / n,
+            samples,
+        })
     }
 
     /// One optimiser step on a batch drawn from `sampler`.
