@@ -32,10 +32,72 @@ pub struct BenchArgs {
     /// the prompt cache, on this prompt.
     #[arg(long, num_args = 0..=1, default_missing_value = "go to the white and grey chair")]
     text: Option<String>,
+    /// Time training steps instead (random inputs, AdamW, J_pose + J_smooth): samples per
+    /// second with the forward and backward shares, for --preset at --batch.
+    #[arg(long)]
+    train: bool,
     /// Time `act` end to end instead (PNG decode → resize → cached prompt → network →
     /// controller) for the presets given with --preset (comma-separated).
     #[arg(long)]
     act: bool,
+}
+
+fn train(args: &BenchArgs) -> anyhow::Result<()> {
+    use burn::optim::{AdamWConfig, GradientsParams};
+    use lelan_model::{pose_objective, smooth_objective};
+    for backend in &args.backend {
+        let device = crate::backend::device(backend)?.autodiff();
+        for name in args.preset.split(',') {
+            let config = LelanConfig::preset(name)
+                .ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
+            for &batch in &args.batch {
+                let mut policy = config.init(&device);
+                let mut optim = AdamWConfig::new()
+                    .with_epsilon(1e-8)
+                    .with_weight_decay(0.01)
+                    .init();
+                let x = input(&config, batch, &device);
+                let target = Tensor::<2>::random(
+                    [batch, 2],
+                    burn::tensor::Distribution::Normal(0.0, 1.0),
+                    &device,
+                );
+                let (mut fwd, mut bwd, mut total) = (Vec::new(), Vec::new(), Vec::new());
+                for run in 0..args.runs + args.warmup {
+                    let t0 = Instant::now();
+                    let out = policy.forward(x.clone());
+                    let loss = pose_objective(&out.trajectory, target.clone())
+                        + smooth_objective(out.v_mps, out.w_radps);
+                    let _ = loss.clone().into_scalar::<f32>();
+                    let t1 = Instant::now();
+                    let grads = GradientsParams::from_grads(loss.backward(), &policy);
+                    let t2 = Instant::now();
+                    policy = optim.step(1e-4, policy, grads);
+                    finish(policy.head.layers[0].weight.val());
+                    let t3 = Instant::now();
+                    if run >= args.warmup {
+                        fwd.push((t1 - t0).as_secs_f64());
+                        bwd.push((t3 - t1).as_secs_f64());
+                        total.push((t3 - t0).as_secs_f64());
+                        let _ = t2;
+                    }
+                }
+                let median = |v: &mut Vec<f64>| {
+                    v.sort_by(f64::total_cmp);
+                    v[v.len() / 2]
+                };
+                let (f, b, t) = (median(&mut fwd), median(&mut bwd), median(&mut total));
+                println!(
+                    "train {name:<12} {backend} batch {batch:>3}: {:>7.1} samples/s ({:.0} ms per step; forward {:.0}%, backward + AdamW {:.0}%)",
+                    batch as f64 / t,
+                    t * 1e3,
+                    100.0 * f / (f + b),
+                    100.0 * b / (f + b)
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 fn act(args: &BenchArgs) -> anyhow::Result<()> {
@@ -232,6 +294,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     }
     if args.act {
         return act(&args);
+    }
+    if args.train {
+        return train(&args);
     }
     let config = LelanConfig::preset(&args.preset).ok_or_else(|| {
         anyhow::anyhow!(
