@@ -145,67 +145,18 @@ impl Trainer {
         }
     }
 
-    /// Evaluates `batches` batches drawn from `sampler` with a generator seeded by `seed`
-    /// (the same held-out samples every time), without touching the weights.
-    pub fn validate(
+    /// Draws a batch of `batch_size` samples with `rng` and runs the text tower and the policy
+    /// on it: the outputs and the targets.
+    fn forward_batch(
         &self,
         sampler: &Sampler<'_>,
-        batches: usize,
-        seed: u64,
-    ) -> Result<ValidationStats, Box<dyn std::error::Error + Send + Sync>> {
-        let mut rng = SampleRng(seed);
-        let (mut pose, mut smooth, mut error, mut samples) = (0.0, 0.0, 0.0, 0usize);
-        let history_px = self
-            .policy_config
-            .history
-            .as_ref()
-            .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
-        for _ in 0..batches {
-            let draws = (0..self.config.batch_size)
-                .map(|_| sampler.draw(&mut rng))
-                .collect::<Result<Vec<_>, _>>()?;
-            let batch = sampler.assemble(&draws, history_px, &self.device)?;
-            let tokens: Vec<_> = batch
-                .prompts
-                .iter()
-                .map(|p| self.tokenizer.tokenize(p))
-                .collect();
-            let text = self
-                .model
-                .text
-                .forward(&tokens, Padding::RealLength, &self.device);
-            let out = self.model.policy.forward(PolicyInput {
-                image: batch.image,
-                text,
-                history: batch.history,
-            });
-            let n = draws.len();
-            pose += pose_objective(&out.trajectory, batch.target_m.clone()).into_scalar::<f64>()
-                * n as f64;
-            smooth += smooth_objective(out.v_mps, out.w_radps).into_scalar::<f64>() * n as f64;
-            let d = (out.trajectory.final_position() - batch.target_m)
-                .square()
-                .sum_dim(1)
-                .sqrt();
-            error += d.sum().into_scalar::<f64>();
-            samples += n;
-        }
-        let n = samples.max(1) as f64;
-        Ok(ValidationStats {
-            pose: pose / n,
-            smooth: smooth / n,
-            final_error_m: error / n,
-            samples,
-        })
-    }
-
-    /// One optimiser step on a batch drawn from `sampler`.
-    pub fn step(
-        &mut self,
-        sampler: &Sampler<'_>,
-    ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
+        rng: &mut SampleRng,
+    ) -> Result<
+        (lelan_model::PolicyOutput, burn::tensor::Tensor<2>),
+        Box<dyn std::error::Error + Send + Sync>,
+    > {
         let draws = (0..self.config.batch_size)
-            .map(|_| sampler.draw(&mut self.rng))
+            .map(|_| sampler.draw(rng))
             .collect::<Result<Vec<_>, _>>()?;
         let history_px = self
             .policy_config
@@ -227,7 +178,49 @@ impl Trainer {
             text,
             history: batch.history,
         });
-        let pose = pose_objective(&out.trajectory, batch.target_m);
+        Ok((out, batch.target_m))
+    }
+
+    /// Evaluates `batches` batches drawn from `sampler` with a generator seeded by `seed`
+    /// (the same held-out samples every time), without touching the weights.
+    pub fn validate(
+        &self,
+        sampler: &Sampler<'_>,
+        batches: usize,
+        seed: u64,
+    ) -> Result<ValidationStats, Box<dyn std::error::Error + Send + Sync>> {
+        let mut rng = SampleRng(seed);
+        let (mut pose, mut smooth, mut error, mut samples) = (0.0, 0.0, 0.0, 0usize);
+        for _ in 0..batches {
+            let (out, target) = self.forward_batch(sampler, &mut rng)?;
+            let n = self.config.batch_size;
+            pose += pose_objective(&out.trajectory, target.clone()).into_scalar::<f64>() * n as f64;
+            smooth += smooth_objective(out.v_mps, out.w_radps).into_scalar::<f64>() * n as f64;
+            let distance = (out.trajectory.final_position() - target)
+                .square()
+                .sum_dim(1)
+                .sqrt();
+            error += distance.sum().into_scalar::<f64>();
+            samples += n;
+        }
+        let n = samples.max(1) as f64;
+        Ok(ValidationStats {
+            pose: pose / n,
+            smooth: smooth / n,
+            final_error_m: error / n,
+            samples,
+        })
+    }
+
+    /// One optimiser step on a batch drawn from `sampler`.
+    pub fn step(
+        &mut self,
+        sampler: &Sampler<'_>,
+    ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
+        let mut rng = self.rng.clone();
+        let (out, target) = self.forward_batch(sampler, &mut rng)?;
+        self.rng = rng;
+        let pose = pose_objective(&out.trajectory, target);
         let smooth = smooth_objective(out.v_mps, out.w_radps);
         let loss = pose.clone() + smooth.clone();
         let grads = GradientsParams::from_grads(loss.backward(), &self.model);
