@@ -73,3 +73,27 @@ pub fn relative_error(actual: &[f64], reference: &[f32]) -> f64 {
     }
     (diff / norm.max(f64::MIN_POSITIVE)).sqrt()
 }
+
+/// Asserts two parameter maps hold the same keys, shapes and f32 bits.
+pub fn assert_bit_identical(
+    a: &BTreeMap<String, HostTensor>,
+    b: &BTreeMap<String, HostTensor>,
+    what: &str,
+) {
+    assert_eq!(
+        a.keys().collect::<Vec<_>>(),
+        b.keys().collect::<Vec<_>>(),
+        "{what}: different parameters"
+    );
+    for (key, t) in a {
+        let u = &b[key];
+        assert_eq!(t.shape, u.shape, "{what}: `{key}` shape");
+        assert!(
+            t.data
+                .iter()
+                .zip(&u.data)
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{what}: `{key}` differs"
+        );
+    }
+}

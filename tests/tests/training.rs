@@ -82,20 +82,11 @@ fn resumed_run_equals_uninterrupted_run() {
         "same batches, same losses"
     );
     assert_eq!(resumed.rng, straight.rng);
-    let (a, b) = (
-        native_tensors(&straight.model),
-        native_tensors(&resumed.model),
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&straight.model),
+        &native_tensors(&resumed.model),
+        "after resume",
     );
-    assert_eq!(a.len(), b.len());
-    for (key, t) in &a {
-        assert!(
-            t.data
-                .iter()
-                .zip(&b[key].data)
-                .all(|(x, y)| x.to_bits() == y.to_bits()),
-            "{key} differs after resume"
-        );
-    }
 
     // A failed save (no such directory) leaves the previous checkpoint readable.
     assert!(

@@ -51,17 +51,11 @@ fn native_save_load_is_bit_exact() {
         save_native(&policy, &config, &path).expect("save");
         let (loaded_config, loaded) = load_native(&path, &device).expect("load");
         assert_eq!(loaded_config, config);
-        let (a, b) = (native_tensors(&policy), native_tensors(&loaded));
-        assert_eq!(a.len(), b.len());
-        for (key, t) in &a {
-            assert!(
-                t.data
-                    .iter()
-                    .zip(&b[key].data)
-                    .all(|(x, y)| x.to_bits() == y.to_bits()),
-                "{key} differs"
-            );
-        }
+        lelan_tests::assert_bit_identical(
+            &native_tensors(&policy),
+            &native_tensors(&loaded),
+            "native round trip",
+        );
         // Same weights, same outputs.
         let s = config.image_size_px;
         let input = || PolicyInput {

@@ -168,19 +168,19 @@ mod tests {
     }
 
     #[test]
-    fn normalisation_is_imagenet() {
-        // One pixel (255, 0, 128): (1 − 0.485)/0.229, (0 − 0.456)/0.224, (128/255 − 0.406)/0.225.
-        let img = ImageBuffer::from_raw(1, 1, vec![255u8, 0, 128]).expect("1×1");
-        let t = normalised_tensor(&img, &Device::flex());
-        let v = t.into_data().try_into_vec_as::<f32>().expect("f32");
-        let expect = [
-            (1.0 - 0.485) / 0.229,
-            (0.0 - 0.456) / 0.224,
-            (128.0 / 255.0 - 0.406) / 0.225,
-        ];
-        for (a, b) in v.iter().zip(expect) {
-            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
-        }
+    fn tensor_is_channel_major_and_resize_keeps_uniform_images() {
+        // 2×2 image, red = 255 in column 1 only: plane 0 row-major is [off, on, off, on].
+        let img = ImageBuffer::from_fn(2, 2, |x, _| Rgb([x as u8 * 255, 0, 7]));
+        let v = normalised_tensor(&img, &Device::flex())
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("f32");
+        let expect = lelan_model::preprocess::normalise_rgb8_chw(img.as_raw(), 2, 2);
+        assert_eq!(v, expect);
+        assert!(
+            v[1] > v[0] && v[3] > v[2],
+            "red plane first, row-major: {v:?}"
+        );
         // A uniform image stays uniform through the resize.
         let grey = ImageBuffer::from_pixel(640, 480, Rgb([90u8, 90, 90]));
         let small = resize_square(&grey, 224);

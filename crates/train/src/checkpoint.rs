@@ -8,9 +8,8 @@ use burn::tensor::{Bytes, Device};
 use lelan_data::batch::SampleRng;
 use lelan_model::weights::{
     HostTensor, WeightError, assign_with_ids, native_tensors, parameter_ids, read_bytes,
-    write_atomic,
+    to_bytes_with_blobs, write_atomic,
 };
-use safetensors::tensor::{Dtype, TensorView};
 
 use crate::trainer::{TrainModel, Trainer, TrainerConfig, optimizer};
 
@@ -44,39 +43,19 @@ impl Trainer {
             .into_bytes()
             .map_err(|e| bad(format!("optimizer state: {e:?}")))?;
         let optimizer: Vec<u8> = optimizer.to_vec();
-        let tensors = native_tensors(&self.model);
-        let raw: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
-            .iter()
-            .map(|(k, t)| {
-                (
-                    k.clone(),
-                    t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                    t.shape.clone(),
-                )
-            })
-            .collect();
-        let mut views: Vec<(String, TensorView<'_>)> = Vec::new();
-        for (k, bytes, shape) in &raw {
-            views.push((
-                k.clone(),
-                TensorView::new(Dtype::F32, shape.clone(), bytes)
-                    .map_err(|e| bad(format!("{k}: {e}")))?,
-            ));
-        }
-        views.push((
-            OPTIMIZER_KEY.to_owned(),
-            TensorView::new(Dtype::U8, vec![optimizer.len()], &optimizer)
-                .map_err(|e| bad(e.to_string()))?,
-        ));
         let json = |v: &dyn erased::Json| v.json().map_err(|e| bad(e.to_string()));
-        let mut meta = std::collections::HashMap::new();
+        let mut meta = BTreeMap::new();
         meta.insert("step".to_owned(), self.step.to_string());
         meta.insert("rng".to_owned(), self.rng.0.to_string());
         meta.insert("trainer_config".to_owned(), json(&self.config)?);
         meta.insert("policy_config".to_owned(), json(&self.policy_config)?);
         meta.insert("text_config".to_owned(), json(&self.text_config)?);
         meta.insert("param_ids".to_owned(), json(&parameter_ids(&self.model))?);
-        let bytes = safetensors::serialize(views, Some(meta)).map_err(|e| bad(e.to_string()))?;
+        let bytes = to_bytes_with_blobs(
+            &native_tensors(&self.model),
+            &[(OPTIMIZER_KEY, &optimizer)],
+            &meta,
+        );
         write_atomic(path, &bytes)?;
         Ok(())
     }

@@ -22,7 +22,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 pub use error::WeightError;
 pub use pth::read_pth;
-pub use safetensors_io::{HostTensor, TensorFile, read_bytes, read_file, to_bytes, write_atomic};
+pub use safetensors_io::{
+    HostTensor, TensorFile, read_bytes, read_file, to_bytes, to_bytes_with_blobs, write_atomic,
+};
 
 use crate::config::LelanConfig;
 use crate::policy::LelanPolicy;

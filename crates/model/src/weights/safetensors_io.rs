@@ -186,25 +186,39 @@ pub fn to_bytes(
     tensors: &BTreeMap<String, HostTensor>,
     metadata: &BTreeMap<String, String>,
 ) -> Vec<u8> {
-    let raw: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+    to_bytes_with_blobs(tensors, &[], metadata)
+}
+
+/// [`to_bytes`] plus opaque byte blobs stored as 1-D `U8` tensors (e.g. an optimiser state).
+pub fn to_bytes_with_blobs(
+    tensors: &BTreeMap<String, HostTensor>,
+    blobs: &[(&str, &[u8])],
+    metadata: &BTreeMap<String, String>,
+) -> Vec<u8> {
+    let raw: Vec<(&String, Vec<u8>, &Vec<usize>)> = tensors
         .iter()
         .map(|(k, t)| {
             (
-                k.clone(),
+                k,
                 t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                t.shape.clone(),
+                &t.shape,
             )
         })
         .collect();
-    let views: Vec<(String, TensorView<'_>)> = raw
+    fn view<'b>(k: &str, dtype: Dtype, shape: Vec<usize>, bytes: &'b [u8]) -> TensorView<'b> {
+        TensorView::new(dtype, shape.clone(), bytes)
+            .unwrap_or_else(|e| panic!("tensor `{k}`: shape {shape:?} does not fit its data: {e}"))
+    }
+    let mut views: Vec<(String, TensorView<'_>)> = raw
         .iter()
-        .map(|(k, bytes, shape)| {
-            let view = TensorView::new(Dtype::F32, shape.clone(), bytes).unwrap_or_else(|e| {
-                panic!("tensor `{k}`: shape {shape:?} does not fit its data: {e}")
-            });
-            (k.clone(), view)
-        })
+        .map(|(k, bytes, shape)| ((*k).clone(), view(k, Dtype::F32, (*shape).clone(), bytes)))
         .collect();
+    views.extend(blobs.iter().map(|(k, bytes)| {
+        (
+            (*k).to_owned(),
+            view(k, Dtype::U8, vec![bytes.len()], bytes),
+        )
+    }));
     let meta: std::collections::HashMap<String, String> = metadata.clone().into_iter().collect();
     safetensors::serialize(views, Some(meta))
         .unwrap_or_else(|e| panic!("safetensors serialisation failed: {e}"))
