@@ -40,6 +40,11 @@ pub struct BenchArgs {
     /// controller) for the presets given with --preset (comma-separated).
     #[arg(long)]
     act: bool,
+    /// Time each convolution of the preset's FiLM network alone instead: burn's stock conv2d,
+    /// our lowering of it (`lelan_model::vision::conv2d_lowered`), and a plain matmul of the
+    /// same FLOPs (the gemm's own rate on that shape).
+    #[arg(long)]
+    layers: bool,
     /// Measure label quality on simulator walks instead: pose error, objects kept and prompt
     /// validity for pinhole, fisheye and human-height cameras, clean and degraded inputs.
     #[arg(long)]
@@ -302,6 +307,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     if args.train {
         return train(&args);
     }
+    if args.layers {
+        return layers(&args);
+    }
     if args.labels {
         return crate::label::quality_bench();
     }
@@ -330,16 +338,116 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             let (med, min) = median_ms(args.runs, args.warmup, &device, || {
                 finish(policy.forward(x.clone()).v_mps)
             });
+            lelan_model::vision::force_stock_conv(true);
+            let (stock, _) = median_ms(args.runs, args.warmup, &device, || {
+                finish(policy.forward(x.clone()).v_mps)
+            });
+            lelan_model::vision::force_stock_conv(false);
             println!(
-                "{backend:<8} batch {batch:>3}: {:>8.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s",
+                "{backend:<8} batch {batch:>3}: {:>8.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s; burn's stock conv2d everywhere: {:.2} ms/frame ({:.2}x ours)",
                 med / batch as f64,
                 min / batch as f64,
-                flops * batch as f64 / (med * 1e6)
+                flops * batch as f64 / (med * 1e6),
+                stock / batch as f64,
+                stock / med,
             );
             if args.stages {
                 stages(&policy, &config, batch, &args, &device);
             }
         }
     }
+    Ok(())
+}
+
+/// One convolution of the network: `(c_in, c_out, kernel, stride, padding, input side)`.
+type ConvShape = (usize, usize, usize, usize, usize, usize);
+
+fn layers(args: &BenchArgs) -> anyhow::Result<()> {
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::Conv2dConfig;
+    use lelan_model::vision::{conv2d_lowered, route};
+    let config = LelanConfig::preset(&args.preset)
+        .ok_or_else(|| anyhow::anyhow!("unknown preset `{}`", args.preset))?;
+    let film = &config.film;
+    let mut shapes: Vec<(String, ConvShape)> = Vec::new();
+    let mut side = config.image_size_px;
+    let mut c_in = 3;
+    for &k in &film.stem_kernels {
+        let name = format!("stem {k}x{k} s2 {c_in}->{} @{side}", film.channels);
+        shapes.push((name, (c_in, film.channels, k, 2, k / 2, side)));
+        side = (side + 2 * (k / 2) - k) / 2 + 1;
+        c_in = film.channels;
+    }
+    let c = film.channels;
+    shapes.push((
+        format!("res 1x1 {}->{c} @{side}", c + 2),
+        (c + 2, c, 1, 1, 0, side),
+    ));
+    shapes.push((format!("res 3x3 {c}->{c} @{side}"), (c, c, 3, 1, 1, side)));
+    for &c_out in &film.deep_channels {
+        let name = format!("deep 3x3 s2 {c_in}->{c_out} @{side}");
+        shapes.push((name, (c_in, c_out, 3, 2, 1, side)));
+        side = (side + 2 - 3) / 2 + 1;
+        c_in = c_out;
+    }
+    println!(
+        "{} FiLM convolutions at batch 1, median of {} runs; `gemm` is one [C_out, C_in·k²] × [C_in·k², H_o·W_o] matmul of the same FLOPs",
+        config.name, args.runs
+    );
+    println!(
+        "{:<30} {:>7} {:>7} {:>9} {:>9} {:>6} {:>8} {:>7} {:>7} {:>6}",
+        "layer",
+        "MMAC",
+        "route",
+        "stock ms",
+        "ours ms",
+        "ratio",
+        "gemm ms",
+        "ours GF",
+        "gemm GF",
+        "share"
+    );
+    for backend in &args.backend {
+        let device = crate::backend::device(backend)?;
+        for (name, (ci, co, k, st, p, side)) in &shapes {
+            let conv = Conv2dConfig::new([*ci, *co], [*k, *k])
+                .with_stride([*st, *st])
+                .with_padding(PaddingConfig2d::Explicit(*p, *p, *p, *p))
+                .init(&device);
+            let x = Tensor::<4>::random(
+                [1, *ci, *side, *side],
+                burn::tensor::Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let so = (side + 2 * p - k) / st + 1;
+            let macs = (co * ci * k * k * so * so) as f64;
+            let (stock, _) = median_ms(args.runs, args.warmup, &device, || {
+                finish(conv.forward(x.clone()))
+            });
+            let (ours, _) = median_ms(args.runs, args.warmup, &device, || {
+                finish(conv2d_lowered(&conv, x.clone()))
+            });
+            let random = |shape: [usize; 2]| {
+                Tensor::<2>::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), &device)
+            };
+            let (a, b) = (random([*co, ci * k * k]), random([ci * k * k, so * so]));
+            let (gemm, _) = median_ms(args.runs, args.warmup, &device, || {
+                finish(a.clone().matmul(b.clone()))
+            });
+            let rate = |ms: f64| 2.0 * macs / (ms * 1e6);
+            println!(
+                "{name:<30} {:>7.1} {:>7} {stock:>9.3} {ours:>9.3} {:>6.2} {gemm:>8.3} {:>7.1} {:>7.1} {:>6.2}",
+                macs / 1e6,
+                format!("{:?}", route(&conv, &x)).to_lowercase(),
+                stock / ours,
+                rate(ours),
+                rate(gemm),
+                gemm / ours,
+            );
+        }
+    }
+    println!(
+        "ratio = stock / ours (above 1: ours is faster); share = gemm / ours (1 = the layer runs at the gemm's own rate)"
+    );
     Ok(())
 }

@@ -139,3 +139,9 @@ fn main() -> ExitCode {
         }
     }
 }
+
+/// mimalloc instead of the system allocator: flex allocates fresh buffers of megabytes on every
+/// convolution, which glibc maps and the kernel zero-fills each time (`lelan bench`: official()
+/// at batch 1 went from 78–82 to 57–67 ms per frame).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -6,6 +6,7 @@ use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 
 use super::group_norm::{GroupNorm, GroupNormConfig};
+use super::lowering::conv2d_lowered;
 use burn::tensor::{Device, Tensor, activation};
 
 /// Group count of the official `replace_bn_with_gn`: `C // 16`, at least 1 (our small presets
@@ -61,57 +62,18 @@ impl ConvReluNormConfig {
     }
 }
 
-/// Output maps at most this many pixels on a side go through [`conv_as_matmul`]: burn 0.22's
-/// flex conv re-lays the whole weight out on every call, which dominates when the map is
-/// small and the weight large (the FiLM net's 14×14 … 2×2 layers).
-pub const MATMUL_CONV_MAX_SIDE: usize = 16;
-
-/// A dense convolution as `unfold` + one matrix product with the OIHW weight read as
-/// `[C_out, C_in·k·k]` (a free reshape), plus bias. Same result as `conv.forward` (checked in
-/// the tests), gradients included.
-pub fn conv_as_matmul(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let [batch, c_in, h, w] = x.dims();
-    let [c_out, _, kh, kw] = conv.weight.val().dims();
-    let PaddingConfig2d::Explicit(top, left, bottom, right) = conv.padding else {
-        return conv.forward(x);
-    };
-    let x = x.pad(
-        [(0, 0), (0, 0), (top, bottom), (left, right)],
-        burn::tensor::ops::PadMode::Constant(0.0),
-    );
-    let ho = (h + top + bottom - kh) / conv.stride[0] + 1;
-    let wo = (w + left + right - kw) / conv.stride[1] + 1;
-    let cols = burn::tensor::module::unfold4d(
-        x,
-        [kh, kw],
-        burn::tensor::ops::UnfoldOptions::new(conv.stride, [0, 0], [1, 1]),
-    );
-    let weight = conv.weight.val().reshape([1, c_out, c_in * kh * kw]);
-    let mut y = weight.matmul(cols);
-    if let Some(bias) = &conv.bias {
-        y = y + bias.val().reshape([1, c_out, 1]);
-    }
-    y.reshape([batch, c_out, ho, wo])
-}
-
 impl ConvReluNorm {
     /// `[batch, channels_in, height, width]` → `[batch, channels_out, height', width']`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let [_, _, h, _] = x.dims();
-        let small =
-            self.conv.groups == 1 && h.div_ceil(self.conv.stride[0]) <= MATMUL_CONV_MAX_SIDE;
-        let y = if small {
-            conv_as_matmul(&self.conv, x)
-        } else {
-            self.conv.forward(x)
-        };
-        self.norm.forward(activation::relu(y))
+        self.norm
+            .forward(activation::relu(conv2d_lowered(&self.conv, x)))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::vision::lowering::conv_as_matmul;
     use burn::tensor::Distribution;
 
     #[test]

@@ -127,7 +127,10 @@ impl FilmResidualBlock {
     /// `[batch, C]`. Returns `[batch, C, h, w]`.
     pub fn forward(&self, x: Tensor<4>, film_scale: Tensor<2>, film_shift: Tensor<2>) -> Tensor<4> {
         let identity = activation::relu(self.conv1.forward(x));
-        let y = self.norm2.forward(self.conv2.forward(identity.clone()));
+        let y = self.norm2.forward(super::lowering::conv2d_lowered(
+            &self.conv2,
+            identity.clone(),
+        ));
         let [batch, channels] = film_scale.dims();
         let scale = film_scale.reshape([batch, channels, 1, 1]);
         let shift = film_shift.reshape([batch, channels, 1, 1]);

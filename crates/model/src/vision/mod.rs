@@ -5,8 +5,13 @@ mod conv_block;
 mod efficientnet;
 mod film;
 mod group_norm;
+mod lowering;
 
 pub use conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
 pub use efficientnet::{EfficientNet, EfficientNetConfig, MbConv, MbConvConfig, SamePadding};
 pub use film::{FilmNetwork, FilmNetworkConfig, FilmResidualBlock, coordinate_maps};
 pub use group_norm::{GroupNorm, GroupNormConfig};
+pub use lowering::{
+    CONCAT_TAPS_BELOW_CHANNELS, MATMUL_CONV_MAX_SIDE, Route, conv_as_matmul, conv2d_lowered,
+    conv2d_taps, force_stock_conv, route,
+};
