@@ -91,11 +91,21 @@ impl EncoderLayer {
     /// `[batch, tokens, d_model]` → same shape.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let x = x.clone() + self.attention.forward(self.norm1.forward(x));
-        let ff = self.linear2.forward(activation::gelu(
+        let ff = self.linear2.forward(gelu_erf(
             self.linear1.forward(self.norm2.forward(x.clone())),
         ));
         x + ff
     }
+}
+
+/// The exact GELU, `x · ½ (1 + erf(x / √2))`, composed from `erf` so that autodiff takes the
+/// derivative of the composition. burn 0.22's fused `gelu` has a backward that differs between
+/// backends: on wgpu it is off by up to 8.7e-4 from `Φ(x) + x φ(x)` (at x = −2.02: −0.08394 vs
+/// the exact −0.08307, which flex gives), enough to move the transformer's gradients 3e-4 and
+/// the FiLM network's 1e-4 relative. The forward is the same function as `activation::gelu`.
+pub fn gelu_erf<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let half = x.clone() * 0.5;
+    half.clone() + half * (x * std::f64::consts::FRAC_1_SQRT_2).erf()
 }
 
 /// The sinusoidal table `[1, tokens, d_model]`: `pe[p, 2i] = sin(p·e^{−2i ln(10000)/d})`,
