@@ -31,3 +31,19 @@ pub fn device(name: &str) -> anyhow::Result<Device> {
         ),
     }
 }
+
+/// `n` devices of a backend for data-parallel training: `n` flex (or ndarray) CPU workers, or
+/// wgpu's discrete GPUs `0..n`. Autodiff devices.
+pub fn devices(name: &str, n: usize) -> anyhow::Result<Vec<Device>> {
+    anyhow::ensure!(n > 0, "--devices must be at least 1");
+    match name {
+        #[cfg(feature = "wgpu")]
+        "wgpu" => Ok((0..n)
+            .map(|i| Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i)).autodiff())
+            .collect()),
+        other => {
+            let d = device(other)?;
+            Ok((0..n).map(|_| d.clone().autodiff()).collect())
+        }
+    }
+}

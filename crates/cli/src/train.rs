@@ -22,6 +22,14 @@ pub struct TrainArgs {
     /// Continue from `<out_dir>/checkpoint.safetensors`.
     #[arg(long)]
     pub resume: bool,
+    /// Train data-parallel on this many devices with burn's own multi-device `Learner`
+    /// (one worker per device, gradients summed on the first, AdamW there; a constant
+    /// learning rate; no `--resume`, no frozen CLIP). 1 = our single-device trainer.
+    #[arg(long, default_value_t = 1)]
+    pub devices: usize,
+    /// Backend of the devices for `--devices` (flex: N CPU workers; wgpu: discrete GPUs 0..N).
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
 }
 
 /// One dataset: ours (`kind = "ours"`) or the official layout (the official kind).
@@ -285,6 +293,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     );
     std::fs::create_dir_all(&run.out_dir)
         .with_context(|| format!("creating {}", run.out_dir.display()))?;
+    if args.devices > 1 {
+        drop((train, val));
+        return multi_device(
+            &args,
+            &run,
+            policy_config,
+            text_config,
+            (train_frames, train_weights),
+            val_frames,
+        );
+    }
     let checkpoint = run.out_dir.join("checkpoint.safetensors");
     let device = burn::tensor::Device::flex().autodiff();
     let mut trainer = if args.resume {
@@ -381,6 +400,98 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         trainer.step,
         run.out_dir.display()
     );
+    Ok(())
+}
+
+/// `--devices N`: burn's multi-device `Learner` (`lelan_train::train_multi_device`). One
+/// epoch is `every` optimiser steps (each takes one batch per device); validation after each
+/// epoch on `validation_batches` held-out batches; `policy.safetensors` at the end.
+fn multi_device(
+    args: &TrainArgs,
+    run: &RunFile,
+    policy_config: LelanConfig,
+    text_config: ClipTextConfig,
+    (train_frames, train_weights): (Vec<Frame>, Option<Vec<f64>>),
+    val_frames: Vec<Frame>,
+) -> anyhow::Result<()> {
+    use lelan_train::{LearnerNet, SampledLoader, train_multi_device};
+    use std::sync::Arc;
+    anyhow::ensure!(
+        !args.resume,
+        "--resume continues our single-device trainer's checkpoints; burn's multi-device Learner does not read them"
+    );
+    anyhow::ensure!(
+        run.trainer.frozen_clip.is_none() && run.init_from.is_none(),
+        "--devices trains the policy and the small text tower from scratch: drop `frozen_clip` and `init_from`"
+    );
+    let devices = crate::backend::devices(&args.backend, args.devices)?;
+    let main = devices[0].clone();
+    main.seed(run.trainer.seed);
+    let net = LearnerNet {
+        policy: policy_config.init(&main),
+        text: text_config.init(&main),
+        collision_weight: run.trainer.collision_weight,
+    };
+    let history_px = policy_config
+        .history
+        .as_ref()
+        .map(|h| run.trainer.history_px.unwrap_or(h.image_size_px));
+    let sampler_config = SamplerConfig {
+        output_px: Some(policy_config.image_size_px),
+        ..SamplerConfig::default()
+    };
+    let train_frames = Arc::new(train_frames);
+    let val_frames = if val_frames.is_empty() {
+        train_frames.clone()
+    } else {
+        Arc::new(val_frames)
+    };
+    let every = run.every.max(1);
+    let epochs = run.trainer.total_steps.div_ceil(every).max(1);
+    let train = SampledLoader::new(
+        train_frames,
+        train_weights.map(Arc::new),
+        sampler_config.clone(),
+        run.trainer.batch_size,
+        every * devices.len(),
+        run.trainer.seed ^ 0x5eed,
+        history_px,
+        main.clone(),
+    );
+    let valid = SampledLoader::new(
+        val_frames,
+        None,
+        sampler_config,
+        run.trainer.batch_size,
+        run.validation_batches.max(1),
+        0x7a11d,
+        history_px,
+        main.clone(),
+    );
+    println!(
+        "burn multi-device training on {} {} devices: {epochs} epochs of {every} steps, {} samples per step",
+        devices.len(),
+        args.backend,
+        run.trainer.batch_size * devices.len()
+    );
+    let result = train_multi_device(
+        net,
+        &run.trainer,
+        train,
+        valid,
+        devices,
+        epochs,
+        &run.out_dir,
+    );
+    let bundle = run.out_dir.join("policy.safetensors");
+    lelan_model::weights::save_native_bundle(
+        &result.model.policy,
+        &policy_config,
+        &result.model.text,
+        &text_config,
+        &bundle,
+    )?;
+    println!("done: {}", bundle.display());
     Ok(())
 }
 

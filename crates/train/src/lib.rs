@@ -6,9 +6,11 @@
 //! (reference §12).
 
 mod checkpoint;
+mod multi_device;
 mod schedule;
 mod trainer;
 
 pub use checkpoint::CheckpointError;
+pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device};
 pub use schedule::learning_rate;
 pub use trainer::{StepStats, TrainModel, Trainer, TrainerConfig, ValidationStats};
