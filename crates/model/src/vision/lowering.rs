@@ -164,8 +164,14 @@ pub fn force_stock_conv(on: bool) {
 /// The route [`conv2d_lowered`] takes for `conv` on an input shaped like `x` (measured per
 /// layer with `lelan bench --layers`; README): [`Route::Taps`] below
 /// [`CONCAT_TAPS_BELOW_CHANNELS`] input channels, [`Route::Unfold`] for inputs at most
-/// [`MATMUL_CONV_MAX_SIDE`] on a side, [`Route::Stock`] otherwise.
+/// [`MATMUL_CONV_MAX_SIDE`] on a side, [`Route::Stock`] otherwise — and always
+/// [`Route::Stock`] when a gradient is wanted (the input or the weight requires one): the
+/// backward of `unfold` + matmul is slower than burn's conv backward (`lelan bench --train`:
+/// official() at batch 16 trained at 2.1 samples/s with the routes, 3.7 with stock conv).
 pub fn route(conv: &Conv2d, x: &Tensor<4>) -> Route {
+    if x.is_require_grad() || conv.weight.val().is_require_grad() {
+        return Route::Stock;
+    }
     let [_, c_in, h, w] = x.dims();
     let [_, _, kh, kw] = conv.weight.val().dims();
     let PaddingConfig2d::Explicit(top, left, bottom, right) = conv.padding else {
@@ -303,12 +309,33 @@ mod tests {
 
     #[test]
     fn lowered_equals_burn_conv_on_every_route() {
-        // Route by route: concatenated taps (3 channels), unfold + matmul (≤ 28 px), stock
-        // conv (56 px), stock 1×1.
-        check((3, 16, 5, 2, 2), [3, 30, 26], conv2d_lowered);
-        check((32, 16, 3, 1, 1), [3, 28, 19], conv2d_lowered);
-        check((32, 16, 3, 2, 1), [1, 14, 14], conv2d_lowered);
-        check((32, 8, 3, 2, 1), [1, 56, 40], conv2d_lowered);
-        check((34, 32, 1, 1, 0), [2, 28, 28], conv2d_lowered);
+        // Inference (no gradient wanted), route by route: concatenated taps (3 channels),
+        // unfold + matmul (≤ 28 px), stock conv (56 px), stock 1×1.
+        let device = Device::flex();
+        for ((c_in, c_out, k, stride, pad), [batch, h, w], expected) in [
+            ((3, 16, 5, 2, 2), [3, 30, 26], Route::Taps),
+            ((32, 16, 3, 1, 1), [3, 28, 19], Route::Unfold),
+            ((32, 16, 3, 2, 1), [1, 14, 14], Route::Unfold),
+            ((32, 8, 3, 2, 1), [1, 56, 40], Route::Stock),
+            ((34, 32, 1, 1, 0), [2, 28, 28], Route::Stock),
+        ] {
+            let conv = Conv2dConfig::new([c_in, c_out], [k, k])
+                .with_stride([stride, stride])
+                .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
+                .init(&device);
+            let x =
+                Tensor::<4>::random([batch, c_in, h, w], Distribution::Normal(0.0, 1.0), &device);
+            assert_eq!(route(&conv, &x), expected, "{c_in}→{c_out} k{k} on {h}×{w}");
+            let e = rel(conv2d_lowered(&conv, x.clone()), conv.forward(x));
+            assert!(e < 1e-5, "{expected:?}: forward relative error {e:e}");
+        }
+        // Training: burn's conv, whose backward is the fastest.
+        let device = Device::flex().autodiff();
+        let conv = Conv2dConfig::new([3, 8], [5, 5])
+            .with_stride([2, 2])
+            .with_padding(PaddingConfig2d::Explicit(2, 2, 2, 2))
+            .init(&device);
+        let x = Tensor::<4>::random([1, 3, 20, 20], Distribution::Normal(0.0, 1.0), &device);
+        assert_eq!(route(&conv, &x), Route::Stock);
     }
 }
