@@ -118,6 +118,14 @@ fn relative(a: &[f32], b: &[f32]) -> f64 {
     if n == 0.0 { d.sqrt() } else { (d / n).sqrt() }
 }
 
+/// The largest per-tensor relative error of `got` against `expected`, and its tensor.
+fn worst_of(got: &Grads, expected: &Grads) -> (f64, String) {
+    expected
+        .iter()
+        .map(|(key, e)| (relative(&got[key], e), key.clone()))
+        .fold((0.0, String::new()), |a, b| if b.0 > a.0 { b } else { a })
+}
+
 #[test]
 fn one_training_step_on_wgpu_matches_flex() {
     let config = LelanConfig::tiny();
@@ -147,13 +155,7 @@ fn one_training_step_on_wgpu_matches_flex() {
         "the same parameters get gradients"
     );
     assert!(flex.grads.len() > 20, "only {} gradients", flex.grads.len());
-    let mut worst = (0.0, String::new());
-    for (key, g) in &flex.grads {
-        let e = relative(&wgpu.grads[key], g);
-        if e > worst.0 {
-            worst = (e, key.clone());
-        }
-    }
+    let worst = worst_of(&wgpu.grads, &flex.grads);
     println!(
         "{} gradients; worst relative error {:.2e} ({})",
         flex.grads.len(),
@@ -166,13 +168,7 @@ fn one_training_step_on_wgpu_matches_flex() {
         worst.1,
         worst.0
     );
-    let mut worst = (0.0, String::new());
-    for (key, w) in &flex.weights {
-        let e = relative(&wgpu.weights[key], w);
-        if e > worst.0 {
-            worst = (e, key.clone());
-        }
-    }
+    let worst = worst_of(&wgpu.weights, &flex.weights);
     println!(
         "updated weights: worst relative error {:.2e} ({})",
         worst.0, worst.1
