@@ -279,6 +279,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             "warning: no held-out frames under these split rules; validating on training frames"
         );
     }
+    std::fs::create_dir_all(&run.out_dir)
+        .with_context(|| format!("creating {}", run.out_dir.display()))?;
+    if args.devices > 1 {
+        return multi_device(
+            &args,
+            &run,
+            (policy_config, text_config, sampler_config),
+            (train_frames, train_weights),
+            val_frames,
+        );
+    }
     let train = match &train_weights {
         Some(w) => Sampler::weighted(train_frames.iter().collect(), w, sampler_config.clone())?,
         None => Sampler::new(train_frames.iter().collect(), sampler_config.clone()),
@@ -291,19 +302,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         },
         sampler_config,
     );
-    std::fs::create_dir_all(&run.out_dir)
-        .with_context(|| format!("creating {}", run.out_dir.display()))?;
-    if args.devices > 1 {
-        drop((train, val));
-        return multi_device(
-            &args,
-            &run,
-            policy_config,
-            text_config,
-            (train_frames, train_weights),
-            val_frames,
-        );
-    }
     let checkpoint = run.out_dir.join("checkpoint.safetensors");
     let device = burn::tensor::Device::flex().autodiff();
     let mut trainer = if args.resume {
@@ -409,8 +407,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
 fn multi_device(
     args: &TrainArgs,
     run: &RunFile,
-    policy_config: LelanConfig,
-    text_config: ClipTextConfig,
+    (policy_config, text_config, sampler_config): (LelanConfig, ClipTextConfig, SamplerConfig),
     (train_frames, train_weights): (Vec<Frame>, Option<Vec<f64>>),
     val_frames: Vec<Frame>,
 ) -> anyhow::Result<()> {
@@ -436,10 +433,6 @@ fn multi_device(
         .history
         .as_ref()
         .map(|h| run.trainer.history_px.unwrap_or(h.image_size_px));
-    let sampler_config = SamplerConfig {
-        output_px: Some(policy_config.image_size_px),
-        ..SamplerConfig::default()
-    };
     let train_frames = Arc::new(train_frames);
     let val_frames = if val_frames.is_empty() {
         train_frames.clone()

@@ -1,23 +1,22 @@
-//! Convolutions lowered to matrix products over views of the input, with tensor ops only.
+//! Convolutions lowered to matrix products with tensor ops only, and the per-shape choice
+//! between them and burn's own conv2d.
 //!
 //! burn 0.22's flex conv re-lays out the whole weight and copies the input to NHWC on every
-//! call, on one thread (`../shared/reference/burn-cpu-speed.md` §4). flex's matmul, on the
-//! other hand, hands strided views to `gemm` without copying them. So a `k×k` convolution is
-//! written here as a sum over its `k²` taps of `W_tap [C_out, C_in] @ X_tap [C_in, N]`, where
-//! `X_tap` is a *contiguous window* of the flattened (padded) input:
+//! call, on one thread (`../shared/reference/burn-cpu-speed.md` §4), while flex's matmul hands
+//! strided views to `gemm` without copying them. Two lowerings win for some of the FiLM
+//! network's shapes (`lelan bench --layers`):
 //!
-//! * stride 1: output `(y, x)` of tap `(i, j)` reads flat index `(y + i)·W_p + x + j`, so with
-//!   `q = y·W_p + x` the tap's input is the window `[i·W_p + j, i·W_p + j + H_o·W_p)` of the
-//!   flat map. The `W_p − W_o` columns per row past the image edge are computed and dropped.
-//! * stride `s`: the padded input is split once into its `s²` polyphase components
-//!   (`X_ab[u, v] = X[s·u + a, s·v + b]`, one copy of the input in all); tap `(i, j)` reads
-//!   component `(i mod s, j mod s)` at offset `(i div s, j div s)` with stride 1, as above.
+//! * [`conv2d_taps`], for few input channels (the RGB stem): the padded input is split once
+//!   into its `s²` polyphase components (`X_ab[u, v] = X[s·u + a, s·v + b]`), so tap `(i, j)`
+//!   reads component `(i mod s, j mod s)` at offset `(i div s, j div s)` with stride 1; on the
+//!   flattened component that is a *contiguous window* `[off, off + H_o·W_h)` (with
+//!   `W_h = W_o + (k−1)/s`, one or two columns past the image edge, computed and dropped). The
+//!   `k²` windows are concatenated into one `[k²·C_in, N]` matrix and multiplied once.
+//! * [`conv_as_matmul`], for small maps with large weights: `unfold` + one matmul with the OIHW
+//!   weight read as `[C_out, C_in·k²]`.
 //!
-//! The heavy work is then `k²` matrix products whose inputs are views (no im2col copy), each
-//! `C_out × C_in × H_o·W_h` (with `W_h = W_o + (k−1)/s`, one or two extra columns). Where
-//! `C_in` is too small for a good product on its own (the RGB stem), the taps' windows are
-//! concatenated into one `[k²·C_in, N]` matrix and multiplied once. Gradients flow through the
-//! slices, the matmuls and the sum like through any other tensor op.
+//! Measured and not kept: one matmul per tap over those windows, summed (0.4–0.7× stock for
+//! 128 channels), and NHWC row views through `Tensor::unfold` (0.15–1.2×).
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
@@ -25,13 +24,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use burn::tensor::{Tensor, s};
 
-/// Below this many input channels the taps are concatenated (an explicit im2col of
-/// `k²·C_in` rows) and multiplied once: a product with an inner dimension of 3 or 16 runs far
-/// below the gemm's rate, and copying so few channels is cheap.
+/// Below this many input channels [`route`] takes [`conv2d_taps`]: copying so few channels
+/// into the `k²·C_in` rows is cheap (the stem's 3→128 5×5: 4.9 vs 7.1 ms stock).
 pub const CONCAT_TAPS_BELOW_CHANNELS: usize = 32;
 
 /// A 2-D convolution with a square kernel, equal stride and symmetric zero padding on both
-/// axes, as the sum of per-tap matrix products over views of the input (module docs).
+/// axes, as one matrix product over the concatenated polyphase windows of the input (module
+/// docs). Meant for few input channels ([`CONCAT_TAPS_BELOW_CHANNELS`]); it is exact for any.
 ///
 /// `x`: `[batch, c_in, h, w]`; `weight`: `[c_out, c_in, k, k]` (OIHW, PyTorch's layout);
 /// `bias`: `[c_out]`. Returns `[batch, c_out, h_o, w_o]` with
@@ -91,36 +90,19 @@ pub fn conv2d_taps(
         let off = (i / s_) * wh + j / s_;
         comp.clone().slice(s![.., .., .., off..off + n])
     };
-    let y = if c_in < CONCAT_TAPS_BELOW_CHANNELS {
-        // One product with rows ordered (i, j, c): the weight is re-laid out to match (a small
-        // copy: c_out · k² · c_in values with c_in < 32).
-        let cols = Tensor::cat(
-            (0..kh)
-                .flat_map(|i| (0..kw).map(move |j| (i, j)))
-                .map(|(i, j)| window(i, j))
-                .collect(),
-            2,
-        );
-        let w2 = weight
-            .permute([0, 2, 3, 1])
-            .reshape([1, 1, c_out, kh * kw * c_in]);
-        w2.matmul(cols)
-    } else {
-        // [kh, kw, c_out, c_in]: each tap's weight is a strided view, no copy.
-        let taps = weight.permute([2, 3, 0, 1]);
-        let mut acc: Option<Tensor<4>> = None;
-        for i in 0..kh {
-            for j in 0..kw {
-                let w_tap = taps.clone().slice(s![i..i + 1, j..j + 1, .., ..]);
-                let term = w_tap.matmul(window(i, j));
-                acc = Some(match acc {
-                    None => term,
-                    Some(a) => a + term,
-                });
-            }
-        }
-        acc.expect("a kernel has at least one tap")
-    };
+    // One product with rows ordered (i, j, c): the windows are concatenated (an im2col of
+    // k²·c_in rows, cheap for few channels) and the weight re-laid out to match.
+    let cols = Tensor::cat(
+        (0..kh)
+            .flat_map(|i| (0..kw).map(move |j| (i, j)))
+            .map(|(i, j)| window(i, j))
+            .collect(),
+        2,
+    );
+    let y = weight
+        .permute([0, 2, 3, 1])
+        .reshape([1, 1, c_out, kh * kw * c_in])
+        .matmul(cols);
     let mut y = y.reshape([batch, c_out, ho, wh]);
     if let Some(bias) = bias {
         y = y + bias.reshape([1, c_out, 1, 1]);
@@ -298,7 +280,7 @@ mod tests {
                 },
             )
         };
-        // The RGB stem (5×5 s2 p2, concatenated taps) and the per-tap path, odd and
+        // The RGB stem (5×5 s2 p2) and wider inputs (exact for any channel count), odd and
         // non-square maps, batch 3, stride 1 and 2, odd input sides with stride 2.
         check((3, 8, 5, 2, 2), [3, 17, 12], taps);
         check((3, 8, 5, 2, 2), [1, 16, 16], taps);
