@@ -22,11 +22,45 @@ pub fn device() -> Device {
 }
 
 /// A fresh scratch directory under the system temp dir, unique per test name and process.
-pub fn scratch_dir(test: &str) -> PathBuf {
+///
+/// It is removed when the value drops, so a passing test run leaves nothing behind (the weight
+/// and dataset tests write up to 430 MB each). A test that panics keeps its directory for
+/// inspection and prints where it is.
+pub fn scratch_dir(test: &str) -> Scratch {
     let dir = std::env::temp_dir().join(format!("lelan-tests-{}-{test}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("create {}: {e}", dir.display()));
-    dir
+    Scratch(dir)
+}
+
+/// A scratch directory that removes itself on drop unless the test is panicking.
+#[derive(Debug)]
+pub struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!(
+                "kept the scratch directory of a failed test: {}",
+                self.0.display()
+            );
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
 }
 
 /// Rebuilds the formula weights of a `*_weights_manifest.json` (official names).

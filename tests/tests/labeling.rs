@@ -3,7 +3,7 @@
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::TcpListener;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use base64::Engine;
 use image::RgbImage;
@@ -382,7 +382,7 @@ fn a_killed_labeling_run_resumes_without_writing_anything_twice() {
         assert_eq!(wrote, k >= 3, "frame {k}");
     }
     drop(w);
-    let read = |root: &PathBuf| {
+    let read = |root: &Path| {
         std::fs::read(root.join(Shard::ALL.folder()).join("labels.jsonl")).expect("labels")
     };
     assert_eq!(
@@ -451,7 +451,9 @@ fn coco_rle_files_become_masks() {
         image: &image,
         camera: &cam,
     };
-    let mut seg = CocoRleFiles { dir: dir.clone() };
+    let mut seg = CocoRleFiles {
+        dir: dir.to_path_buf(),
+    };
     let s = seg.segment(&frame).expect("segments");
     assert_eq!(s.len(), 2);
     assert_eq!(s[0].score, 0.8);
