@@ -262,12 +262,8 @@ fn label_walk(w: &Walk, depth: Degradation) -> (Quality, Vec<Vec<[f64; 3]>>) {
 #[test]
 fn labels_from_true_inputs_are_the_ideal_labels_for_pinhole_and_fisheye() {
     for (k, fisheye) in [false, true].into_iter().enumerate() {
-        let w = walk(
-            &scratch_dir(&format!("label_walk_{k}")),
-            20 + k as u64,
-            fisheye,
-            12,
-        );
+        let dir = scratch_dir(&format!("label_walk_{k}"));
+        let w = walk(&dir, 20 + k as u64, fisheye, 12);
         let (q, poses) = label_walk(&w, Degradation::default());
         assert!(
             q.matched > 10,
