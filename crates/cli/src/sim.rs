@@ -109,6 +109,10 @@ pub struct WalkArgs {
     /// Image side, pixels.
     #[arg(long, default_value_t = 224)]
     pub size: usize,
+    /// Floor obstacles (boxes, cones, suitcases, trash cans) put in front of random objects
+    /// before filming, so that the labels' teachers have things to plan around.
+    #[arg(long, default_value_t = 0)]
+    pub clutter: usize,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
@@ -214,7 +218,17 @@ fn view(a: ViewArgs) -> anyhow::Result<()> {
 }
 
 fn walk_cmd(a: WalkArgs) -> anyhow::Result<()> {
-    let world = World::generate(a.seed, parse_split(&a.split)?, parse_scene(&a.scene)?);
+    let mut world = World::generate(a.seed, parse_split(&a.split)?, parse_scene(&a.scene)?);
+    if a.clutter > 0 {
+        let mut clutter_rng = SampleRng(a.seed ^ 0x636c_7574);
+        let placed = lelan_sim::episode::add_clutter(&mut world, a.clutter, &mut clutter_rng);
+        if placed < a.clutter {
+            eprintln!(
+                "warning: room for {placed} of {} clutter obstacles",
+                a.clutter
+            );
+        }
+    }
     let carrier = Carrier::parse(&a.carrier)
         .with_context(|| format!("unknown carrier {:?}; robot or human", a.carrier))?;
     let mut rng = SampleRng(a.seed ^ 0x77616c6b);

@@ -179,6 +179,81 @@ fn obstacle_object(o: &ObstacleSpec) -> Object {
     object
 }
 
+/// The categories obstacle episodes place in the way (and [`add_clutter`] scatters).
+pub const OBSTACLE_CATEGORIES: [Category; 4] = [
+    Category::Box,
+    Category::TrafficCone,
+    Category::Suitcase,
+    Category::TrashCan,
+];
+
+/// The least gap [`add_clutter`] leaves between a new obstacle and anything else, metres
+/// (a 0.3 m body passes).
+pub const CLUTTER_GAP_M: f32 = 0.6;
+/// How far in front of the object it stands in front of [`add_clutter`] puts an obstacle:
+/// footprint-to-footprint gap, metres. Obstacle episodes put theirs halfway along 2.2–4 m,
+/// i.e. roughly this far from the target.
+pub const CLUTTER_IN_FRONT_M: std::ops::Range<f32> = 0.6..1.6;
+
+/// Puts up to `count` floor obstacles of [`OBSTACLE_CATEGORIES`] into `world`, each in front
+/// of a random object (a gap drawn from [`CLUTTER_IN_FRONT_M`], in a random direction) and
+/// at least [`CLUTTER_GAP_M`] from every wall and object, so a walk can pass between them;
+/// returns how many found room (200 tries each). Walks filmed in such a world see objects
+/// partly hidden behind something in the way — the situation of the obstacle episodes — and
+/// the labels' teachers plan around it.
+pub fn add_clutter(world: &mut World, count: usize, rng: &mut SampleRng) -> usize {
+    let mut placed = 0;
+    for _ in 0..count {
+        let anchors: Vec<(V2, Vec<V2>)> = world
+            .objects
+            .iter()
+            .filter(|o| !o.is_obstacle)
+            .map(|o| (o.centre_m(), o.footprint()))
+            .collect();
+        if anchors.is_empty() {
+            break;
+        }
+        for _ in 0..200 {
+            let (centre, anchor) = &anchors[rng.below(anchors.len())];
+            let category = OBSTACLE_CATEGORIES[rng.below(OBSTACLE_CATEGORIES.len())];
+            let info = category.info();
+            let colour = info.colours[rng.below(info.colours.len())];
+            let yaw_rad = rng.uniform() as f32 * std::f32::consts::TAU;
+            let away = rng.uniform() as f32 * std::f32::consts::TAU;
+            let gap = CLUTTER_IN_FRONT_M.start
+                + (CLUTTER_IN_FRONT_M.end - CLUTTER_IN_FRONT_M.start) * rng.uniform() as f32;
+            let dir = V2::new(away.cos(), away.sin());
+            let at = |s: f32| ObstacleSpec {
+                category,
+                colour,
+                position_m: [centre.x + dir.x * s, centre.y + dir.y * s],
+                yaw_rad,
+            };
+            // March out from the anchor's centre until the obstacle stands `gap` in front.
+            let mut s = 0.0;
+            while polygon_gap(&obstacle_object(&at(s)).footprint(), anchor) < gap && s < 20.0 {
+                s += 0.05;
+            }
+            let object = obstacle_object(&at(s));
+            let footprint = object.footprint();
+            let roomy = footprint
+                .iter()
+                .chain(std::iter::once(&object.position_m))
+                .all(|&p| contact(world, p, CLUTTER_GAP_M).is_none())
+                && world
+                    .objects
+                    .iter()
+                    .all(|o| polygon_gap(&footprint, &o.footprint()) >= CLUTTER_GAP_M);
+            if roomy {
+                world.add_object(object);
+                placed += 1;
+                break;
+            }
+        }
+    }
+    placed
+}
+
 /// Pixels of `instance` the rig sees from `pose`.
 pub fn visible_pixels(
     renderer: &mut Renderer,
@@ -245,13 +320,7 @@ pub fn sample_episode(
         let mut world = base.clone();
         let mut obstacle = None;
         if kind == EpisodeKind::Obstacle {
-            let choices = [
-                Category::Box,
-                Category::TrafficCone,
-                Category::Suitcase,
-                Category::TrashCan,
-            ];
-            let category = choices[rng.below(choices.len())];
+            let category = OBSTACLE_CATEGORIES[rng.below(OBSTACLE_CATEGORIES.len())];
             if category == object.category {
                 continue;
             }

@@ -377,3 +377,34 @@ fn sampled_episodes_meet_their_definitions() {
     }
     assert!(n >= 9, "only {n} episodes sampled");
 }
+
+#[test]
+fn clutter_stands_in_front_of_objects_and_keeps_its_gap() {
+    use lelan_sim::episode::{CLUTTER_GAP_M, CLUTTER_IN_FRONT_M, OBSTACLE_CATEGORIES, add_clutter};
+    use lelan_sim::world::polygon_gap;
+    // An empty 10 × 8 m room with one 1 m cube: every obstacle stands in front of the cube.
+    let mut world = room();
+    cube(&mut world, V2::new(0.0, 0.0), 1.0);
+    let placed = add_clutter(&mut world, 4, &mut SampleRng(9));
+    assert_eq!(placed, 4);
+    assert_eq!(world.objects.len(), 5);
+    let cube_fp = world.objects[0].footprint();
+    for (i, o) in world.objects.iter().enumerate().skip(1) {
+        assert!(o.is_obstacle && OBSTACLE_CATEGORIES.contains(&o.category));
+        // The march steps 5 cm, so the gap overshoots its draw by less than that.
+        let gap = polygon_gap(&o.footprint(), &cube_fp);
+        assert!(
+            gap >= CLUTTER_IN_FRONT_M.start - 1e-4 && gap <= CLUTTER_IN_FRONT_M.end + 0.05,
+            "obstacle {i}: {gap} m in front of the cube"
+        );
+        for (j, other) in world.objects.iter().enumerate().skip(1) {
+            if i != j {
+                let gap = polygon_gap(&o.footprint(), &other.footprint());
+                assert!(gap >= CLUTTER_GAP_M - 1e-4, "{i} vs {j}: gap {gap} m");
+            }
+        }
+    }
+    // A world with no object to stand in front of takes none.
+    let mut bare = room();
+    assert_eq!(add_clutter(&mut bare, 3, &mut SampleRng(9)), 0);
+}
