@@ -113,6 +113,10 @@ pub struct WalkArgs {
     /// before filming, so that the labels' teachers have things to plan around.
     #[arg(long, default_value_t = 0)]
     pub clutter: usize,
+    /// Film approaches instead of a random walk: start behind one of the clutter obstacles
+    /// and walk at the object it stands in front of, again and again (needs --clutter).
+    #[arg(long)]
+    pub approach: bool,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
@@ -219,15 +223,19 @@ fn view(a: ViewArgs) -> anyhow::Result<()> {
 
 fn walk_cmd(a: WalkArgs) -> anyhow::Result<()> {
     let mut world = World::generate(a.seed, parse_split(&a.split)?, parse_scene(&a.scene)?);
-    if a.clutter > 0 {
-        let mut clutter_rng = SampleRng(a.seed ^ 0x636c_7574);
-        let placed = lelan_sim::episode::add_clutter(&mut world, a.clutter, &mut clutter_rng);
-        if placed < a.clutter {
-            eprintln!(
-                "warning: room for {placed} of {} clutter obstacles",
-                a.clutter
-            );
-        }
+    let mut clutter_rng = SampleRng(a.seed ^ 0x636c_7574);
+    let clutter = lelan_sim::episode::add_clutter(&mut world, a.clutter, &mut clutter_rng);
+    if clutter.len() < a.clutter {
+        eprintln!(
+            "warning: room for {} of {} clutter obstacles",
+            clutter.len(),
+            a.clutter
+        );
+    }
+    if a.approach && clutter.is_empty() {
+        bail!(
+            "--approach films walks up to clutter obstacles: give --clutter N (N > 0) in a world with room for them"
+        );
     }
     let carrier = Carrier::parse(&a.carrier)
         .with_context(|| format!("unknown carrier {:?}; robot or human", a.carrier))?;
@@ -240,7 +248,26 @@ fn walk_cmd(a: WalkArgs) -> anyhow::Result<()> {
     };
     let rig = carrier.random_rig_with(&mut rng, a.size, a.size, fisheye);
     let t = Instant::now();
-    let frames = walk::film(&world, &rig, carrier, a.frames, a.interval_s, &mut rng);
+    let frames = if a.approach {
+        walk::film_approaches(
+            &world,
+            &rig,
+            carrier,
+            &clutter,
+            a.frames,
+            a.interval_s,
+            &mut rng,
+        )
+    } else {
+        walk::film(&world, &rig, carrier, a.frames, a.interval_s, &mut rng)
+    };
+    if frames.is_empty() {
+        bail!(
+            "no free start behind any clutter obstacle in world {} ({})",
+            a.seed,
+            a.scene
+        );
+    }
     walk::write_walk(&a.out, &world, &rig, carrier, a.interval_s, &frames)?;
     println!(
         "filmed {} frames ({}, {:?} camera at {:.2} m) in {:.1} s; wrote {}",

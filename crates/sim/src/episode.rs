@@ -195,26 +195,35 @@ pub const CLUTTER_GAP_M: f32 = 0.6;
 /// i.e. roughly this far from the target.
 pub const CLUTTER_IN_FRONT_M: std::ops::Range<f32> = 0.6..1.6;
 
+/// An obstacle [`add_clutter`] placed, and the object it stands in front of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Clutter {
+    /// The obstacle's instance id.
+    pub instance: u16,
+    /// The instance id of the object it stands in front of.
+    pub in_front_of: u16,
+}
+
 /// Puts up to `count` floor obstacles of [`OBSTACLE_CATEGORIES`] into `world`, each in front
 /// of a random object (a gap drawn from [`CLUTTER_IN_FRONT_M`], in a random direction) and
 /// at least [`CLUTTER_GAP_M`] from every wall and object, so a walk can pass between them;
-/// returns how many found room (200 tries each). Walks filmed in such a world see objects
+/// returns those that found room (200 tries each). Walks filmed in such a world see objects
 /// partly hidden behind something in the way — the situation of the obstacle episodes — and
 /// the labels' teachers plan around it.
-pub fn add_clutter(world: &mut World, count: usize, rng: &mut SampleRng) -> usize {
-    let mut placed = 0;
+pub fn add_clutter(world: &mut World, count: usize, rng: &mut SampleRng) -> Vec<Clutter> {
+    let mut placed = Vec::new();
     for _ in 0..count {
-        let anchors: Vec<(V2, Vec<V2>)> = world
+        let anchors: Vec<(u16, V2, Vec<V2>)> = world
             .objects
             .iter()
             .filter(|o| !o.is_obstacle)
-            .map(|o| (o.centre_m(), o.footprint()))
+            .map(|o| (o.instance, o.centre_m(), o.footprint()))
             .collect();
         if anchors.is_empty() {
             break;
         }
         for _ in 0..200 {
-            let (centre, anchor) = &anchors[rng.below(anchors.len())];
+            let (in_front_of, centre, anchor) = &anchors[rng.below(anchors.len())];
             let category = OBSTACLE_CATEGORIES[rng.below(OBSTACLE_CATEGORIES.len())];
             let info = category.info();
             let colour = info.colours[rng.below(info.colours.len())];
@@ -245,8 +254,11 @@ pub fn add_clutter(world: &mut World, count: usize, rng: &mut SampleRng) -> usiz
                     .iter()
                     .all(|o| polygon_gap(&footprint, &o.footprint()) >= CLUTTER_GAP_M);
             if roomy {
-                world.add_object(object);
-                placed += 1;
+                let instance = world.add_object(object);
+                placed.push(Clutter {
+                    instance,
+                    in_front_of: *in_front_of,
+                });
                 break;
             }
         }

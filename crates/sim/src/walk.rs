@@ -167,21 +167,95 @@ pub fn film(
             pose.yaw_rad += turn * dt;
         }
         if t >= next_frame {
-            let bob = match carrier {
-                Carrier::Human => 0.02 * (std::f32::consts::TAU * 1.8 * t).sin(),
-                Carrier::Robot => 0.0,
-            };
-            let height = rig.height_m + bob;
-            renderer.set_height(height);
-            out.push(WalkFrame {
-                time_s: t,
-                pose,
-                camera_height_m: height,
-                frame: renderer.render(world, &pose),
-            });
+            out.push(shoot(&mut renderer, world, rig, carrier, t, pose));
             next_frame += interval_s;
         }
         t += dt;
+    }
+    out
+}
+
+/// One frame at `pose` and time `t_s`, with the carrier's head bob.
+fn shoot(
+    renderer: &mut Renderer,
+    world: &World,
+    rig: &CameraRig,
+    carrier: Carrier,
+    t_s: f32,
+    pose: Pose2,
+) -> WalkFrame {
+    let bob = match carrier {
+        Carrier::Human => 0.02 * (std::f32::consts::TAU * 1.8 * t_s).sin(),
+        Carrier::Robot => 0.0,
+    };
+    let height = rig.height_m + bob;
+    renderer.set_height(height);
+    WalkFrame {
+        time_s: t_s,
+        pose,
+        camera_height_m: height,
+        frame: renderer.render(world, &pose),
+    }
+}
+
+/// Films `frames` frames of approaches: again and again the carrier starts 0.8–2 m behind
+/// one of `clutter`'s obstacles (0–0.3 m to the side of the line), looks at the object the
+/// obstacle stands in front of and walks straight at it until 0.35 m short of the obstacle,
+/// a frame every `interval_s`. These are the views of an obstacle episode — the object
+/// asked for partly behind something in the way, coming closer — as a person walking up to
+/// things films them; labeling gives their frames teachers that go around. Empty if
+/// `clutter` is empty or no start is free.
+pub fn film_approaches(
+    world: &World,
+    rig: &CameraRig,
+    carrier: Carrier,
+    clutter: &[crate::episode::Clutter],
+    frames: usize,
+    interval_s: f32,
+    rng: &mut SampleRng,
+) -> Vec<WalkFrame> {
+    let body_m = 0.3;
+    let speed = match carrier {
+        Carrier::Robot => 0.3 + 0.2 * rng.uniform() as f32,
+        Carrier::Human => 1.0 + 0.4 * rng.uniform() as f32,
+    };
+    let mut renderer = Renderer::new(*rig);
+    let mut out = Vec::with_capacity(frames);
+    let mut t = 0.0f32;
+    let mut failures = 0;
+    while out.len() < frames && !clutter.is_empty() && failures < 200 {
+        let c = clutter[rng.below(clutter.len())];
+        let (Some(obstacle), Some(object)) =
+            (world.object(c.instance), world.object(c.in_front_of))
+        else {
+            failures += 1;
+            continue;
+        };
+        let (goal, block) = (object.centre_m(), obstacle.centre_m());
+        let ray = block - goal;
+        let dir = ray / ray.norm().max(1e-6);
+        let side = V2::new(-dir.y, dir.x) * ((rng.uniform() as f32 - 0.5) * 0.6);
+        let behind = 0.8 + 1.2 * rng.uniform() as f32;
+        let mut p = block + dir * behind + side;
+        let fp = obstacle.footprint();
+        if contact(world, p, body_m).is_some()
+            || crate::geometry::distance_to_polygon(p, &fp) < 0.35 + body_m
+        {
+            failures += 1;
+            continue;
+        }
+        let aim = (rng.uniform() as f32 - 0.5) * 0.3;
+        while out.len() < frames
+            && crate::geometry::distance_to_polygon(p, &fp) >= 0.35 + body_m
+            && contact(world, p, body_m).is_none()
+        {
+            let to = goal - p;
+            let pose = Pose2::new(p.x, p.y, to.y.atan2(to.x) + aim);
+            out.push(shoot(&mut renderer, world, rig, carrier, t, pose));
+            p += to / to.norm().max(1e-6) * speed * interval_s;
+            t += interval_s;
+        }
+        t += 2.0; // walking over to the next start
     }
     out
 }

@@ -386,7 +386,8 @@ fn clutter_stands_in_front_of_objects_and_keeps_its_gap() {
     let mut world = room();
     cube(&mut world, V2::new(0.0, 0.0), 1.0);
     let placed = add_clutter(&mut world, 4, &mut SampleRng(9));
-    assert_eq!(placed, 4);
+    assert_eq!(placed.len(), 4);
+    assert!(placed.iter().all(|c| c.in_front_of == 1 && c.instance > 1));
     assert_eq!(world.objects.len(), 5);
     let cube_fp = world.objects[0].footprint();
     for (i, o) in world.objects.iter().enumerate().skip(1) {
@@ -406,5 +407,76 @@ fn clutter_stands_in_front_of_objects_and_keeps_its_gap() {
     }
     // A world with no object to stand in front of takes none.
     let mut bare = room();
-    assert_eq!(add_clutter(&mut bare, 3, &mut SampleRng(9)), 0);
+    assert!(add_clutter(&mut bare, 3, &mut SampleRng(9)).is_empty());
+}
+
+#[test]
+fn approaches_walk_at_the_object_behind_an_obstacle_and_stop_short() {
+    use lelan_sim::episode::add_clutter;
+    use lelan_sim::geometry::distance_to_polygon;
+    use lelan_sim::walk::film_approaches;
+    let mut world = room();
+    cube(&mut world, V2::new(0.0, 0.0), 1.0);
+    let clutter = add_clutter(&mut world, 3, &mut SampleRng(4));
+    assert_eq!(clutter.len(), 3);
+    let rig = CameraRig::pinhole(32, 32, 90.0, 0.5, 0.0);
+    let frames = film_approaches(
+        &world,
+        &rig,
+        Carrier::Robot,
+        &clutter,
+        40,
+        0.3,
+        &mut SampleRng(5),
+    );
+    assert_eq!(frames.len(), 40);
+    let goal = world.objects[0].centre_m();
+    let obstacles: Vec<_> = clutter
+        .iter()
+        .map(|c| world.object(c.instance).expect("obstacle").footprint())
+        .collect();
+    for (k, f) in frames.iter().enumerate() {
+        let p = f.pose.position();
+        // Looking at the cube, within the ±0.15 rad aim jitter.
+        let to = goal - p;
+        let off = (f.pose.yaw_rad - to.y.atan2(to.x) + std::f32::consts::PI)
+            .rem_euclid(std::f32::consts::TAU)
+            - std::f32::consts::PI;
+        assert!(
+            off.abs() <= 0.15 + 1e-4,
+            "frame {k}: {off} rad off the cube"
+        );
+        // Behind one of the obstacles (0.3 m body + 0.35 m short of it at least), never inside.
+        let nearest = obstacles
+            .iter()
+            .map(|fp| distance_to_polygon(p, fp))
+            .fold(f32::INFINITY, f32::min);
+        assert!(
+            nearest >= 0.35 + 0.3 - 1e-4,
+            "frame {k}: {nearest} m from an obstacle"
+        );
+        // And farther from the cube than that obstacle is (its far side).
+        let cube_gap = distance_to_polygon(p, &world.objects[0].footprint());
+        assert!(
+            cube_gap > 0.6 + 0.35,
+            "frame {k}: {cube_gap} m from the cube"
+        );
+    }
+    // Successive frames of one approach come closer by speed × interval (0.3–0.5 m/s × 0.3 s).
+    let steps: Vec<f32> = frames
+        .windows(2)
+        .filter(|w| (w[1].time_s - w[0].time_s - 0.3).abs() < 1e-4)
+        .map(|w| (w[1].pose.position() - w[0].pose.position()).norm())
+        .collect();
+    assert!(!steps.is_empty());
+    assert!(
+        steps
+            .iter()
+            .all(|&d| (0.09 - 1e-4..=0.15 + 1e-4).contains(&d)),
+        "{steps:?}"
+    );
+    // No clutter, no approaches.
+    assert!(
+        film_approaches(&world, &rig, Carrier::Robot, &[], 5, 0.3, &mut SampleRng(5)).is_empty()
+    );
 }

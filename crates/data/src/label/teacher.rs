@@ -9,8 +9,9 @@
 
 use lelan_model::objective::TEACHER_WAYPOINT_SPACING_M;
 
-/// Planner settings.
+/// Planner settings (in a labeling config's `[teacher]` table every field is optional).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct TeacherConfig {
     /// Waypoints (the official teacher gives 8).
     pub steps: usize,
@@ -151,6 +152,17 @@ mod tests {
         assert!((box_iou([0, 10, 0, 10], [0, 10, 5, 15]) - 1.0 / 3.0).abs() < 1e-12);
         assert_eq!(box_iou([0, 10, 0, 10], [20, 30, 20, 30]), 0.0);
         assert_eq!(box_iou([0, 10, 0, 10], [0, 10, 0, 10]), 1.0);
+    }
+
+    #[test]
+    fn a_partial_teacher_table_keeps_the_other_defaults() {
+        let config: super::super::LabelConfig =
+            serde_json::from_str(r#"{"teacher": {"clearance_m": 0.4}}"#).expect("parses");
+        assert_eq!(config.teacher.clearance_m, 0.4);
+        assert_eq!(config.teacher.steps, 8);
+        assert_eq!(config.teacher.step_lengths_m, [0.06, 0.09, 0.12, 0.15]);
+        assert_eq!(config.min_pixels, 60);
+        assert!(serde_json::from_str::<TeacherConfig>(r#"{"clearance": 0.4}"#).is_err());
     }
 
     #[test]
