@@ -395,7 +395,7 @@ fn clutter_stands_in_front_of_objects_and_keeps_its_gap() {
         // The march steps 5 cm, so the gap overshoots its draw by less than that.
         let gap = polygon_gap(&o.footprint(), &cube_fp);
         assert!(
-            gap >= CLUTTER_IN_FRONT_M.start - 1e-4 && gap <= CLUTTER_IN_FRONT_M.end + 0.05,
+            (CLUTTER_IN_FRONT_M.start - 1e-4..=CLUTTER_IN_FRONT_M.end + 0.05).contains(&gap),
             "obstacle {i}: {gap} m in front of the cube"
         );
         for (j, other) in world.objects.iter().enumerate().skip(1) {
