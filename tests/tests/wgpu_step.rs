@@ -131,14 +131,13 @@ fn one_training_step_on_wgpu_matches_flex() {
     let config = LelanConfig::tiny();
     let cpu = Device::flex().autodiff();
     cpu.seed(11);
-    let dir = std::env::temp_dir().join(format!("lelan-wgpu-step-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
+    let dir = lelan_tests::scratch_dir("wgpu-step");
     let path = dir.join("policy.safetensors");
     save_native(&config.init(&cpu), &config, &path).expect("save");
     let gpu = Device::wgpu(Default::default()).autodiff();
     let (_, on_cpu) = load_native(&path, &cpu).expect("load on flex");
     let (_, on_gpu) = load_native(&path, &gpu).expect("load on wgpu");
-    let _ = std::fs::remove_dir_all(&dir);
+    drop(dir);
 
     let flex = step(on_cpu, &config, &cpu);
     let wgpu = step(on_gpu, &config, &gpu);

@@ -232,18 +232,19 @@ pub fn add_clutter(world: &mut World, count: usize, rng: &mut SampleRng) -> Vec<
             let gap = CLUTTER_IN_FRONT_M.start
                 + (CLUTTER_IN_FRONT_M.end - CLUTTER_IN_FRONT_M.start) * rng.uniform() as f32;
             let dir = V2::new(away.cos(), away.sin());
-            let at = |s: f32| ObstacleSpec {
+            let mut object = obstacle_object(&ObstacleSpec {
                 category,
                 colour,
-                position_m: [centre.x + dir.x * s, centre.y + dir.y * s],
+                position_m: [centre.x, centre.y],
                 yaw_rad,
-            };
-            // March out from the anchor's centre until the obstacle stands `gap` in front.
+            });
+            // March out from the anchor's centre until the obstacle stands `gap` in front
+            // (moving the one object: its parts are built once).
             let mut s = 0.0;
-            while polygon_gap(&obstacle_object(&at(s)).footprint(), anchor) < gap && s < 20.0 {
+            while polygon_gap(&object.footprint(), anchor) < gap && s < 20.0 {
                 s += 0.05;
+                object.position_m = centre + dir * s;
             }
-            let object = obstacle_object(&at(s));
             let footprint = object.footprint();
             let roomy = footprint
                 .iter()

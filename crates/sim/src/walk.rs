@@ -14,6 +14,9 @@ use crate::render::{CameraRig, Frame, Lens, Renderer};
 use crate::robot::contact;
 use crate::world::World;
 
+/// Half the width a walk keeps free around the camera's path, metres.
+const WALK_BODY_M: f32 = 0.3;
+
 /// Who carries the camera.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -40,6 +43,14 @@ impl Carrier {
         [Carrier::Robot, Carrier::Human]
             .into_iter()
             .find(|c| c.name() == name)
+    }
+
+    /// A walking speed for one walk, m/s: a robot 0.3–0.5, a person 1.0–1.4.
+    pub fn random_speed_mps(self, rng: &mut SampleRng) -> f32 {
+        match self {
+            Carrier::Robot => 0.3 + 0.2 * rng.uniform() as f32,
+            Carrier::Human => 1.0 + 0.4 * rng.uniform() as f32,
+        }
     }
 
     /// A random camera of this carrier, `width × height` pixels.
@@ -98,10 +109,11 @@ pub fn film(
     interval_s: f32,
     rng: &mut SampleRng,
 ) -> Vec<WalkFrame> {
-    let body_m = 0.3;
-    let (speed, turn) = match carrier {
-        Carrier::Robot => (0.3 + 0.2 * rng.uniform() as f32, 0.6),
-        Carrier::Human => (1.0 + 0.4 * rng.uniform() as f32, 1.2),
+    let body_m = WALK_BODY_M;
+    let speed = carrier.random_speed_mps(rng);
+    let turn = match carrier {
+        Carrier::Robot => 0.6,
+        Carrier::Human => 1.2,
     };
     let free_point = |rng: &mut SampleRng| {
         for _ in 0..500 {
@@ -214,11 +226,8 @@ pub fn film_approaches(
     interval_s: f32,
     rng: &mut SampleRng,
 ) -> Vec<WalkFrame> {
-    let body_m = 0.3;
-    let speed = match carrier {
-        Carrier::Robot => 0.3 + 0.2 * rng.uniform() as f32,
-        Carrier::Human => 1.0 + 0.4 * rng.uniform() as f32,
-    };
+    let body_m = WALK_BODY_M;
+    let speed = carrier.random_speed_mps(rng);
     let mut renderer = Renderer::new(*rig);
     let mut out = Vec::with_capacity(frames);
     let mut t = 0.0f32;
