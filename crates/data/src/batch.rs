@@ -257,18 +257,26 @@ impl<'a> Sampler<'a> {
     }
 }
 
-/// The augmentation of one image: cut `crop_px` rows/columns from each side of the front view
-/// (the first `side` columns), resize back to `side`×`side` (bilinear), mirror if `flip`.
-pub fn augment(image: &RgbImage, crop_px: (usize, usize), flip: bool, side: usize) -> RgbImage {
+/// The augmentation of one image: take the front view (the first `front_px` columns of the
+/// stored image), cut `crop_px` = (rows, columns) from each of its sides, resize to
+/// `out_px`×`out_px` (bilinear), mirror if `flip`. `crop_px` is in stored pixels, as
+/// [`Sampler::draw`] draws it from `image_px`.
+pub fn augment(
+    image: &RgbImage,
+    crop_px: (usize, usize),
+    flip: bool,
+    front_px: usize,
+    out_px: usize,
+) -> RgbImage {
     let (v, h) = crop_px;
-    let width = (image.width() as usize).min(side);
+    let width = (image.width() as usize).min(front_px);
     let height = image.height() as usize;
     let (w, hh) = (
         width.saturating_sub(2 * h).max(1),
         height.saturating_sub(2 * v).max(1),
     );
     let view = image::imageops::crop_imm(image, h as u32, v as u32, w as u32, hh as u32).to_image();
-    let resized = image::imageops::resize(&view, side as u32, side as u32, FilterType::Triangle);
+    let resized = image::imageops::resize(&view, out_px as u32, out_px as u32, FilterType::Triangle);
     if flip {
         image::imageops::flip_horizontal(&resized)
     } else {
@@ -382,13 +390,26 @@ mod tests {
     #[test]
     fn augmentation_crops_resizes_and_mirrors() {
         let img = ImageBuffer::from_fn(224, 224, |x, _| Rgb([x as u8, 0, 0]));
-        let plain = augment(&img, (0, 0), false, 224);
+        let plain = augment(&img, (0, 0), false, 224, 224);
         assert_eq!(plain, img, "no crop, no flip: unchanged");
-        let flipped = augment(&img, (0, 0), true, 224);
+        let flipped = augment(&img, (0, 0), true, 224, 224);
         assert_eq!(flipped.get_pixel(0, 5).0[0], 223);
         // Cropping 22 columns each side and resizing stretches the middle 180 columns.
-        let cropped = augment(&img, (0, 22), false, 224);
+        let cropped = augment(&img, (0, 22), false, 224, 224);
         assert!(cropped.get_pixel(0, 0).0[0] >= 21 && cropped.get_pixel(0, 0).0[0] <= 23);
+        // A 96-pixel network input sees the whole 224-pixel front view: output column j
+        // samples stored column (j + 0.5)·224/96 − 0.5 (the bilinear filter's centre).
+        let small = augment(&img, (0, 0), false, 224, 96);
+        assert_eq!((small.width(), small.height()), (96, 96));
+        for j in [0u32, 20, 47, 70, 95] {
+            let centre = (j as f64 + 0.5) * 224.0 / 96.0 - 0.5;
+            let got = small.get_pixel(j, 50).0[0] as f64;
+            assert!((got - centre).abs() <= 1.0, "column {j}: {got} vs {centre:.1}");
+        }
+        // A wider stored image (front view + more): only its first 224 columns count.
+        let wide = ImageBuffer::from_fn(448, 224, |x, _| Rgb([(x / 2) as u8, 0, 0]));
+        let front = augment(&wide, (0, 0), false, 224, 96);
+        assert!(front.get_pixel(95, 0).0[0] <= 112, "{:?}", front.get_pixel(95, 0));
         let c = object_crop(&img, [0, 50, 100, 150], false, 224);
         assert_eq!((c.width(), c.height()), (224, 224));
         assert!(c.get_pixel(0, 0).0[0] >= 99 && c.get_pixel(223, 0).0[0] <= 150);
@@ -469,13 +490,14 @@ impl Sampler<'_> {
         if draws.is_empty() {
             return Err(BatchError::Empty);
         }
-        let side = self.config.output_px.unwrap_or(self.config.image_px);
+        let front = self.config.image_px;
+        let side = self.config.output_px.unwrap_or(front);
         let (mut images, mut histories, mut targets, mut prompts) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut teacher, mut valid) = (Vec::new(), Vec::new());
         for d in draws {
             let current = load(&self.frames[d.frame].image)?;
-            let augmented = augment(&current, d.crop_px, d.flip, side);
+            let augmented = augment(&current, d.crop_px, d.flip, front, side);
             images.push(to_tensor(std::slice::from_ref(&augmented), side, device));
             if let Some(h) = history_px {
                 let previous = if d.previous == d.frame {
@@ -487,7 +509,7 @@ impl Sampler<'_> {
                     .iter()
                     .map(|f| {
                         image::imageops::resize(
-                            &augment(f, d.crop_px, d.flip, side),
+                            &augment(f, d.crop_px, d.flip, front, side),
                             h as u32,
                             h as u32,
                             FilterType::Triangle,
