@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use image::RgbImage;
 use lelan_infer::{Controller as RateController, ControllerConfig, Policy};
-use lelan_sim::baseline::{ClassicalBaseline, Detector};
+use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead};
 use lelan_sim::episode::{
     Controller, EpisodeKind, EpisodeResult, EpisodeSpec, Observation, run_episode,
 };
@@ -107,8 +107,10 @@ pub struct EvalArgs {
     /// CLIP weights for official checkpoints.
     #[arg(long)]
     pub clip: Option<PathBuf>,
-    /// Baselines to run as well: oracle, keyword (comma-separated; "none" for none).
-    #[arg(long, default_value = "oracle,keyword", value_delimiter = ',')]
+    /// Baselines to run as well: oracle, keyword (the classical planner with either
+    /// detector), straight (blind: constant full speed ahead, the floor that needs no
+    /// perception); comma-separated, "none" for none.
+    #[arg(long, default_value = "oracle,keyword,straight", value_delimiter = ',')]
     pub baselines: Vec<String>,
     /// Held-out world seeds per scene kind.
     #[arg(long, default_value_t = 4)]
@@ -284,23 +286,34 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         });
     }
     for b in a.baselines.iter().filter(|b| b.as_str() != "none") {
-        let detector = match b.as_str() {
-            "oracle" => Detector::Oracle,
-            "keyword" => Detector::Keyword,
-            other => bail!("unknown baseline {other:?}; oracle, keyword or none"),
+        let (mut baseline, method): (Box<dyn Controller>, String) = match b.as_str() {
+            "oracle" => (
+                Box::new(ClassicalBaseline::new(Detector::Oracle, robot.radius_m)),
+                "classical, oracle detector".into(),
+            ),
+            "keyword" => (
+                Box::new(ClassicalBaseline::new(Detector::Keyword, robot.radius_m)),
+                "classical, keyword detector".into(),
+            ),
+            "straight" => (
+                Box::new(StraightAhead {
+                    v_mps: robot.v_max_mps,
+                }),
+                "blind, straight ahead".into(),
+            ),
+            other => bail!("unknown baseline {other:?}; oracle, keyword, straight or none"),
         };
-        let mut baseline = ClassicalBaseline::new(detector, robot.radius_m);
         let results = run_all(
             &format!("{b} baseline"),
             &specs,
             &rig,
             &robot,
-            &mut baseline,
+            baseline.as_mut(),
             &a.out,
             a.pictures,
         )?;
         methods.push(MethodScores {
-            method: format!("classical, {b} detector"),
+            method,
             columns: paper_columns(&results),
         });
     }

@@ -47,6 +47,34 @@ pub const STEPS: usize = 8;
 /// Step length, seconds (the official integrator's dt).
 pub const STEP_S: f32 = 0.333;
 
+/// The blind floor of the benchmark: drive straight ahead at a constant speed, whatever the
+/// camera sees or the prompt says. Episodes that start facing their target are won without
+/// perception; a policy is only as good as what it adds to this row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StraightAhead {
+    /// The constant forward speed, m/s.
+    pub v_mps: f32,
+}
+
+impl Controller for StraightAhead {
+    fn reset(&mut self, _prompt: &str) {}
+
+    fn act(&mut self, _observation: &Observation) -> Command {
+        Command {
+            v_mps: self.v_mps,
+            w_radps: 0.0,
+        }
+    }
+
+    fn predicted_path(&self) -> Option<Vec<V2>> {
+        Some(
+            (1..=STEPS)
+                .map(|k| V2::new(self.v_mps * STEP_S * k as f32, 0.0))
+                .collect(),
+        )
+    }
+}
+
 /// The classical baseline as a [`Controller`].
 #[derive(Debug, Clone)]
 pub struct ClassicalBaseline {

@@ -1,7 +1,7 @@
 //! The simulator against closed forms: projection, depth, motion, collisions, the planner.
 
 use lelan_data::batch::SampleRng;
-use lelan_sim::baseline::{ClassicalBaseline, Detector};
+use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead};
 use lelan_sim::catalog::{Category, Colour, Finish};
 use lelan_sim::episode::{
     Controller, EpisodeKind, EpisodeSpec, Observation, run_episode, run_episode_in,
@@ -274,6 +274,48 @@ fn driving_into_a_wall_is_a_collision_at_the_right_time() {
     assert_eq!(r.collision, Some(Contact::Object(other)));
     assert!(
         (r.duration_s - 5.3).abs() < 1e-4,
+        "ended at {} s",
+        r.duration_s
+    );
+}
+
+#[test]
+fn straight_ahead_wins_only_the_target_in_its_lane() {
+    let robot = RobotConfig::default();
+    let rig = CameraRig::pinhole(32, 32, 90.0, 0.5, 0.0);
+    let mut blind = StraightAhead { v_mps: 0.3 };
+    // A 0.5 m cube centred 2 m ahead: its near face is at 1.75 m, so the body is within the
+    // 0.2 m success radius at x = 1.75 − 0.18 − 0.2 = 1.37 m, after 4.567 s, in the tick
+    // that ends at 4.6 s.
+    let mut world = room();
+    let target = cube(&mut world, V2::new(2.0, 0.0), 0.5);
+    let r = run_episode_in(
+        world,
+        &spec(target, Pose2::new(0.0, 0.0, 0.0), 20.0),
+        &rig,
+        &robot,
+        &mut blind,
+        None,
+    );
+    assert!(r.success, "{:?}", r.collision);
+    let t = r.time_to_goal_s.expect("reached");
+    assert!((t - 4.6).abs() < 1e-4, "reached at {t} s");
+    // The same cube 0.8 m to the left: the lane (|y| ≤ 0.18 + 0.2 of the face at y = 0.55)
+    // misses it, and the robot drives on into the east wall, (5 − 0.18) / 0.3 = 16.07 s.
+    let mut world = room();
+    let target = cube(&mut world, V2::new(2.0, 0.8), 0.5);
+    let r = run_episode_in(
+        world,
+        &spec(target, Pose2::new(0.0, 0.0, 0.0), 20.0),
+        &rig,
+        &robot,
+        &mut blind,
+        None,
+    );
+    assert!(!r.success);
+    assert_eq!(r.collision, Some(Contact::Structure));
+    assert!(
+        (r.duration_s - 16.1).abs() < 1e-4,
         "ended at {} s",
         r.duration_s
     );
