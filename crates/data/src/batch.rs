@@ -276,7 +276,8 @@ pub fn augment(
         height.saturating_sub(2 * v).max(1),
     );
     let view = image::imageops::crop_imm(image, h as u32, v as u32, w as u32, hh as u32).to_image();
-    let resized = image::imageops::resize(&view, out_px as u32, out_px as u32, FilterType::Triangle);
+    let resized =
+        image::imageops::resize(&view, out_px as u32, out_px as u32, FilterType::Triangle);
     if flip {
         image::imageops::flip_horizontal(&resized)
     } else {
@@ -404,12 +405,19 @@ mod tests {
         for j in [0u32, 20, 47, 70, 95] {
             let centre = (j as f64 + 0.5) * 224.0 / 96.0 - 0.5;
             let got = small.get_pixel(j, 50).0[0] as f64;
-            assert!((got - centre).abs() <= 1.0, "column {j}: {got} vs {centre:.1}");
+            assert!(
+                (got - centre).abs() <= 1.0,
+                "column {j}: {got} vs {centre:.1}"
+            );
         }
         // A wider stored image (front view + more): only its first 224 columns count.
         let wide = ImageBuffer::from_fn(448, 224, |x, _| Rgb([(x / 2) as u8, 0, 0]));
         let front = augment(&wide, (0, 0), false, 224, 96);
-        assert!(front.get_pixel(95, 0).0[0] <= 112, "{:?}", front.get_pixel(95, 0));
+        assert!(
+            front.get_pixel(95, 0).0[0] <= 112,
+            "{:?}",
+            front.get_pixel(95, 0)
+        );
         let c = object_crop(&img, [0, 50, 100, 150], false, 224);
         assert_eq!((c.width(), c.height()), (224, 224));
         assert!(c.get_pixel(0, 0).0[0] >= 99 && c.get_pixel(223, 0).0[0] <= 150);
