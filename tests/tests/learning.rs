@@ -115,8 +115,12 @@ fn the_loss_falls_on_a_small_labeled_simulator_dataset() {
         collision.push(trainer.step(&sampler).expect("step").collision);
     }
     let after = trainer.validate(&sampler, 3, 7).expect("validate");
-    // Measured: J_pose 4.94 → 3.94 (targets up to 10 m away, beyond the 4 m the 24 steps
-    // reach, keep it high), J_col 0.091 → 0.080.
+    eprintln!(
+        "J_pose {:.3} → {:.3}, J_col {:.4} → {:.4}",
+        before.pose, after.pose, before.collision, after.collision
+    );
+    // Measured: J_pose 4.90 → 3.63 (targets up to 10 m away, beyond the 4 m the 24 steps
+    // reach, keep it high), J_col 0.091 → 0.074.
     assert!(
         after.pose < 0.9 * before.pose,
         "J_pose {} → {}",
