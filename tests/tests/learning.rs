@@ -116,8 +116,14 @@ fn the_loss_falls_on_a_small_labeled_simulator_dataset() {
     }
     let after = trainer.validate(&sampler, 3, 7).expect("validate");
     eprintln!(
-        "J_pose {:.3} → {:.3}, J_col {:.4} → {:.4}",
-        before.pose, after.pose, before.collision, after.collision
+        "J_pose {:.3} → {:.3}, J_col {:.4} → {:.4}, end error {:.3} → {:.3} m (straight ahead {:.3} m)",
+        before.pose,
+        after.pose,
+        before.collision,
+        after.collision,
+        before.final_error_m,
+        after.final_error_m,
+        after.straight_final_error_m
     );
     // Measured: J_pose 4.90 → 3.63 (targets up to 10 m away, beyond the 4 m the 24 steps
     // reach, keep it high), J_col 0.091 → 0.074.
@@ -132,6 +138,14 @@ fn the_loss_falls_on_a_small_labeled_simulator_dataset() {
         "J_col {} → {}",
         before.collision,
         after.collision
+    );
+    // Measured: end error 2.38 m against 2.59 m for the straight full-speed path on the same
+    // draws: the policy steers by what it sees (a policy blind to its input cannot beat it).
+    assert!(
+        after.final_error_m < after.straight_final_error_m,
+        "end error {} m, straight ahead {} m",
+        after.final_error_m,
+        after.straight_final_error_m
     );
     assert!(
         collision.iter().any(|&c| c > 0.0),

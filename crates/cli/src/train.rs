@@ -330,7 +330,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if trainer.step == 0 {
         writeln!(
             csv,
-            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m"
+            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m"
         )?;
     }
     let (mut curve, mut val_curve) = (Vec::new(), Vec::new());
@@ -352,8 +352,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 .map_err(|e| anyhow::anyhow!("validation: {e}"))?;
             val_curve.push((s.step, v.pose));
             row += &format!(
-                ",{},{},{},{}",
-                v.pose, v.smooth, v.collision, v.final_error_m
+                ",{},{},{},{},{}",
+                v.pose, v.smooth, v.collision, v.final_error_m, v.straight_final_error_m
             );
             trainer.save(&checkpoint)?;
             // The policy alone, as `Policy::load` and `lelan act` / `eval` / `demo` read it
@@ -376,7 +376,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             let rate = (done - first) as f64 / start.elapsed().as_secs_f64();
             let eta = (trainer.config.total_steps - done) as f64 / rate.max(1e-9);
             println!(
-                "step {done}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m | {rate:.2} steps/s, ETA {:.0} s",
+                "step {done}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m) | {rate:.2} steps/s, ETA {:.0} s",
                 trainer.config.total_steps,
                 s.learning_rate,
                 s.pose,
@@ -385,11 +385,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 v.pose,
                 v.collision,
                 v.final_error_m,
+                v.straight_final_error_m,
                 eta
             );
             plot(&run.out_dir.join("loss.png"), &curve, &val_curve)?;
         } else {
-            row += ",,,,";
+            row += ",,,,,";
         }
         writeln!(csv, "{row}")?;
     }

@@ -99,6 +99,10 @@ pub struct ValidationStats {
     pub collision: f64,
     /// Mean distance between the predicted end point and the target, metres.
     pub final_error_m: f64,
+    /// The same distance for the straight full-speed path (end point `horizon · dt_s ·
+    /// v_max_mps` ahead): what a policy that ignores image and prompt predicts. A policy whose
+    /// `final_error_m` is not below it has learned nothing to steer by.
+    pub straight_final_error_m: f64,
     /// Samples evaluated.
     pub samples: usize,
 }
@@ -266,9 +270,18 @@ impl Trainer {
     ) -> Result<ValidationStats, Box<dyn std::error::Error + Send + Sync>> {
         let mut rng = SampleRng(seed);
         let (mut pose, mut smooth, mut error, mut samples) = (0.0, 0.0, 0.0, 0usize);
-        let mut collision = 0.0;
+        let (mut collision, mut straight) = (0.0, 0.0);
+        let reach_m = self.policy_config.horizon as f64
+            * self.policy_config.dt_s
+            * self.policy_config.v_max_mps;
         for _ in 0..batches {
             let (out, batch) = self.forward_batch(sampler, &mut rng)?;
+            let targets = batch.target_m.clone().into_data().convert::<f64>();
+            let targets = targets.as_slice::<f64>().map_err(|e| format!("{e:?}"))?;
+            straight += targets
+                .chunks_exact(2)
+                .map(|t| t[0].hypot(t[1] - reach_m))
+                .sum::<f64>();
             let target = batch.target_m.clone();
             collision += collision_objective_masked(
                 &out.trajectory,
@@ -293,6 +306,7 @@ impl Trainer {
             smooth: smooth / n,
             collision: collision / batches.max(1) as f64,
             final_error_m: error / n,
+            straight_final_error_m: straight / n,
             samples,
         })
     }
