@@ -9,9 +9,9 @@ mkdir -p "$WORK/walks"
 cargo build --release -p lelan
 L=target/release/lelan
 scenes=(office entrance_hall home outside)
-# 96 walks, 60 frames 0.7 s apart: even seeds a robot (0.25–0.6 m, pinhole 75–100° or 30 %
+# 288 walks, 60 frames 0.7 s apart: even seeds a robot (0.25–0.6 m, pinhole 75–100° or 30 %
 # fisheye 170–200°), odd seeds a walking person (1.45–1.75 m, 8–25° down, pinhole 60–80°).
-for s in $(seq 0 95); do
+for s in $(seq 0 287); do
   if [ $((s % 2)) -eq 0 ]; then carrier=robot; else carrier=human; fi
   $L sim walk --seed "$s" --scene "${scenes[$((s % 4))]}" --carrier $carrier --frames 60 \
     --interval-s 0.7 --size 224 --out "$WORK/walks/w$s" > /dev/null

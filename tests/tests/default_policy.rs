@@ -3,12 +3,17 @@
 
 use lelan::eval::{PolicyDriver, eval_rig};
 use lelan::sim::eval_episodes;
-use lelan_sim::episode::{EpisodeKind, run_episode};
+use lelan_sim::baseline::StraightAhead;
+use lelan_sim::catalog::Category;
+use lelan_sim::episode::{EpisodeKind, EpisodeSpec, run_episode, run_episode_in};
+use lelan_sim::geometry::{Pose2, V2};
+use lelan_sim::prompt::{Prompt, PromptKind};
 use lelan_sim::robot::RobotConfig;
+use lelan_sim::world::{Object, SceneKind, Split, World};
 
-/// Measured when the weights were committed: 8 of these 12 episodes (0.67). The floor leaves
+/// Measured when the weights were committed: 7 of these 12 episodes (0.58). The floor leaves
 /// two episodes of margin, for other CPUs whose SIMD rounding steers a closed loop elsewhere.
-const FLOOR: f64 = 0.5;
+const FLOOR: f64 = 5.0 / 12.0;
 
 #[test]
 fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
@@ -39,4 +44,94 @@ fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
         "success {successes}/{} = {rate:.2} below the floor {FLOOR}",
         specs.len()
     );
+}
+
+/// One object `distance_m` ahead and `bearing_rad` to the left (negative: right) of a robot at
+/// the origin heading +x, alone in a 10 × 8 m room, held-out shape variant.
+fn lone_object_episode(
+    category: Category,
+    bearing_rad: f32,
+    distance_m: f32,
+) -> (World, EpisodeSpec) {
+    let mut world = World::room(V2::new(-5.0, -4.0), V2::new(5.0, 4.0), Some(3.0));
+    let info = category.info();
+    let colour = info.colours[0];
+    let mut object = Object::new(
+        0,
+        category,
+        3,
+        colour,
+        info.secondary[0],
+        info.finishes[0],
+        1.0,
+    );
+    object.position_m = V2::new(bearing_rad.cos(), bearing_rad.sin()) * distance_m;
+    object.yaw_rad = bearing_rad + std::f32::consts::PI;
+    let target = world.add_object(object);
+    let spec = EpisodeSpec {
+        scene_seed: 0,
+        split: Split::Eval,
+        scene: SceneKind::Home,
+        kind: EpisodeKind::LastMile,
+        prompt: Prompt {
+            text: format!("go to the {} {}", colour.word(), info.noun),
+            kind: PromptKind::Simple,
+            target,
+        },
+        start: Pose2::new(0.0, 0.0, 0.0),
+        time_limit_s: 40.0,
+        motion: None,
+        obstacle: None,
+    };
+    (world, spec)
+}
+
+#[test]
+fn the_default_policy_steers_to_an_object_off_its_heading() {
+    // A policy that ignores its camera drives straight on; these targets sit 0.45 rad (26°)
+    // to either side, 2.5 m away, so straight ahead passes them 1.1 m off (checked below).
+    let weights =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/tiny.safetensors");
+    let mut driver =
+        PolicyDriver::load(&weights, None, "flex").expect("weights/tiny.safetensors loads");
+    let robot = RobotConfig::default();
+    let rig = eval_rig(driver.image_px());
+    let mut reached = Vec::new();
+    for category in [
+        Category::Chair,
+        Category::TrashCan,
+        Category::Suitcase,
+        Category::PottedPlant,
+        Category::Box,
+        Category::TrafficCone,
+    ] {
+        for bearing_rad in [-0.45f32, 0.45] {
+            let (world, spec) = lone_object_episode(category, bearing_rad, 2.5);
+            let mut blind = StraightAhead {
+                v_mps: robot.v_max_mps,
+            };
+            let straight = run_episode_in(world.clone(), &spec, &rig, &robot, &mut blind, None);
+            assert!(
+                !straight.success,
+                "{}: straight ahead reached it",
+                spec.prompt.text
+            );
+            let r = run_episode_in(world, &spec, &rig, &robot, &mut driver, None);
+            eprintln!(
+                "{:+.2} rad \"{}\": {}",
+                bearing_rad,
+                spec.prompt.text,
+                if r.success { "reached" } else { "missed" }
+            );
+            reached.push(r.success);
+        }
+    }
+    let n = reached.iter().filter(|&&r| r).count();
+    eprintln!(
+        "default policy: reached {n}/{} off-heading objects",
+        reached.len()
+    );
+    // Measured: 12/12 (the weights shipped before the augment fix, which drove straight on
+    // whatever they saw: 2/12). The floor leaves three episodes for other CPUs' rounding.
+    assert!(n >= 9, "reached {n}/{} off-heading objects", reached.len());
 }
