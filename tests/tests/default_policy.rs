@@ -8,6 +8,7 @@ use lelan_sim::catalog::Category;
 use lelan_sim::episode::{EpisodeKind, EpisodeSpec, run_episode, run_episode_in};
 use lelan_sim::geometry::{Pose2, V2};
 use lelan_sim::prompt::{Prompt, PromptKind};
+use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::{Object, SceneKind, Split, World};
 
@@ -15,14 +16,19 @@ use lelan_sim::world::{Object, SceneKind, Split, World};
 /// two episodes of margin, for other CPUs whose SIMD rounding steers a closed loop elsewhere.
 const FLOOR: f64 = 5.0 / 12.0;
 
-#[test]
-fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
+/// The shipped weights, the default robot and the evaluation camera.
+fn shipped_policy() -> (PolicyDriver, RobotConfig, CameraRig) {
     let weights =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/tiny.safetensors");
-    let mut driver =
+    let driver =
         PolicyDriver::load(&weights, None, "flex").expect("weights/tiny.safetensors loads");
-    let robot = RobotConfig::default();
     let rig = eval_rig(driver.image_px());
+    (driver, RobotConfig::default(), rig)
+}
+
+#[test]
+fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
+    let (mut driver, robot, rig) = shipped_policy();
     // Seed 0 of the held-out worlds, static last-mile episodes (12 of them: 4 scene kinds × 3
     // prompt kinds).
     let specs: Vec<_> = eval_episodes(1, &rig, &robot)
@@ -90,12 +96,7 @@ fn lone_object_episode(
 fn the_default_policy_steers_to_an_object_off_its_heading() {
     // A policy that ignores its camera drives straight on; these targets sit 0.45 rad (26°)
     // to either side, 2.5 m away, so straight ahead passes them 1.1 m off (checked below).
-    let weights =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/tiny.safetensors");
-    let mut driver =
-        PolicyDriver::load(&weights, None, "flex").expect("weights/tiny.safetensors loads");
-    let robot = RobotConfig::default();
-    let rig = eval_rig(driver.image_px());
+    let (mut driver, robot, rig) = shipped_policy();
     let mut reached = Vec::new();
     for category in [
         Category::Chair,

@@ -287,31 +287,26 @@ fn straight_ahead_wins_only_the_target_in_its_lane() {
     // A 0.5 m cube centred 2 m ahead: its near face is at 1.75 m, so the body is within the
     // 0.2 m success radius at x = 1.75 − 0.18 − 0.2 = 1.37 m, after 4.567 s, in the tick
     // that ends at 4.6 s.
-    let mut world = room();
-    let target = cube(&mut world, V2::new(2.0, 0.0), 0.5);
-    let r = run_episode_in(
-        world,
-        &spec(target, Pose2::new(0.0, 0.0, 0.0), 20.0),
-        &rig,
-        &robot,
-        &mut blind,
-        None,
-    );
+    let mut drive_to_cube_at = |centre: V2| {
+        let mut world = room();
+        let target = cube(&mut world, centre, 0.5);
+        let start = Pose2::new(0.0, 0.0, 0.0);
+        run_episode_in(
+            world,
+            &spec(target, start, 20.0),
+            &rig,
+            &robot,
+            &mut blind,
+            None,
+        )
+    };
+    let r = drive_to_cube_at(V2::new(2.0, 0.0));
     assert!(r.success, "{:?}", r.collision);
     let t = r.time_to_goal_s.expect("reached");
     assert!((t - 4.6).abs() < 1e-4, "reached at {t} s");
     // The same cube 0.8 m to the left: the lane (|y| ≤ 0.18 + 0.2 of the face at y = 0.55)
     // misses it, and the robot drives on into the east wall, (5 − 0.18) / 0.3 = 16.07 s.
-    let mut world = room();
-    let target = cube(&mut world, V2::new(2.0, 0.8), 0.5);
-    let r = run_episode_in(
-        world,
-        &spec(target, Pose2::new(0.0, 0.0, 0.0), 20.0),
-        &rig,
-        &robot,
-        &mut blind,
-        None,
-    );
+    let r = drive_to_cube_at(V2::new(2.0, 0.8));
     assert!(!r.success);
     assert_eq!(r.collision, Some(Contact::Structure));
     assert!(
