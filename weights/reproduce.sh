@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rebuilds weights/tiny.safetensors the way it was made: film action-free walks in training
 # worlds, label them with `lelan label`, pre-train tiny() without J_col, fine-tune with J_col,
-# evaluate on held-out worlds. About an hour on a 2-core CPU. Usage: weights/reproduce.sh [WORK]
+# evaluate on held-out worlds. About 50 minutes on a 2-core CPU. Usage: weights/reproduce.sh [WORK]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-runs/default}

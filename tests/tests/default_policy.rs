@@ -10,7 +10,7 @@ use lelan_sim::geometry::{Pose2, V2};
 use lelan_sim::prompt::{Prompt, PromptKind};
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
-use lelan_sim::world::{Object, SceneKind, Split, World};
+use lelan_sim::world::{HELD_OUT_VARIANT, Object, SceneKind, Split, World};
 
 /// Measured when the weights were committed: 7 of these 12 episodes (0.58). The floor leaves
 /// two episodes of margin, for other CPUs whose SIMD rounding steers a closed loop elsewhere.
@@ -65,7 +65,7 @@ fn lone_object_episode(
     let mut object = Object::new(
         0,
         category,
-        3,
+        HELD_OUT_VARIANT,
         colour,
         info.secondary[0],
         info.finishes[0],

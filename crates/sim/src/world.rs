@@ -872,6 +872,10 @@ fn segments_cross(a: V2, b: V2, c: V2, d: V2) -> bool {
     d1 * d2 < 0.0 && d3 * d4 < 0.0
 }
 
+/// The shape variant evaluation worlds use for every category; training worlds draw from the
+/// variants below it, so held-out episodes show shapes no training walk did.
+pub const HELD_OUT_VARIANT: u8 = 3;
+
 /// A random instance of `category` whose colour differs from those already present most of
 /// the time (a same-colour duplicate is kept a fifth of the time: relation prompts need it).
 fn random_object(
@@ -905,8 +909,8 @@ fn random_object(
     }
     let finish = pick(rng, info.finishes);
     let variant = match split {
-        Split::Train => rng.below(3) as u8,
-        Split::Eval => 3,
+        Split::Train => rng.below(HELD_OUT_VARIANT as usize) as u8,
+        Split::Eval => HELD_OUT_VARIANT,
     };
     let scale = uniform(rng, 0.85, 1.2);
     Object::new(
