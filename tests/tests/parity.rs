@@ -48,36 +48,45 @@ fn check_variant(variant: &str, config: LelanConfig) {
 
     let inputs = read_fixture(&format!("{variant}_inputs.safetensors"));
     let expected = read_fixture(&format!("{variant}_expected.safetensors"));
-    let out = policy.forward(PolicyInput {
-        image: to_device(&inputs["current_image"], &device),
-        text: to_device(&inputs["text_feature"], &device),
-        history: inputs.get("history_images").map(|h| to_device(h, &device)),
+    let image = to_device::<4>(&inputs["current_image"], &device);
+    let text = to_device::<2>(&inputs["text_feature"], &device);
+    let history = inputs.get("history_images").map(|h| to_device(h, &device));
+    let modules = policy.forward(PolicyInput {
+        image: image.clone(),
+        text: text.clone(),
+        history: history.clone(),
     });
-    let target = to_device::<2>(&inputs["target_pose"], &device);
-    let teacher = to_device::<3>(&inputs["teacher_traj"], &device);
-    let j_pose = pose_objective(&out.trajectory, target.clone());
-    let j_smooth = smooth_objective(out.v_mps.clone(), out.w_radps.clone());
-    let j_col = collision_objective(&out.trajectory, target, teacher);
+    // The runtime's CPU path: the FiLM network with prepared weights and host-lowered convs.
+    let prepared = policy.film.prepare().expect("FiLM network prepares");
+    let features = prepared.forward(image, text);
+    let cpu_path = policy.forward_from_film(features, history);
+    for (path, out) in [("modules", modules), ("prepared", cpu_path)] {
+        let target = to_device::<2>(&inputs["target_pose"], &device);
+        let teacher = to_device::<3>(&inputs["teacher_traj"], &device);
+        let j_pose = pose_objective(&out.trajectory, target.clone());
+        let j_smooth = smooth_objective(out.v_mps.clone(), out.w_radps.clone());
+        let j_col = collision_objective(&out.trajectory, target, teacher);
 
-    let checks: Vec<(&str, Vec<f64>)> = vec![
-        ("film_features", values(out.film_features)),
-        ("policy_embedding", values(out.embedding)),
-        ("linear_vel", values(out.v_mps)),
-        ("angular_vel", values(out.w_radps)),
-        ("px", values(out.trajectory.x_m)),
-        ("pz", values(out.trajectory.z_m)),
-        ("j_pose", values(j_pose)),
-        ("j_smooth", values(j_smooth)),
-        ("j_col", values(j_col)),
-    ];
-    for (name, actual) in checks {
-        let reference = &expected[name].data;
-        let err = relative_error(&actual, reference);
-        eprintln!("{variant} {name}: relative error {err:.2e}");
-        assert!(
-            err < TOLERANCE,
-            "{variant} {name}: relative error {err:e} ≥ {TOLERANCE:e}"
-        );
+        let checks: Vec<(&str, Vec<f64>)> = vec![
+            ("film_features", values(out.film_features)),
+            ("policy_embedding", values(out.embedding)),
+            ("linear_vel", values(out.v_mps)),
+            ("angular_vel", values(out.w_radps)),
+            ("px", values(out.trajectory.x_m)),
+            ("pz", values(out.trajectory.z_m)),
+            ("j_pose", values(j_pose)),
+            ("j_smooth", values(j_smooth)),
+            ("j_col", values(j_col)),
+        ];
+        for (name, actual) in checks {
+            let reference = &expected[name].data;
+            let err = relative_error(&actual, reference);
+            eprintln!("{variant} {path} {name}: relative error {err:.2e}");
+            assert!(
+                err < TOLERANCE,
+                "{variant} {path} {name}: relative error {err:e} ≥ {TOLERANCE:e}"
+            );
+        }
     }
     let _ = std::fs::remove_dir_all(dir);
 }

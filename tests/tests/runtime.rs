@@ -58,6 +58,40 @@ fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
     assert_eq!(action.z_m, as_f32(out.trajectory.z_m));
     assert_eq!(action.v_mps.len(), 24);
 
+    // The CPU path (prepared FiLM network): the same action within 1e-5.
+    let prepared = Policy::load(&path, None, &device)
+        .expect("load")
+        .prepare_for_cpu()
+        .expect("prepares");
+    assert!(prepared.is_prepared_for_cpu() && !policy.is_prepared_for_cpu());
+    let fast = prepared
+        .act(
+            &Observation {
+                current: ImageRef::new(rgb.as_raw(), 160, 120, PixelLayout::Rgb8).expect("rgb"),
+                history: None,
+            },
+            prompt,
+        )
+        .expect("act");
+    let relative = |a: &[f32], b: &[f32]| {
+        let d: f64 = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+            .sum();
+        let t: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+        (d / t).sqrt()
+    };
+    for (name, a, b) in [
+        ("v", &fast.v_mps, &action.v_mps),
+        ("ω", &fast.w_radps, &action.w_radps),
+        ("x", &fast.x_m, &action.x_m),
+        ("z", &fast.z_m, &action.z_m),
+    ] {
+        let e = relative(a, b);
+        assert!(e < 1e-5, "prepared path {name}: relative error {e:e}");
+    }
+
     // The same picture as BGR bytes, declared as BGR: the same action.
     let bgr: Vec<u8> = rgb
         .as_raw()

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use lelan_infer::image::read_image;
-use lelan_infer::{Controller, ControllerConfig, Policy};
+use lelan_infer::{Controller, ControllerConfig};
 
 /// Arguments of `lelan act`.
 #[derive(clap::Args, Debug)]
@@ -59,8 +59,7 @@ pub fn project_floor(
 
 /// Runs the command.
 pub fn run(args: ActArgs) -> anyhow::Result<()> {
-    let device = crate::backend::device(&args.backend)?;
-    let policy = Policy::load(&args.weights, args.clip.as_deref(), &device)?;
+    let policy = crate::backend::load_policy(&args.weights, args.clip.as_deref(), &args.backend)?;
     let current = read_image(&args.image)?;
     let history = args.history.as_deref().map(read_image).transpose()?;
     let action = policy.act_rgb(&current, history.as_ref(), &args.prompt)?;

@@ -32,6 +32,30 @@ pub fn device(name: &str) -> anyhow::Result<Device> {
     }
 }
 
+/// Whether a backend computes on the host CPU, where policies take their prepared FiLM path
+/// (`lelan_infer::Policy::prepare_for_cpu`).
+pub fn is_cpu(name: &str) -> bool {
+    matches!(name, "flex" | "ndarray")
+}
+
+/// Loads a policy file for a backend by name: on a CPU backend with its FiLM network prepared
+/// for the host (same outputs within 1e-5, 1.3–1.7× faster; README "Speed").
+pub fn load_policy(
+    weights: &std::path::Path,
+    clip: Option<&std::path::Path>,
+    backend: &str,
+) -> anyhow::Result<lelan_infer::Policy> {
+    use anyhow::Context;
+    let device = device(backend)?;
+    let policy = lelan_infer::Policy::load(weights, clip, &device)
+        .with_context(|| format!("loading {}", weights.display()))?;
+    Ok(if is_cpu(backend) {
+        policy.prepare_for_cpu()?
+    } else {
+        policy
+    })
+}
+
 /// `n` devices of a backend for data-parallel training: `n` flex (or ndarray) CPU workers, or
 /// wgpu's discrete GPUs `0..n`. Autodiff devices.
 pub fn devices(name: &str, n: usize) -> anyhow::Result<Vec<Device>> {

@@ -134,6 +134,11 @@ fn act(args: &BenchArgs) -> anyhow::Result<()> {
                 device.clone(),
             );
             let policy = Policy::from_parts(config.clone(), config.init(&device), text, &device)?;
+            let policy = if crate::backend::is_cpu(backend) {
+                policy.prepare_for_cpu()?
+            } else {
+                policy
+            };
             let history = config.history.is_some().then(|| frame.clone());
             let mut controller = Controller::new(ControllerConfig::default());
             let (med, min) = median_ms(args.runs, args.warmup.max(1), &device, || {
@@ -145,8 +150,13 @@ fn act(args: &BenchArgs) -> anyhow::Result<()> {
                 }
             });
             println!(
-                "act {name:<12} on {backend}: {med:>8.2} ms per call (median of {}; min {min:.2}), 640×480 PNG in, prompt cached",
-                args.runs
+                "act {name:<12} on {backend}: {med:>8.2} ms per call (median of {}; min {min:.2}), 640×480 PNG in, prompt cached{}",
+                args.runs,
+                if policy.is_prepared_for_cpu() {
+                    ", prepared FiLM"
+                } else {
+                    ""
+                }
             );
         }
     }
@@ -204,6 +214,98 @@ fn median_ms(runs: usize, warmup: usize, device: &Device, mut f: impl FnMut()) -
         .collect();
     times.sort_by(f64::total_cmp);
     (times[times.len() / 2], times[0])
+}
+
+/// Median and minimum ms of each of `runs`, run in turn within every round (the order
+/// rotating), so that a shared machine's drift falls on all of them alike.
+fn interleaved<const N: usize>(
+    args: &BenchArgs,
+    device: &Device,
+    runs: [&dyn Fn(); N],
+) -> [(f64, f64); N] {
+    let mut times: [Vec<f64>; N] = std::array::from_fn(|_| Vec::new());
+    for round in 0..args.warmup + args.runs {
+        for k in 0..N {
+            let i = (k + round) % N;
+            let t = Instant::now();
+            runs[i]();
+            let _ = device.sync();
+            if round >= args.warmup {
+                times[i].push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    times.map(|mut t| {
+        t.sort_by(f64::total_cmp);
+        (t[t.len() / 2], t[0])
+    })
+}
+
+/// The prepared path's stages: median ms per frame of each kind of work, and GFLOP/s.
+fn prepared_stages(
+    prepared: &lelan_model::vision::PreparedFilm,
+    policy: &LelanPolicy,
+    config: &LelanConfig,
+    batch: usize,
+    args: &BenchArgs,
+    device: &Device,
+) {
+    let flops = forward_flops(config);
+    let x = input(config, batch, device);
+    let mut profiles = Vec::new();
+    for round in 0..args.warmup + args.runs {
+        let (_, p) = prepared.forward_profiled(x.image.clone(), x.text.clone());
+        if round >= args.warmup {
+            profiles.push(p);
+        }
+    }
+    let features = prepared.forward(x.image.clone(), x.text.clone());
+    let (rest, _) = median_ms(args.runs, args.warmup, device, || {
+        finish(
+            policy
+                .forward_from_film(features.clone(), x.history.clone())
+                .v_mps,
+        )
+    });
+    let median = |f: &dyn Fn(&lelan_model::vision::FilmProfile) -> f64| {
+        let mut v: Vec<f64> = profiles.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2] * 1e3 / batch as f64
+    };
+    println!(
+        "    prepared path, per frame: {:<22} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9}",
+        "stage", "rows ms", "matmul", "fused", "total", "GFLOP/s", "matmul GF"
+    );
+    type Pick = fn(&lelan_model::vision::FilmProfile) -> lelan_model::vision::StageTimes;
+    let rows: [(&str, f64, Pick); 3] = [
+        ("stem (3 convs)", flops.film_stem, |p| p.stem),
+        (
+            "residual (+ generator)",
+            flops.film_residual + flops.film_generator,
+            |p| p.residual,
+        ),
+        ("deep convs", flops.film_deep, |p| p.deep),
+    ];
+    for (name, f, pick) in rows {
+        let (r, m, u, t) = (
+            median(&|p| pick(p).rows_s),
+            median(&|p| pick(p).matmul_s),
+            median(&|p| pick(p).fused_s),
+            median(&|p| pick(p).total_s()),
+        );
+        println!(
+            "    {:<26} {name:<22} {r:>8.2} {m:>8.2} {u:>8.2} {t:>8.2} {:>9.1} {:>9.1}",
+            "",
+            f / (t * 1e6),
+            f / (m * 1e6)
+        );
+    }
+    println!(
+        "    {:<26} {:<22} {:>35.2} ms/frame (median)",
+        "",
+        "token, history, transformer, head",
+        rest / batch as f64
+    );
 }
 
 /// Forces a lazy backend to finish by reading one value back.
@@ -333,26 +435,49 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     for backend in &args.backend {
         let device = crate::backend::device(backend)?;
         let policy = config.init(&device);
+        let prepared = policy.film.prepare().map_err(anyhow::Error::msg)?;
         for &batch in &args.batch {
             let x = input(&config, batch, &device);
-            let (med, min) = median_ms(args.runs, args.warmup, &device, || {
-                finish(policy.forward(x.clone()).v_mps)
-            });
-            lelan_model::vision::force_stock_conv(true);
-            let (stock, _) = median_ms(args.runs, args.warmup, &device, || {
-                finish(policy.forward(x.clone()).v_mps)
-            });
-            lelan_model::vision::force_stock_conv(false);
-            println!(
-                "{backend:<8} batch {batch:>3}: {:>8.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s; burn's stock conv2d everywhere: {:.2} ms/frame ({:.2}x ours)",
-                med / batch as f64,
-                min / batch as f64,
-                flops * batch as f64 / (med * 1e6),
-                stock / batch as f64,
-                stock / med,
+            let [prep, routes, stock] = interleaved(
+                &args,
+                &device,
+                [
+                    &|| {
+                        let features = prepared.forward(x.image.clone(), x.text.clone());
+                        finish(policy.forward_from_film(features, x.history.clone()).v_mps)
+                    },
+                    &|| finish(policy.forward(x.clone()).v_mps),
+                    &|| {
+                        lelan_model::vision::force_stock_conv(true);
+                        finish(policy.forward(x.clone()).v_mps);
+                        lelan_model::vision::force_stock_conv(false);
+                    },
+                ],
             );
+            let per_frame = |ms: f64| ms / batch as f64;
+            let rate = |ms: f64| flops * batch as f64 / (ms * 1e6);
+            println!(
+                "{backend:<8} batch {batch:>3}: prepared FiLM (Policy::prepare_for_cpu) {:>7.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s",
+                per_frame(prep.0),
+                per_frame(prep.1),
+                rate(prep.0),
+            );
+            for (name, (med, min)) in [
+                ("modules, conv routes", routes),
+                ("modules, stock conv2d", stock),
+            ] {
+                println!(
+                    "{:<18} {name:<21} {:>7.2} ms/frame (min {:.2}), {:>6.1} GFLOP/s ({:.2}x prepared)",
+                    "",
+                    per_frame(med),
+                    per_frame(min),
+                    rate(med),
+                    med / prep.0,
+                );
+            }
             if args.stages {
                 stages(&policy, &config, batch, &args, &device);
+                prepared_stages(&prepared, &policy, &config, batch, &args, &device);
             }
         }
     }
@@ -395,15 +520,17 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
         config.name, args.runs
     );
     println!(
-        "{:<30} {:>7} {:>7} {:>9} {:>9} {:>6} {:>8} {:>7} {:>7} {:>6}",
+        "{:<30} {:>7} {:>7} {:>9} {:>9} {:>6} {:>9} {:>6} {:>8} {:>7} {:>7} {:>6}",
         "layer",
         "MMAC",
         "route",
         "stock ms",
-        "ours ms",
+        "routes ms",
+        "ratio",
+        "prep ms",
         "ratio",
         "gemm ms",
-        "ours GF",
+        "prep GF",
         "gemm GF",
         "share"
     );
@@ -427,6 +554,21 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
             let (ours, _) = median_ms(args.runs, args.warmup, &device, || {
                 finish(conv2d_lowered(&conv, x.clone()))
             });
+            let prepared =
+                lelan_model::vision::PreparedConv::new(&conv).map_err(anyhow::Error::msg)?;
+            let hwc: Vec<f32> = {
+                let chw = x
+                    .clone()
+                    .into_data()
+                    .try_into_vec_as::<f32>()
+                    .unwrap_or_default();
+                let n = side * side;
+                (0..n * ci).map(|i| chw[(i % ci) * n + i / ci]).collect()
+            };
+            let buffers = lelan_model::vision::Scratch::default();
+            let (prep, _) = median_ms(args.runs, args.warmup, &device, || {
+                let _ = prepared.forward(&hwc, [*side, *side], &buffers);
+            });
             let random = |shape: [usize; 2]| {
                 Tensor::<2>::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), &device)
             };
@@ -436,18 +578,19 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
             });
             let rate = |ms: f64| 2.0 * macs / (ms * 1e6);
             println!(
-                "{name:<30} {:>7.1} {:>7} {stock:>9.3} {ours:>9.3} {:>6.2} {gemm:>8.3} {:>7.1} {:>7.1} {:>6.2}",
+                "{name:<30} {:>7.1} {:>7} {stock:>9.3} {ours:>9.3} {:>6.2} {prep:>9.3} {:>6.2} {gemm:>8.3} {:>7.1} {:>7.1} {:>6.2}",
                 macs / 1e6,
                 format!("{:?}", route(&conv, &x)).to_lowercase(),
                 stock / ours,
-                rate(ours),
+                stock / prep,
+                rate(prep),
                 rate(gemm),
-                gemm / ours,
+                gemm / prep,
             );
         }
     }
     println!(
-        "ratio = stock / ours (above 1: ours is faster); share = gemm / ours (1 = the layer runs at the gemm's own rate)"
+        "routes: the modules' conv routes (conv2d_lowered); prep: PreparedConv (channels-last rows × weight, no bias); ratio = stock / that (above 1: faster than stock); share = gemm / prep (1 = the layer runs at the gemm's own rate on its W × cols shape)"
     );
     Ok(())
 }

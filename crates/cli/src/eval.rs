@@ -35,9 +35,7 @@ pub struct PolicyDriver {
 impl PolicyDriver {
     /// Loads `weights` (native bundle, or official with `clip`).
     pub fn load(weights: &Path, clip: Option<&Path>, backend: &str) -> anyhow::Result<Self> {
-        let device = crate::backend::device(backend)?;
-        let policy = Policy::load(weights, clip, &device)
-            .with_context(|| format!("loading {}", weights.display()))?;
+        let policy = crate::backend::load_policy(weights, clip, backend)?;
         Ok(Self {
             policy,
             control: RateController::new(ControllerConfig::default()),

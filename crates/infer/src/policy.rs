@@ -7,10 +7,11 @@ use image::{ImageBuffer, Rgb};
 use lelan_model::text::{
     ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
 };
+use lelan_model::vision::PreparedFilm;
 use lelan_model::weights::{
     Naming, apply, is_pth, native_config, native_text, read_file, read_pth,
 };
-use lelan_model::{LelanConfig, LelanPolicy, PolicyInput};
+use lelan_model::{LelanConfig, LelanPolicy};
 
 use crate::controller::Prediction;
 use crate::error::InferError;
@@ -69,6 +70,8 @@ impl Action {
 pub struct Policy {
     config: LelanConfig,
     network: LelanPolicy,
+    /// The FiLM network with host-lowered convolutions, when prepared for a CPU device.
+    prepared_film: Option<PreparedFilm>,
     text: PromptEncoder,
     device: Device,
 }
@@ -161,9 +164,29 @@ impl Policy {
         Ok(Self {
             config,
             network,
+            prepared_film: None,
             text,
             device: device.clone(),
         })
+    }
+
+    /// Runs the FiLM network through its prepared CPU path from now on
+    /// ([`lelan_model::vision::PreparedFilm`]: weights laid out once, one matrix product per
+    /// convolution, GroupNorm/ReLU/FiLM fused; same outputs within 1e-5 relative). For CPU
+    /// devices (flex, ndarray) only: its activations live on the host between layers.
+    pub fn prepare_for_cpu(mut self) -> Result<Self, InferError> {
+        let prepared = self
+            .network
+            .film
+            .prepare()
+            .map_err(|reason| InferError::Prepare { reason })?;
+        self.prepared_film = Some(prepared);
+        Ok(self)
+    }
+
+    /// Whether [`Policy::prepare_for_cpu`] is in effect.
+    pub fn is_prepared_for_cpu(&self) -> bool {
+        self.prepared_film.is_some()
     }
 
     /// The policy's config.
@@ -204,11 +227,11 @@ impl Policy {
                 Some(Tensor::cat(frames, 1))
             }
         };
-        let out = self.network.forward(PolicyInput {
-            image,
-            text: encoded.feature,
-            history,
-        });
+        let film_features = match &self.prepared_film {
+            Some(film) => film.forward(image, encoded.feature),
+            None => self.network.film.forward(image, encoded.feature),
+        };
+        let out = self.network.forward_from_film(film_features, history);
         let host = |t: Tensor<2>| t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
         Ok(Action {
             v_mps: host(out.v_mps),

@@ -130,18 +130,30 @@ impl LelanPolicy {
     /// Runs the policy. Panics on shape mismatches with the offending shapes in the message
     /// (the runtime checks user input before it gets here).
     pub fn forward(&self, input: PolicyInput) -> PolicyOutput {
-        let [batch, _, h, w] = input.image.dims();
+        let [_, _, h, w] = input.image.dims();
         assert!(
             h == self.image_size_px && w == self.image_size_px,
             "current image is {h}×{w}, the policy expects {0}×{0}",
             self.image_size_px
         );
         let film_features = self.film.forward(input.image, input.text);
+        self.forward_from_film(film_features, input.history)
+    }
+
+    /// [`LelanPolicy::forward`] after the FiLM network: `film_features` `[batch, feature_dim]`
+    /// (from [`FilmNetwork::forward`] or a [`crate::vision::PreparedFilm`]) and the history
+    /// stack. Panics on shape mismatches as `forward` does.
+    pub fn forward_from_film(
+        &self,
+        film_features: Tensor<2>,
+        history: Option<Tensor<4>>,
+    ) -> PolicyOutput {
+        let [batch, _] = film_features.dims();
         let film_token = self
             .film_projection
             .forward(film_features.clone())
             .unsqueeze_dim(1);
-        let tokens = match (&self.history, input.history) {
+        let tokens = match (&self.history, history) {
             (Some(history), Some(frames)) => {
                 Tensor::cat(vec![history.forward(frames), film_token], 1)
             }

@@ -6,6 +6,7 @@ mod efficientnet;
 mod film;
 mod group_norm;
 mod lowering;
+mod prepared;
 
 pub use conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
 pub use efficientnet::{EfficientNet, EfficientNetConfig, MbConv, MbConvConfig, SamePadding};
@@ -14,4 +15,7 @@ pub use group_norm::{GroupNorm, GroupNormConfig};
 pub use lowering::{
     CONCAT_TAPS_BELOW_CHANNELS, MATMUL_CONV_MAX_SIDE, Route, conv_as_matmul, conv2d_lowered,
     conv2d_taps, force_stock_conv, route,
+};
+pub use prepared::{
+    FilmProfile, PreparedConv, PreparedFilm, PreparedNorm, Scratch, StageTimes, im2row,
 };

@@ -1,0 +1,832 @@
+//! The FiLM network for inference on a CPU device, with its weights prepared once.
+//!
+//! burn 0.22's flex conv re-lays out the whole weight, copies the input to NHWC and scatters
+//! the output on every call, on one thread; its `GroupNorm` is about eight separate passes
+//! (`../shared/reference/burn-cpu-speed.md` §3–4). Composing tensor ops could not get under
+//! that (`lowering.rs`). Here activations stay on the host between layers, channels last
+//! (`[h·w, C]`), and every convolution is one matrix product on the device,
+//! `rows[h_o·w_o, k²·c_in] × W[k²·c_in, c_out]`, with the OIHW weight permuted to that matrix
+//! once, at [`FilmNetwork::prepare`]. The row matrix is built on the host in parallel, one
+//! contiguous run of `c_in` values per tap, into a buffer kept for the next call; in this
+//! orientation burn's gemm runs the FiLM shapes 1.1–1.6× faster than `W × cols`
+//! (`lelan bench`). The cheap passes after each product are fused into host loops that read
+//! and write each activation as few times as they can:
+//!
+//! * stem and deep blocks: bias + ReLU + GroupNorm sums, the variance, then the normalisation;
+//! * residual blocks: the 1×1 conv over `[x, coord_x, coord_y]` is `x × W_x` plus a bias map
+//!   holding the coordinate terms (built once per map size), + ReLU; after the 3×3 conv,
+//!   bias + GroupNorm + FiLM scale/shift + ReLU + residual add in one normalising pass.
+//!
+//! GroupNorm statistics are summed in f32 over one group's channels of one position (16
+//! values in the official shapes) and in f64 over positions, the variance around the mean in a
+//! second pass. Inference only: nothing here records a gradient (training runs the modules).
+//! It needs the matrix product on a CPU device (flex, ndarray). Batch samples run one after
+//! another.
+
+use burn::nn::conv::Conv2d;
+use burn::nn::{Linear, PaddingConfig2d};
+use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use super::conv_block::ConvReluNorm;
+use super::film::FilmNetwork;
+use super::group_norm::GroupNorm;
+
+/// A convolution with its OIHW weight held as the `[c_in·k², c_out]` matrix (rows ordered
+/// `(c, i, j)`, PyTorch's) on the device.
+#[derive(Debug, Clone)]
+pub struct PreparedConv {
+    weight: Tensor<2>,
+    bias: Vec<f32>,
+    c_in: usize,
+    c_out: usize,
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+}
+
+/// A GroupNorm's per-channel affine map and grouping, on the host.
+#[derive(Debug, Clone)]
+pub struct PreparedNorm {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+    groups: usize,
+    epsilon: f64,
+}
+
+#[derive(Debug, Clone)]
+struct PreparedBlock {
+    conv: PreparedConv,
+    norm: PreparedNorm,
+}
+
+#[derive(Debug)]
+struct PreparedResidual {
+    /// The 1×1 conv's weight rows for the features only (`[C, C]`).
+    conv1: PreparedConv,
+    /// Its weights of `coord_x` and `coord_y`, per output channel.
+    conv1_coords: [Vec<f32>; 2],
+    conv2: PreparedConv,
+    norm2: PreparedNorm,
+    /// The 1×1 conv's bias plus its coordinate terms `[h·w, C]`, for the last map size.
+    bias_map: Mutex<Option<([usize; 2], Vec<f32>)>>,
+}
+
+/// Row matrices kept between calls, by geometry `(c_in, h, w, k, s, p)`. A matrix is only ever
+/// refilled by the same geometry, so the zeros of its padding stay zero and are written once;
+/// reusing them saves a zero-fill and fresh pages of up to 14 MB per convolution.
+#[derive(Debug, Default)]
+pub struct Scratch(Mutex<Vec<([usize; 6], TensorData)>>);
+
+impl Scratch {
+    fn take(&self, key: [usize; 6]) -> Option<TensorData> {
+        let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let i = kept.iter().position(|(k, _)| *k == key)?;
+        Some(kept.swap_remove(i).1)
+    }
+
+    fn put(&self, key: [usize; 6], data: TensorData) {
+        self.0
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push((key, data));
+    }
+}
+
+/// Seconds of one stage of [`PreparedFilm::forward_profiled`], by kind of work.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageTimes {
+    /// Building row matrices (and the layout changes at the ends), on the host.
+    pub rows_s: f64,
+    /// The matrix products on the device.
+    pub matmul_s: f64,
+    /// The fused bias / ReLU / GroupNorm / FiLM / residual passes, on the host.
+    pub fused_s: f64,
+}
+
+impl StageTimes {
+    /// All of it.
+    pub fn total_s(&self) -> f64 {
+        self.rows_s + self.matmul_s + self.fused_s
+    }
+}
+
+/// Where [`PreparedFilm::forward_profiled`] spent its time, by stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FilmProfile {
+    /// The stride-2 stem (and the image's layout change).
+    pub stem: StageTimes,
+    /// The FiLM residual blocks (and the generator).
+    pub residual: StageTimes,
+    /// The stride-2 deep convs (and the channel-major flatten).
+    pub deep: StageTimes,
+}
+
+/// What a forward pass threads through its layers: the kept buffers and a stopwatch.
+struct Pass<'a> {
+    scratch: &'a Scratch,
+    times: StageTimes,
+    lap: Instant,
+}
+
+impl Pass<'_> {
+    /// Seconds since the last lap.
+    fn lap(&mut self) -> f64 {
+        let now = Instant::now();
+        let s = now.duration_since(self.lap).as_secs_f64();
+        self.lap = now;
+        s
+    }
+    fn rows(&mut self) {
+        self.times.rows_s += self.lap();
+    }
+    fn matmul(&mut self) {
+        self.times.matmul_s += self.lap();
+    }
+    fn fused(&mut self) {
+        self.times.fused_s += self.lap();
+    }
+}
+
+/// [`FilmNetwork`] with its weights prepared for [`PreparedFilm::forward`].
+#[derive(Debug)]
+pub struct PreparedFilm {
+    generator: Linear,
+    channels: usize,
+    stem: Vec<PreparedBlock>,
+    residual: Vec<PreparedResidual>,
+    deep: Vec<PreparedBlock>,
+    device: Device,
+    scratch: Scratch,
+}
+
+fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, String> {
+    t.into_data()
+        .try_into_vec_as::<f32>()
+        .map_err(|e| format!("reading weights to the host: {e:?}"))
+}
+
+/// The f32 values of host data (all data here is f32 by construction).
+fn values(data: &TensorData) -> &[f32] {
+    data.as_slice::<f32>().expect("host activations are f32")
+}
+
+fn values_mut(data: &mut TensorData) -> &mut [f32] {
+    data.as_mut_slice::<f32>()
+        .expect("host activations are f32")
+}
+
+/// Positions per parallel task of the per-position passes: fixed, so sums are taken in the
+/// same order on every run whatever the threads do.
+const ROWS_PER_TASK: usize = 64;
+
+impl PreparedConv {
+    /// Prepares `conv`: square kernel, equal strides, symmetric explicit padding, no dilation
+    /// or groups (every convolution of the FiLM network), else an error naming what differs.
+    pub fn new(conv: &Conv2d) -> Result<Self, String> {
+        let [c_out, c_in, kh, kw] = conv.weight.val().dims();
+        let padding = match conv.padding {
+            PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => t,
+            PaddingConfig2d::Valid => 0,
+            ref p => return Err(format!("padding {p:?} is not symmetric and explicit")),
+        };
+        if kh != kw || conv.stride[0] != conv.stride[1] || conv.stride[0] == 0 {
+            return Err(format!(
+                "kernel {kh}×{kw} with stride {:?}: only square kernels and equal strides",
+                conv.stride
+            ));
+        }
+        if conv.dilation != [1, 1] || conv.groups != 1 {
+            return Err(format!(
+                "dilation {:?}, groups {}: only dense undilated convolutions",
+                conv.dilation, conv.groups
+            ));
+        }
+        let bias = match &conv.bias {
+            Some(b) => host(b.val())?,
+            None => vec![0.0; c_out],
+        };
+        // OIHW → (c, i, j) × O, materialised once. The reduction keeps PyTorch's order over
+        // (c, i, j): with taps first, (i, j, c), the official fixture's features drift 2.5e-4
+        // from the float64 reference instead of 9e-5 (its 3×3 sums cancel ~35×).
+        let ihwo = host(conv.weight.val().permute([1, 2, 3, 0]))?;
+        Ok(Self::from_matrix(
+            ihwo,
+            bias,
+            [c_in, c_out, kh, conv.stride[0], padding],
+            &conv.weight.val().device(),
+        ))
+    }
+
+    /// From the `[c_in·k², c_out]` matrix (rows `(c, i, j)`) on the host.
+    fn from_matrix(
+        matrix: Vec<f32>,
+        bias: Vec<f32>,
+        [c_in, c_out, kernel, stride, padding]: [usize; 5],
+        device: &Device,
+    ) -> Self {
+        let weight = Tensor::<2>::from_data(
+            TensorData::new(matrix, [kernel * kernel * c_in, c_out]),
+            device,
+        );
+        Self {
+            weight,
+            bias,
+            c_in,
+            c_out,
+            kernel,
+            stride,
+            padding,
+        }
+    }
+
+    /// Output side for an input side.
+    pub fn output_side(&self, side: usize) -> usize {
+        (side + 2 * self.padding - self.kernel) / self.stride + 1
+    }
+
+    /// `x`: `[h·w, c_in]` (channels last) → `[h_o·w_o, c_out]` without the bias (host
+    /// data), with `(h_o, w_o)`; `buffers` keeps the row matrix for the next call.
+    pub fn forward(
+        &self,
+        x: &[f32],
+        [h, w]: [usize; 2],
+        buffers: &Scratch,
+    ) -> (TensorData, [usize; 2]) {
+        self.forward_with(x, [h, w], &mut Pass::new(buffers))
+    }
+
+    /// The bias, per output channel.
+    pub fn bias(&self) -> &[f32] {
+        &self.bias
+    }
+
+    fn forward_with(
+        &self,
+        x: &[f32],
+        [h, w]: [usize; 2],
+        pass: &mut Pass,
+    ) -> (TensorData, [usize; 2]) {
+        let (k, s, p) = (self.kernel, self.stride, self.padding);
+        let (ho, wo) = (self.output_side(h), self.output_side(w));
+        let key = [self.c_in, h, w, k, s, p];
+        let len = ho * wo * k * k * self.c_in;
+        let mut rows = pass
+            .scratch
+            .take(key)
+            .unwrap_or_else(|| TensorData::new(vec![0.0f32; len], [len]));
+        im2row_into(x, [h, w, self.c_in], k, s, p, values_mut(&mut rows));
+        pass.rows();
+        let (y, rows) = self.multiply(rows, ho * wo);
+        pass.matmul();
+        pass.scratch.put(key, rows);
+        (y, [ho, wo])
+    }
+
+    /// `rows × weight` for `rows` `[n, k²·c_in]` (any shape of that length): the product
+    /// `[n, c_out]`, and `rows` back for reuse.
+    fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
+        let (bytes, _, dtype) = rows.into_parts();
+        let rows = TensorData::from_bytes(bytes, [n, self.kernel.pow(2) * self.c_in], dtype);
+        let rows = Tensor::<2>::from_data(rows, &self.weight.device());
+        let y = rows.clone().matmul(self.weight.clone()).into_data();
+        (y, rows.into_data())
+    }
+}
+
+impl PreparedNorm {
+    fn new(norm: &GroupNorm) -> Result<Self, String> {
+        Ok(Self {
+            gamma: host(norm.gamma.val())?,
+            beta: host(norm.beta.val())?,
+            groups: norm.num_groups,
+            epsilon: norm.epsilon,
+        })
+    }
+
+    /// In place on `y` `[n, C]` (channels last), `v ← v + bias[c]` (then ReLU when `relu`),
+    /// and per channel the `(mean, γ/σ)` of the result's group.
+    fn add_bias_and_stats(&self, y: &mut [f32], bias: &[f32], relu: bool) -> (Vec<f32>, Vec<f32>) {
+        let c = self.gamma.len();
+        let per_group = c / self.groups;
+        // Values per group.
+        let n = (y.len() / c * per_group) as f64;
+        let sums = per_task_sums(y.par_chunks_mut(ROWS_PER_TASK * c).map(|rows| {
+            let mut acc = vec![0.0f64; self.groups];
+            for row in rows.chunks_mut(c) {
+                for ((a, vs), bs) in acc
+                    .iter_mut()
+                    .zip(row.chunks_mut(per_group))
+                    .zip(bias.chunks(per_group))
+                {
+                    let mut sum = 0.0f32;
+                    for (v, b) in vs.iter_mut().zip(bs) {
+                        *v = if relu { (*v + b).max(0.0) } else { *v + b };
+                        sum += *v;
+                    }
+                    *a += sum as f64;
+                }
+            }
+            acc
+        }));
+        let mean: Vec<f32> = sums.into_iter().map(|s| (s / n) as f32).collect();
+        let var = per_task_sums(y.par_chunks(ROWS_PER_TASK * c).map(|rows| {
+            let mut acc = vec![0.0f64; self.groups];
+            for row in rows.chunks(c) {
+                for ((a, vs), m) in acc.iter_mut().zip(row.chunks(per_group)).zip(&mean) {
+                    *a += vs.iter().map(|v| (v - m) * (v - m)).sum::<f32>() as f64;
+                }
+            }
+            acc
+        }));
+        let mean_c = (0..c).map(|ch| mean[ch / per_group]).collect();
+        let scale_c = (0..c)
+            .map(|ch| {
+                let inv_std = 1.0 / (var[ch / per_group] / n + self.epsilon).sqrt();
+                self.gamma[ch] * inv_std as f32
+            })
+            .collect();
+        (mean_c, scale_c)
+    }
+}
+
+/// The per-group sums of fixed tasks, added in task order (so every run sums alike).
+fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>) -> Vec<f64> {
+    let partial: Vec<Vec<f64>> = tasks.collect();
+    let groups = partial.first().map_or(0, Vec::len);
+    (0..groups)
+        .map(|g| partial.iter().map(|p| p[g]).sum())
+        .collect()
+}
+
+/// The row matrix of a convolution over a channels-last input `x` `[h·w, c]`: row
+/// `(oy, ox)` holds at `(c, i, j)` the input at `(s·oy + i − p, s·ox + j − p)` of channel `c`
+/// (0 outside). `[h_o·w_o, c·k²]`.
+pub fn im2row(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize) -> Vec<f32> {
+    let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+    let mut rows = vec![0.0f32; ho * wo * k * k * c];
+    im2row_into(x, [h, w, c], k, s, p, &mut rows);
+    rows
+}
+
+/// [`im2row`] into `rows`, writing only the taps inside the input: those outside must
+/// already hold zeros.
+fn im2row_into(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize, rows: &mut [f32]) {
+    assert_eq!(x.len(), h * w * c, "input is not [{h}·{w}, {c}]");
+    let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+    let width = k * k * c;
+    assert_eq!(rows.len(), ho * wo * width, "row matrix of the wrong size");
+    if k == 1 && s == 1 && p == 0 {
+        rows.copy_from_slice(x);
+        return;
+    }
+    // One task per output image row. Each position gathers its taps channels-last with
+    // contiguous copies into `taps` [k², c] (zeros outside the input), then writes its row
+    // transposed to (c, i, j) — contiguous writes, strided reads from an L1-sized buffer; the
+    // other way round (strided writes into the row) cost 1.5–2× more.
+    let kk = k * k;
+    rows.par_chunks_mut(wo * width).enumerate().for_each_init(
+        || vec![0.0f32; width],
+        |taps, (oy, out_rows)| {
+            for (ox, row) in out_rows.chunks_mut(width).enumerate() {
+                for i in 0..k {
+                    let y = oy * s + i;
+                    for j in 0..k {
+                        let xx = ox * s + j;
+                        let dst = &mut taps[(i * k + j) * c..][..c];
+                        if y < p || y - p >= h || xx < p || xx - p >= w {
+                            dst.fill(0.0);
+                        } else {
+                            dst.copy_from_slice(&x[((y - p) * w + xx - p) * c..][..c]);
+                        }
+                    }
+                }
+                match kk {
+                    9 => transpose_taps::<9>(taps, row, c),
+                    25 => transpose_taps::<25>(taps, row, c),
+                    _ => {
+                        for (ch, out) in row.chunks_exact_mut(kk).enumerate() {
+                            for (t, o) in out.iter_mut().enumerate() {
+                                *o = taps[t * c + ch];
+                            }
+                        }
+                    }
+                }
+            }
+        },
+    );
+}
+
+/// `taps` `[KK, c]` → `row` `[c, KK]`, with the tap count known to the compiler.
+fn transpose_taps<const KK: usize>(taps: &[f32], row: &mut [f32], c: usize) {
+    for (ch, out) in row.chunks_exact_mut(KK).enumerate() {
+        let out: &mut [f32; KK] = out.try_into().expect("chunks of KK");
+        for (t, o) in out.iter_mut().enumerate() {
+            *o = taps[t * c + ch];
+        }
+    }
+}
+
+/// In place on `[n, C]`: `+ bias`, ReLU, GroupNorm.
+fn bias_relu_group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm) {
+    let c = bias.len();
+    let (mean, scale) = norm.add_bias_and_stats(y, bias, true);
+    y.par_chunks_mut(ROWS_PER_TASK * c).for_each(|rows| {
+        for row in rows.chunks_mut(c) {
+            for (((v, m), a), b) in row.iter_mut().zip(&mean).zip(&scale).zip(&norm.beta) {
+                *v = (*v - m) * a + b;
+            }
+        }
+    });
+}
+
+impl PreparedBlock {
+    fn new(block: &ConvReluNorm) -> Result<Self, String> {
+        Ok(Self {
+            conv: PreparedConv::new(&block.conv)?,
+            norm: PreparedNorm::new(&block.norm)?,
+        })
+    }
+
+    fn forward(&self, x: &[f32], hw: [usize; 2], pass: &mut Pass) -> (TensorData, [usize; 2]) {
+        let (mut y, hw) = self.conv.forward_with(x, hw, pass);
+        bias_relu_group_norm(values_mut(&mut y), &self.conv.bias, &self.norm);
+        pass.fused();
+        (y, hw)
+    }
+}
+
+impl PreparedResidual {
+    fn new(block: &super::film::FilmResidualBlock) -> Result<Self, String> {
+        let [c, c2, _, _] = block.conv1.weight.val().dims();
+        if c2 != c + 2 {
+            return Err(format!(
+                "residual 1×1 conv takes {c2} channels, expected {c} + 2 coordinates"
+            ));
+        }
+        let w = host(block.conv1.weight.val().reshape([c, c + 2]))?;
+        let coords = |k: usize| (0..c).map(|o| w[o * (c + 2) + k]).collect();
+        let features = (0..c * c).map(|i| w[(i % c) * (c + 2) + i / c]).collect();
+        let bias = match &block.conv1.bias {
+            Some(b) => host(b.val())?,
+            None => vec![0.0; c],
+        };
+        let device = block.conv1.weight.val().device();
+        Ok(Self {
+            conv1: PreparedConv::from_matrix(features, bias, [c, c, 1, 1, 0], &device),
+            conv1_coords: [coords(c), coords(c + 1)],
+            conv2: PreparedConv::new(&block.conv2)?,
+            norm2: PreparedNorm::new(&block.norm2)?,
+            bias_map: Mutex::new(None),
+        })
+    }
+
+    /// `b1[o] + W1[o, coord_x]·coord_x[p] + W1[o, coord_y]·coord_y[p]`, `[h·w, C]`.
+    fn coordinate_bias(&self, [h, w]: [usize; 2]) -> Vec<f32> {
+        let c = self.conv1.c_out;
+        let coords = coordinate_rows(h, w);
+        let (cx, cy) = coords.split_at(h * w);
+        let mut map = Vec::with_capacity(h * w * c);
+        for (x, y) in cx.iter().zip(cy) {
+            for o in 0..c {
+                map.push(
+                    self.conv1.bias[o] + self.conv1_coords[0][o] * x + self.conv1_coords[1][o] * y,
+                );
+            }
+        }
+        map
+    }
+
+    /// `x`: `[h·w, C]` → same; `film`: scale and shift `[C]` each.
+    fn forward(
+        &self,
+        x: TensorData,
+        hw: [usize; 2],
+        film: [&[f32]; 2],
+        pass: &mut Pass,
+    ) -> TensorData {
+        let c = self.conv1.c_out;
+        let n = hw[0] * hw[1];
+        let mut cached = self.bias_map.lock().unwrap_or_else(|e| e.into_inner());
+        if cached.as_ref().is_none_or(|(size, _)| *size != hw) {
+            *cached = Some((hw, self.coordinate_bias(hw)));
+        }
+        let bias_map = &cached.as_ref().expect("just filled").1;
+        pass.fused();
+        let (mut identity, _) = self.conv1.multiply(x, n);
+        pass.matmul();
+        values_mut(&mut identity)
+            .par_chunks_mut(ROWS_PER_TASK * c)
+            .zip(bias_map.par_chunks(ROWS_PER_TASK * c))
+            .for_each(|(v, b)| {
+                for (v, b) in v.iter_mut().zip(b) {
+                    *v = (*v + b).max(0.0);
+                }
+            });
+        drop(cached);
+        let identity = values(&identity);
+        pass.fused();
+        let (mut y, _) = self.conv2.forward_with(identity, hw, pass);
+        let y_values = values_mut(&mut y);
+        let (mean, scale) = self
+            .norm2
+            .add_bias_and_stats(y_values, &self.conv2.bias, false);
+        // relu(((y − μ)·γ/σ + β)·scale + shift) + identity, per channel a·(y − μ) + b.
+        let [film_scale, film_shift] = film;
+        let a: Vec<f32> = (0..c).map(|o| scale[o] * film_scale[o]).collect();
+        let b: Vec<f32> = (0..c)
+            .map(|o| self.norm2.beta[o] * film_scale[o] + film_shift[o])
+            .collect();
+        y_values
+            .par_chunks_mut(ROWS_PER_TASK * c)
+            .zip(identity.par_chunks(ROWS_PER_TASK * c))
+            .for_each(|(rows, ids)| {
+                for (row, id) in rows.chunks_mut(c).zip(ids.chunks(c)) {
+                    for ((((v, i), m), a), b) in row.iter_mut().zip(id).zip(&mean).zip(&a).zip(&b) {
+                        *v = ((*v - m) * a + b).max(0.0) + i;
+                    }
+                }
+            });
+        pass.fused();
+        y
+    }
+}
+
+impl FilmNetwork {
+    /// This network with its weights prepared for fast inference on a CPU device (module
+    /// docs); errors name a layer that cannot be prepared.
+    pub fn prepare(&self) -> Result<PreparedFilm, String> {
+        let blocks = |bs: &[ConvReluNorm]| -> Result<Vec<PreparedBlock>, String> {
+            bs.iter().map(PreparedBlock::new).collect()
+        };
+        Ok(PreparedFilm {
+            generator: self.generator.clone(),
+            channels: self.channels,
+            stem: blocks(&self.stem)?,
+            residual: self
+                .residual
+                .iter()
+                .map(PreparedResidual::new)
+                .collect::<Result<_, _>>()?,
+            deep: blocks(&self.deep)?,
+            device: self.generator.weight.val().device(),
+            scratch: Scratch::default(),
+        })
+    }
+}
+
+/// Coordinate rows `[2, h·w]` (x then y), as [`super::film::coordinate_maps`] makes them.
+fn coordinate_rows(h: usize, w: usize) -> Vec<f32> {
+    let coords = |d: usize, i: usize| -> f32 {
+        if d == 1 {
+            -1.0
+        } else {
+            (-1.0 + i as f64 * 2.0 / (d - 1) as f64) as f32
+        }
+    };
+    let mut rows = Vec::with_capacity(2 * h * w);
+    rows.extend((0..h * w).map(|p| coords(w, p % w)));
+    rows.extend((0..h * w).map(|p| coords(h, p / w)));
+    rows
+}
+
+impl PreparedFilm {
+    /// As [`FilmNetwork::forward`]: `image` `[batch, 3, H, W]`, `text` `[batch, text_dim]` →
+    /// `[batch, feature_dim]` (channel-major, as the module flattens), on the network's device.
+    pub fn forward(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
+        self.forward_profiled(image, text).0
+    }
+
+    /// [`PreparedFilm::forward`], and where its time went (summed over the batch).
+    pub fn forward_profiled(&self, image: Tensor<4>, text: Tensor<2>) -> (Tensor<2>, FilmProfile) {
+        let [_, channels, _, _] = image.dims();
+        assert_eq!(
+            channels, 3,
+            "FiLM network takes RGB images, got {channels} channels"
+        );
+        // On a pool thread, so that the many short parallel loops below run where they are
+        // called instead of each being handed over from outside the pool.
+        rayon::scope(|_| self.forward_in_pool(image, text))
+    }
+
+    fn forward_in_pool(&self, image: Tensor<4>, text: Tensor<2>) -> (Tensor<2>, FilmProfile) {
+        let [batch, _, h, w] = image.dims();
+        let mut profile = FilmProfile::default();
+        let mut pass = Pass::new(&self.scratch);
+        // [batch, blocks·2·C]: per block, C scales then C shifts (FilmNetwork::film_parameters).
+        let film = self.generator.forward(text).into_data();
+        pass.matmul();
+        profile.residual = std::mem::take(&mut pass.times);
+        let pixels = image.into_data();
+        let (film, pixels) = (values(&film), values(&pixels));
+        let per_sample = self.residual.len() * 2 * self.channels;
+        let mut features = Vec::new();
+        for b in 0..batch {
+            let x = &pixels[b * 3 * h * w..][..3 * h * w];
+            let film = &film[b * per_sample..][..per_sample];
+            features.extend(self.sample(x, [h, w], film, &mut pass, &mut profile));
+        }
+        let dim = features.len() / batch.max(1);
+        let features = Tensor::from_data(TensorData::new(features, [batch, dim]), &self.device);
+        (features, profile)
+    }
+
+    /// One sample: `[3, h, w]` and its FiLM parameters `[blocks, 2, C]` → channel-major
+    /// features.
+    fn sample(
+        &self,
+        image: &[f32],
+        [h, w]: [usize; 2],
+        film: &[f32],
+        pass: &mut Pass,
+        profile: &mut FilmProfile,
+    ) -> Vec<f32> {
+        let add = |stage: &mut StageTimes, pass: &mut Pass| {
+            let t = std::mem::take(&mut pass.times);
+            stage.rows_s += t.rows_s;
+            stage.matmul_s += t.matmul_s;
+            stage.fused_s += t.fused_s;
+        };
+        let hwc: Vec<f32> = (0..h * w * 3)
+            .map(|i| image[(i % 3) * h * w + i / 3])
+            .collect();
+        let (mut x, mut hw) = (TensorData::new(hwc, [h * w * 3]), [h, w]);
+        pass.rows();
+        for block in &self.stem {
+            (x, hw) = block.forward(values(&x), hw, pass);
+        }
+        add(&mut profile.stem, pass);
+        let c = self.channels;
+        for (i, block) in self.residual.iter().enumerate() {
+            let p = &film[i * 2 * c..][..2 * c];
+            x = block.forward(x, hw, [&p[..c], &p[c..]], pass);
+        }
+        add(&mut profile.residual, pass);
+        for block in &self.deep {
+            (x, hw) = block.forward(values(&x), hw, pass);
+        }
+        // Channels last → channel-major.
+        let f = values(&x);
+        let n = hw[0] * hw[1];
+        let c = f.len() / n.max(1);
+        let features = (0..c * n).map(|i| f[(i % n) * c + i / n]).collect();
+        pass.rows();
+        add(&mut profile.deep, pass);
+        features
+    }
+}
+
+impl<'a> Pass<'a> {
+    fn new(scratch: &'a Scratch) -> Self {
+        Self {
+            scratch,
+            times: StageTimes::default(),
+            lap: Instant::now(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vision::FilmNetworkConfig;
+    use burn::tensor::Distribution;
+
+    fn relative(a: &[f32], b: &[f32]) -> f64 {
+        let (mut d, mut t) = (0.0f64, 0.0f64);
+        for (x, y) in a.iter().zip(b) {
+            d += (*x as f64 - *y as f64).powi(2);
+            t += (*y as f64).powi(2);
+        }
+        (d / t).sqrt()
+    }
+
+    #[test]
+    fn im2row_matches_burn_unfold_for_odd_sizes() {
+        let device = Device::flex();
+        for ([c, h, w], k, s, p) in [
+            ([3, 17, 12], 5, 2, 2),
+            ([4, 9, 14], 3, 2, 1),
+            ([2, 7, 5], 3, 1, 1),
+            ([3, 8, 11], 3, 2, 0),
+            ([5, 6, 6], 1, 1, 0),
+            ([2, 5, 4], 3, 3, 1),
+        ] {
+            let x = Tensor::<4>::random([1, c, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let host_x = x.clone().into_data().try_into_vec_as::<f32>().expect("f32");
+            let stock = burn::tensor::module::unfold4d(
+                x.pad(
+                    [(0, 0), (0, 0), (p, p), (p, p)],
+                    burn::tensor::ops::PadMode::Constant(0.0),
+                ),
+                [k, k],
+                burn::tensor::ops::UnfoldOptions::new([s, s], [0, 0], [1, 1]),
+            )
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("f32");
+            // Ours is channels last in and transposed out: positions × (c, i, j).
+            let hwc: Vec<f32> = (0..h * w * c)
+                .map(|i| host_x[(i % c) * h * w + i / c])
+                .collect();
+            let ours = im2row(&hwc, [h, w, c], k, s, p);
+            let (n, width) = (stock.len() / (c * k * k), c * k * k);
+            for pos in 0..n {
+                for ch in 0..c {
+                    for tap in 0..k * k {
+                        assert_eq!(
+                            ours[pos * width + ch * k * k + tap],
+                            stock[(ch * k * k + tap) * n + pos],
+                            "[{c}, {h}, {w}] k{k} s{s} p{p}: position {pos}, channel {ch}, tap {tap}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn prepared_conv_equals_burn_conv() {
+        use burn::nn::conv::Conv2dConfig;
+        let device = Device::flex();
+        for ((c_in, c_out, k, st, p), [h, w]) in [
+            ((3, 8, 5, 2, 2), [17, 12]),
+            ((6, 5, 3, 1, 1), [7, 9]),
+            ((4, 7, 1, 1, 0), [5, 6]),
+        ] {
+            let conv = Conv2dConfig::new([c_in, c_out], [k, k])
+                .with_stride([st, st])
+                .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+                .init(&device);
+            let x = Tensor::<4>::random([1, c_in, h, w], Distribution::Normal(0.0, 1.0), &device);
+            let stock = host(conv.forward(x.clone()).flatten::<1>(0, 3)).expect("f32");
+            let chw = host(x.flatten::<1>(0, 3)).expect("f32");
+            let hwc: Vec<f32> = (0..h * w * c_in)
+                .map(|i| chw[(i % c_in) * h * w + i / c_in])
+                .collect();
+            let prepared = PreparedConv::new(&conv).expect("prepares");
+            let (y, [ho, wo]) = prepared.forward(&hwc, [h, w], &Scratch::default());
+            let y = values(&y);
+            let n = ho * wo;
+            let ours: Vec<f32> = (0..c_out * n)
+                .map(|i| y[(i % n) * c_out + i / n] + prepared.bias[i / n])
+                .collect();
+            let e = relative(&ours, &stock);
+            assert!(e < 1e-5, "{c_in}→{c_out} k{k}: relative error {e:e}");
+        }
+    }
+
+    #[test]
+    fn prepared_film_equals_the_module_for_batch_3_and_odd_sizes() {
+        let device = Device::flex();
+        // Odd side (37 → 19 → 10 → 5 → 3 → 2 → 1 → 1), 16 channels (one group per norm).
+        let config = FilmNetworkConfig::new(12, 32, vec![5, 3, 3], 2, vec![16, 32, 48, 32]);
+        let network = config.init(&device);
+        // Non-trivial norm affines and biases, so every term of the fused passes is checked.
+        let mut network = network;
+        for block in network.stem.iter_mut().chain(network.deep.iter_mut()) {
+            let [ch] = block.norm.gamma.val().dims();
+            block.norm.gamma = burn::module::Param::from_tensor(Tensor::random(
+                [ch],
+                Distribution::Uniform(0.5, 1.5),
+                &device,
+            ));
+            block.norm.beta = burn::module::Param::from_tensor(Tensor::random(
+                [ch],
+                Distribution::Normal(0.0, 0.3),
+                &device,
+            ));
+        }
+        let image = Tensor::<4>::random([3, 3, 37, 37], Distribution::Normal(0.0, 1.0), &device);
+        let text = Tensor::<2>::random([3, 12], Distribution::Normal(0.0, 1.0), &device);
+        let stock = network
+            .forward(image.clone(), text.clone())
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("f32");
+        let prepared = network.prepare().expect("prepares");
+        let ours = prepared.forward(image.clone(), text.clone());
+        assert_eq!(ours.dims(), [3, 32]);
+        let ours = ours.into_data().try_into_vec_as::<f32>().expect("f32");
+        let e = relative(&ours, &stock);
+        assert!(e < 1e-5, "relative error {e:e}");
+        // Kept buffers: a second call gives the same bits, another image size its own result.
+        let again = prepared.forward(image.clone(), text.clone());
+        assert_eq!(
+            again.into_data().try_into_vec_as::<f32>().expect("f32"),
+            ours
+        );
+        let small = Tensor::<4>::random([1, 3, 29, 26], Distribution::Normal(0.0, 1.0), &device);
+        let text = text.narrow(0, 0, 1);
+        let stock = host(
+            network
+                .forward(small.clone(), text.clone())
+                .flatten::<1>(0, 1),
+        );
+        let ours = host(prepared.forward(small, text).flatten::<1>(0, 1));
+        let e = relative(&ours.expect("f32"), &stock.expect("f32"));
+        assert!(e < 1e-5, "29×26 after 37×37: relative error {e:e}");
+    }
+}
