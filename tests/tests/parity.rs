@@ -56,10 +56,18 @@ fn check_variant(variant: &str, config: LelanConfig) {
         text: text.clone(),
         history: history.clone(),
     });
-    // The runtime's CPU path: the FiLM network with prepared weights and host-lowered convs.
+    // The runtime's CPU path: the FiLM network and EfficientNet with prepared weights.
     let prepared = policy.film.prepare().expect("FiLM network prepares");
     let features = prepared.forward(image, text);
-    let cpu_path = policy.forward_from_film(features, history);
+    let tokens = policy
+        .history
+        .as_ref()
+        .zip(history)
+        .map(|(encoder, frames)| {
+            let efficientnet = encoder.encoder.prepare().expect("EfficientNet prepares");
+            encoder.forward_with(frames, |x| efficientnet.forward(x))
+        });
+    let cpu_path = policy.forward_from_tokens(features, tokens);
     for (path, out) in [("modules", modules), ("prepared", cpu_path)] {
         let target = to_device::<2>(&inputs["target_pose"], &device);
         let teacher = to_device::<3>(&inputs["teacher_traj"], &device);

@@ -12,6 +12,17 @@ use lelan_model::weights::{
 use lelan_model::{LelanConfig, PolicyInput};
 use lelan_tests::{device, parity_dir, scratch_dir, values};
 
+/// ‖a − b‖ / ‖b‖.
+fn relative(a: &[f32], b: &[f32]) -> f64 {
+    let d: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+        .sum();
+    let t: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (d / t).sqrt()
+}
+
 /// A 160×120 test picture with structure in every channel.
 fn picture() -> ImageBuffer<Rgb<u8>, Vec<u8>> {
     ImageBuffer::from_fn(160, 120, |x, y| {
@@ -64,24 +75,7 @@ fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
         .prepare_for_cpu()
         .expect("prepares");
     assert!(prepared.is_prepared_for_cpu() && !policy.is_prepared_for_cpu());
-    let fast = prepared
-        .act(
-            &Observation {
-                current: ImageRef::new(rgb.as_raw(), 160, 120, PixelLayout::Rgb8).expect("rgb"),
-                history: None,
-            },
-            prompt,
-        )
-        .expect("act");
-    let relative = |a: &[f32], b: &[f32]| {
-        let d: f64 = a
-            .iter()
-            .zip(b)
-            .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
-            .sum();
-        let t: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
-        (d / t).sqrt()
-    };
+    let fast = prepared.act_rgb(&rgb, None, prompt).expect("act");
     for (name, a, b) in [
         ("v", &fast.v_mps, &action.v_mps),
         ("ω", &fast.w_radps, &action.w_radps),
@@ -205,14 +199,32 @@ fn missing_parts_are_errors() {
         .act_rgb(&picture(), None, "go to the door")
         .expect_err("needs history");
     assert!(matches!(e, InferError::NoHistory { .. }), "{e}");
-    assert_eq!(
-        policy
-            .act_rgb(&picture(), Some(&picture()), "go to the door")
-            .expect("with history")
-            .v_mps
-            .len(),
-        24
-    );
+    let past = image::imageops::flip_horizontal(&picture());
+    let action = policy
+        .act_rgb(&picture(), Some(&past), "go to the door")
+        .expect("with history");
+    assert_eq!(action.v_mps.len(), 24);
+    // The CPU path prepares the EfficientNet history encoder too: the same action within
+    // 1e-5, and the same error without a history frame.
+    let prepared = Policy::load(&path, None, &device)
+        .expect("load")
+        .prepare_for_cpu()
+        .expect("prepares");
+    let fast = prepared
+        .act_rgb(&picture(), Some(&past), "go to the door")
+        .expect("with history");
+    for (name, a, b) in [
+        ("v", &fast.v_mps, &action.v_mps),
+        ("ω", &fast.w_radps, &action.w_radps),
+        ("z", &fast.z_m, &action.z_m),
+    ] {
+        let e = relative(a, b);
+        assert!(e < 1e-5, "prepared tiny_col {name}: relative error {e:e}");
+    }
+    assert!(matches!(
+        prepared.act_rgb(&picture(), None, "go to the door"),
+        Err(InferError::NoHistory { .. })
+    ));
     // A text tower of the wrong width for the policy.
     let wide = ClipTextConfig {
         embed_dim: 64,

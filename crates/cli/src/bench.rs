@@ -243,15 +243,12 @@ fn interleaved<const N: usize>(
 
 /// The prepared path's stages: median ms per frame of each kind of work, and GFLOP/s.
 fn prepared_stages(
-    prepared: &lelan_model::vision::PreparedFilm,
-    policy: &LelanPolicy,
-    config: &LelanConfig,
-    batch: usize,
-    args: &BenchArgs,
-    device: &Device,
+    (prepared, policy): (&lelan_model::vision::PreparedFilm, &LelanPolicy),
+    x: &PolicyInput,
+    flops: &lelan_model::flops::StageFlops,
+    (args, device): (&BenchArgs, &Device),
 ) {
-    let flops = forward_flops(config);
-    let x = input(config, batch, device);
+    let [batch, ..] = x.image.dims();
     let mut profiles = Vec::new();
     for round in 0..args.warmup + args.runs {
         let (_, p) = prepared.forward_profiled(x.image.clone(), x.text.clone());
@@ -436,6 +433,10 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         let device = crate::backend::device(backend)?;
         let policy = config.init(&device);
         let prepared = policy.film.prepare().map_err(anyhow::Error::msg)?;
+        let prepared_history = match &policy.history {
+            Some(h) => Some(h.encoder.prepare().map_err(anyhow::Error::msg)?),
+            None => None,
+        };
         for &batch in &args.batch {
             let x = input(&config, batch, &device);
             let [prep, routes, stock] = interleaved(
@@ -444,7 +445,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 [
                     &|| {
                         let features = prepared.forward(x.image.clone(), x.text.clone());
-                        finish(policy.forward_from_film(features, x.history.clone()).v_mps)
+                        let tokens = policy
+                            .history
+                            .as_ref()
+                            .zip(prepared_history.as_ref())
+                            .zip(x.history.clone())
+                            .map(|((h, p), frames)| h.forward_with(frames, |f| p.forward(f)));
+                        finish(policy.forward_from_tokens(features, tokens).v_mps)
                     },
                     &|| finish(policy.forward(x.clone()).v_mps),
                     &|| {
@@ -457,7 +464,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             let per_frame = |ms: f64| ms / batch as f64;
             let rate = |ms: f64| flops * batch as f64 / (ms * 1e6);
             println!(
-                "{backend:<8} batch {batch:>3}: prepared FiLM (Policy::prepare_for_cpu) {:>7.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s",
+                "{backend:<8} batch {batch:>3}: prepared (Policy::prepare_for_cpu) {:>12.2} ms/frame (median; min {:.2}), {:>6.1} GFLOP/s",
                 per_frame(prep.0),
                 per_frame(prep.1),
                 rate(prep.0),
@@ -477,7 +484,45 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             }
             if args.stages {
                 stages(&policy, &config, batch, &args, &device);
-                prepared_stages(&prepared, &policy, &config, batch, &args, &device);
+                let flops = forward_flops(&config);
+                prepared_stages((&prepared, &policy), &x, &flops, (&args, &device));
+                if let (Some(h), Some(p), Some(frames)) =
+                    (&policy.history, &prepared_history, &x.history)
+                {
+                    let [modules, ours] = interleaved(
+                        &args,
+                        &device,
+                        [&|| finish(h.forward(frames.clone())), &|| {
+                            finish(h.forward_with(frames.clone(), |f| p.forward(f)))
+                        }],
+                    );
+                    println!(
+                        "    history branch ({} frames per sample): modules {:.2} ms/frame, prepared {:.2} ms/frame ({:.2}x)",
+                        h.frames,
+                        modules.0 / batch as f64,
+                        ours.0 / batch as f64,
+                        modules.0 / ours.0
+                    );
+                    let mut split: Vec<_> = (0..args.runs)
+                        .map(|_| {
+                            let stacked = frames.clone().reshape([
+                                batch * h.frames,
+                                3,
+                                frames.dims()[2],
+                                frames.dims()[3],
+                            ]);
+                            p.forward_profiled(stacked).1
+                        })
+                        .collect();
+                    split.sort_by(|a, b| a.total_s().total_cmp(&b.total_s()));
+                    let t = split[split.len() / 2];
+                    println!(
+                        "    prepared EfficientNet (median run), per frame: rows {:.2} ms, matmul {:.2} ms, fused passes (depthwise, GroupNorm, swish, SE) {:.2} ms",
+                        t.rows_s * 1e3 / batch as f64,
+                        t.matmul_s * 1e3 / batch as f64,
+                        t.fused_s * 1e3 / batch as f64
+                    );
+                }
             }
         }
     }

@@ -7,7 +7,7 @@ use image::{ImageBuffer, Rgb};
 use lelan_model::text::{
     ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
 };
-use lelan_model::vision::PreparedFilm;
+use lelan_model::vision::{PreparedEfficientNet, PreparedFilm};
 use lelan_model::weights::{
     Naming, apply, is_pth, native_config, native_text, read_file, read_pth,
 };
@@ -72,6 +72,8 @@ pub struct Policy {
     network: LelanPolicy,
     /// The FiLM network with host-lowered convolutions, when prepared for a CPU device.
     prepared_film: Option<PreparedFilm>,
+    /// The history encoder likewise (`lelan_col`).
+    prepared_history: Option<PreparedEfficientNet>,
     text: PromptEncoder,
     device: Device,
 }
@@ -165,22 +167,24 @@ impl Policy {
             config,
             network,
             prepared_film: None,
+            prepared_history: None,
             text,
             device: device.clone(),
         })
     }
 
-    /// Runs the FiLM network through its prepared CPU path from now on
-    /// ([`lelan_model::vision::PreparedFilm`]: weights laid out once, one matrix product per
-    /// convolution, GroupNorm/ReLU/FiLM fused; same outputs within 1e-5 relative). For CPU
-    /// devices (flex, ndarray) only: its activations live on the host between layers.
+    /// Runs the FiLM network and the history encoder through their prepared CPU paths from
+    /// now on ([`lelan_model::vision::PreparedFilm`], [`PreparedEfficientNet`]: weights laid
+    /// out once, one matrix product per dense convolution, GroupNorm/activations/FiLM fused;
+    /// same outputs within 1e-5 relative). For CPU devices (flex, ndarray) only: their
+    /// activations live on the host between layers.
     pub fn prepare_for_cpu(mut self) -> Result<Self, InferError> {
-        let prepared = self
-            .network
-            .film
-            .prepare()
-            .map_err(|reason| InferError::Prepare { reason })?;
-        self.prepared_film = Some(prepared);
+        let reason = |reason| InferError::Prepare { reason };
+        self.prepared_film = Some(self.network.film.prepare().map_err(reason)?);
+        self.prepared_history = match &self.network.history {
+            Some(h) => Some(h.encoder.prepare().map_err(reason)?),
+            None => None,
+        };
         Ok(self)
     }
 
@@ -231,7 +235,14 @@ impl Policy {
             Some(film) => film.forward(image, encoded.feature),
             None => self.network.film.forward(image, encoded.feature),
         };
-        let out = self.network.forward_from_film(film_features, history);
+        let tokens = match (&self.network.history, history) {
+            (Some(encoder), Some(frames)) => Some(match &self.prepared_history {
+                Some(prepared) => encoder.forward_with(frames, |x| prepared.forward(x)),
+                None => encoder.forward(frames),
+            }),
+            _ => None,
+        };
+        let out = self.network.forward_from_tokens(film_features, tokens);
         let host = |t: Tensor<2>| t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
         Ok(Action {
             v_mps: host(out.v_mps),

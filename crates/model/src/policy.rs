@@ -106,6 +106,17 @@ impl LelanConfig {
 impl HistoryEncoder {
     /// `[batch, 3·frames, s, s]` (oldest first) → `[batch, frames, d_model]`.
     pub fn forward(&self, frames: Tensor<4>) -> Tensor<3> {
+        self.forward_with(frames, |x| self.encoder.forward(x))
+    }
+
+    /// [`HistoryEncoder::forward`] with another implementation of the encoder (e.g. a
+    /// [`crate::vision::PreparedEfficientNet`]): `encode` maps `[frames, 3, s, s]` to
+    /// `[frames, features]`.
+    pub fn forward_with(
+        &self,
+        frames: Tensor<4>,
+        encode: impl FnOnce(Tensor<4>) -> Tensor<2>,
+    ) -> Tensor<3> {
         let [batch, channels, h, w] = frames.dims();
         assert_eq!(
             channels,
@@ -118,7 +129,7 @@ impl HistoryEncoder {
             .reshape([batch, self.frames, 3, h, w])
             .swap_dims(0, 1)
             .reshape([self.frames * batch, 3, h, w]);
-        let tokens = self.projection.forward(self.encoder.forward(stacked));
+        let tokens = self.projection.forward(encode(stacked));
         let [_, d_model] = tokens.dims();
         tokens
             .reshape([self.frames, batch, d_model])
@@ -148,22 +159,35 @@ impl LelanPolicy {
         film_features: Tensor<2>,
         history: Option<Tensor<4>>,
     ) -> PolicyOutput {
+        let tokens = match (&self.history, history) {
+            (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
+            (None, _) => None,
+            (Some(encoder), None) => {
+                panic!(
+                    "this policy needs {} history frames, none were given",
+                    encoder.frames
+                )
+            }
+        };
+        self.forward_from_tokens(film_features, tokens)
+    }
+
+    /// [`LelanPolicy::forward`] after both encoders: `film_features` `[batch, feature_dim]`
+    /// and, for `lelan_col`, the history tokens `[batch, frames, d_model]` (from
+    /// [`HistoryEncoder::forward`] or [`HistoryEncoder::forward_with`]).
+    pub fn forward_from_tokens(
+        &self,
+        film_features: Tensor<2>,
+        history_tokens: Option<Tensor<3>>,
+    ) -> PolicyOutput {
         let [batch, _] = film_features.dims();
         let film_token = self
             .film_projection
             .forward(film_features.clone())
             .unsqueeze_dim(1);
-        let tokens = match (&self.history, history) {
-            (Some(history), Some(frames)) => {
-                Tensor::cat(vec![history.forward(frames), film_token], 1)
-            }
-            (None, _) => film_token,
-            (Some(history), None) => {
-                panic!(
-                    "this policy needs {} history frames, none were given",
-                    history.frames
-                )
-            }
+        let tokens = match history_tokens {
+            Some(history) => Tensor::cat(vec![history, film_token], 1),
+            None => film_token,
         };
         let [_, num_tokens, d_model] = tokens.dims();
         let mut x = tokens.clone()

@@ -7,6 +7,7 @@ mod film;
 mod group_norm;
 mod lowering;
 mod prepared;
+mod prepared_efficientnet;
 
 pub use conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
 pub use efficientnet::{EfficientNet, EfficientNetConfig, MbConv, MbConvConfig, SamePadding};
@@ -19,3 +20,4 @@ pub use lowering::{
 pub use prepared::{
     FilmProfile, PreparedConv, PreparedFilm, PreparedNorm, Scratch, StageTimes, im2row,
 };
+pub use prepared_efficientnet::PreparedEfficientNet;

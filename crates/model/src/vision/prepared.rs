@@ -44,7 +44,8 @@ pub struct PreparedConv {
     c_out: usize,
     kernel: usize,
     stride: usize,
-    padding: usize,
+    /// Zero padding before and after, both axes (EfficientNet's "same" padding is asymmetric).
+    padding: [usize; 2],
 }
 
 /// A GroupNorm's per-channel affine map and grouping, on the host.
@@ -74,20 +75,20 @@ struct PreparedResidual {
     bias_map: Mutex<Option<([usize; 2], Vec<f32>)>>,
 }
 
-/// Row matrices kept between calls, by geometry `(c_in, h, w, k, s, p)`. A matrix is only ever
+/// Row matrices kept between calls, by geometry `(c_in, h, w, k, s, padding, frames)`. A matrix is only ever
 /// refilled by the same geometry, so the zeros of its padding stay zero and are written once;
 /// reusing them saves a zero-fill and fresh pages of up to 14 MB per convolution.
 #[derive(Debug, Default)]
-pub struct Scratch(Mutex<Vec<([usize; 6], TensorData)>>);
+pub struct Scratch(Mutex<Vec<([usize; 8], TensorData)>>);
 
 impl Scratch {
-    fn take(&self, key: [usize; 6]) -> Option<TensorData> {
+    fn take(&self, key: [usize; 8]) -> Option<TensorData> {
         let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
         let i = kept.iter().position(|(k, _)| *k == key)?;
         Some(kept.swap_remove(i).1)
     }
 
-    fn put(&self, key: [usize; 6], data: TensorData) {
+    fn put(&self, key: [usize; 8], data: TensorData) {
         self.0
             .lock()
             .unwrap_or_else(|e| e.into_inner())
@@ -125,7 +126,7 @@ pub struct FilmProfile {
 }
 
 /// What a forward pass threads through its layers: the kept buffers and a stopwatch.
-struct Pass<'a> {
+pub(super) struct Pass<'a> {
     scratch: &'a Scratch,
     times: StageTimes,
     lap: Instant,
@@ -139,13 +140,18 @@ impl Pass<'_> {
         self.lap = now;
         s
     }
-    fn rows(&mut self) {
+    pub(super) fn rows(&mut self) {
         self.times.rows_s += self.lap();
     }
-    fn matmul(&mut self) {
+    pub(super) fn matmul(&mut self) {
         self.times.matmul_s += self.lap();
     }
-    fn fused(&mut self) {
+    /// The times so far.
+    pub(super) fn times(&self) -> StageTimes {
+        self.times
+    }
+
+    pub(super) fn fused(&mut self) {
         self.times.fused_s += self.lap();
     }
 }
@@ -162,35 +168,36 @@ pub struct PreparedFilm {
     scratch: Scratch,
 }
 
-fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, String> {
+pub(super) fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, String> {
     t.into_data()
         .try_into_vec_as::<f32>()
         .map_err(|e| format!("reading weights to the host: {e:?}"))
 }
 
 /// The f32 values of host data (all data here is f32 by construction).
-fn values(data: &TensorData) -> &[f32] {
+pub(super) fn values(data: &TensorData) -> &[f32] {
     data.as_slice::<f32>().expect("host activations are f32")
 }
 
-fn values_mut(data: &mut TensorData) -> &mut [f32] {
+pub(super) fn values_mut(data: &mut TensorData) -> &mut [f32] {
     data.as_mut_slice::<f32>()
         .expect("host activations are f32")
 }
 
 /// Positions per parallel task of the per-position passes: fixed, so sums are taken in the
 /// same order on every run whatever the threads do.
-const ROWS_PER_TASK: usize = 64;
+pub(super) const ROWS_PER_TASK: usize = 64;
 
 impl PreparedConv {
-    /// Prepares `conv`: square kernel, equal strides, symmetric explicit padding, no dilation
-    /// or groups (every convolution of the FiLM network), else an error naming what differs.
+    /// Prepares `conv`: square kernel, equal strides, explicit padding equal on both axes
+    /// (before may differ from after), no dilation or groups (every dense convolution of the
+    /// FiLM network and of EfficientNet), else an error naming what differs.
     pub fn new(conv: &Conv2d) -> Result<Self, String> {
         let [c_out, c_in, kh, kw] = conv.weight.val().dims();
         let padding = match conv.padding {
-            PaddingConfig2d::Explicit(t, l, b, r) if t == l && l == b && b == r => t,
-            PaddingConfig2d::Valid => 0,
-            ref p => return Err(format!("padding {p:?} is not symmetric and explicit")),
+            PaddingConfig2d::Explicit(t, l, b, r) if t == l && b == r => [t, b],
+            PaddingConfig2d::Valid => [0, 0],
+            ref p => return Err(format!("padding {p:?} differs between the axes")),
         };
         if kh != kw || conv.stride[0] != conv.stride[1] || conv.stride[0] == 0 {
             return Err(format!(
@@ -215,16 +222,18 @@ impl PreparedConv {
         Ok(Self::from_matrix(
             ihwo,
             bias,
-            [c_in, c_out, kh, conv.stride[0], padding],
+            [c_in, c_out, kh, conv.stride[0]],
+            padding,
             &conv.weight.val().device(),
         ))
     }
 
     /// From the `[c_in·k², c_out]` matrix (rows `(c, i, j)`) on the host.
-    fn from_matrix(
+    pub(super) fn from_matrix(
         matrix: Vec<f32>,
         bias: Vec<f32>,
-        [c_in, c_out, kernel, stride, padding]: [usize; 5],
+        [c_in, c_out, kernel, stride]: [usize; 4],
+        padding: [usize; 2],
         device: &Device,
     ) -> Self {
         let weight = Tensor::<2>::from_data(
@@ -244,7 +253,7 @@ impl PreparedConv {
 
     /// Output side for an input side.
     pub fn output_side(&self, side: usize) -> usize {
-        (side + 2 * self.padding - self.kernel) / self.stride + 1
+        (side + self.padding[0] + self.padding[1] - self.kernel) / self.stride + 1
     }
 
     /// `x`: `[h·w, c_in]` (channels last) → `[h_o·w_o, c_out]` without the bias (host
@@ -255,7 +264,7 @@ impl PreparedConv {
         [h, w]: [usize; 2],
         buffers: &Scratch,
     ) -> (TensorData, [usize; 2]) {
-        self.forward_with(x, [h, w], &mut Pass::new(buffers))
+        self.forward_with(x, [h, w], 1, &mut Pass::new(buffers))
     }
 
     /// The bias, per output channel.
@@ -263,23 +272,41 @@ impl PreparedConv {
         &self.bias
     }
 
-    fn forward_with(
+    /// Input channels.
+    pub fn c_in(&self) -> usize {
+        self.c_in
+    }
+
+    /// `x`: `frames` maps `[frames·h·w, c_in]` → `[frames·h_o·w_o, c_out]`, one product.
+    pub(super) fn forward_with(
         &self,
         x: &[f32],
         [h, w]: [usize; 2],
+        frames: usize,
         pass: &mut Pass,
     ) -> (TensorData, [usize; 2]) {
-        let (k, s, p) = (self.kernel, self.stride, self.padding);
+        let (k, s, [p, q]) = (self.kernel, self.stride, self.padding);
         let (ho, wo) = (self.output_side(h), self.output_side(w));
-        let key = [self.c_in, h, w, k, s, p];
-        let len = ho * wo * k * k * self.c_in;
+        let n = frames * ho * wo;
+        if k == 1 && s == 1 && p == 0 && q == 0 {
+            // The input is its own row matrix.
+            let (y, _) = self.multiply(TensorData::new(x.to_vec(), [x.len()]), n);
+            pass.matmul();
+            return (y, [ho, wo]);
+        }
+        let key = [self.c_in, h, w, k, s, p, q, frames];
+        let len = n * k * k * self.c_in;
         let mut rows = pass
             .scratch
             .take(key)
             .unwrap_or_else(|| TensorData::new(vec![0.0f32; len], [len]));
-        im2row_into(x, [h, w, self.c_in], k, s, p, values_mut(&mut rows));
+        let frame_rows = values_mut(&mut rows).chunks_mut(len / frames);
+        for (f, out) in frame_rows.enumerate() {
+            let x = &x[f * h * w * self.c_in..][..h * w * self.c_in];
+            im2row_into(x, [h, w, self.c_in], k, s, [p, q], out);
+        }
         pass.rows();
-        let (y, rows) = self.multiply(rows, ho * wo);
+        let (y, rows) = self.multiply(rows, n);
         pass.matmul();
         pass.scratch.put(key, rows);
         (y, [ho, wo])
@@ -287,7 +314,7 @@ impl PreparedConv {
 
     /// `rows × weight` for `rows` `[n, k²·c_in]` (any shape of that length): the product
     /// `[n, c_out]`, and `rows` back for reuse.
-    fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
+    pub(super) fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
         let (bytes, _, dtype) = rows.into_parts();
         let rows = TensorData::from_bytes(bytes, [n, self.kernel.pow(2) * self.c_in], dtype);
         let rows = Tensor::<2>::from_data(rows, &self.weight.device());
@@ -297,7 +324,17 @@ impl PreparedConv {
 }
 
 impl PreparedNorm {
-    fn new(norm: &GroupNorm) -> Result<Self, String> {
+    /// The per-channel shift.
+    pub(super) fn beta(&self) -> &[f32] {
+        &self.beta
+    }
+
+    /// Channels it normalises.
+    pub(super) fn channels(&self) -> usize {
+        self.gamma.len()
+    }
+
+    pub(super) fn new(norm: &GroupNorm) -> Result<Self, String> {
         Ok(Self {
             gamma: host(norm.gamma.val())?,
             beta: host(norm.beta.val())?,
@@ -308,7 +345,12 @@ impl PreparedNorm {
 
     /// In place on `y` `[n, C]` (channels last), `v ← v + bias[c]` (then ReLU when `relu`),
     /// and per channel the `(mean, γ/σ)` of the result's group.
-    fn add_bias_and_stats(&self, y: &mut [f32], bias: &[f32], relu: bool) -> (Vec<f32>, Vec<f32>) {
+    pub(super) fn add_bias_and_stats(
+        &self,
+        y: &mut [f32],
+        bias: &[f32],
+        relu: bool,
+    ) -> (Vec<f32>, Vec<f32>) {
         let c = self.gamma.len();
         let per_group = c / self.groups;
         // Values per group.
@@ -353,7 +395,7 @@ impl PreparedNorm {
 }
 
 /// The per-group sums of fixed tasks, added in task order (so every run sums alike).
-fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>) -> Vec<f64> {
+pub(super) fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>) -> Vec<f64> {
     let partial: Vec<Vec<f64>> = tasks.collect();
     let groups = partial.first().map_or(0, Vec::len);
     (0..groups)
@@ -367,18 +409,26 @@ fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>) -> Vec<f6
 pub fn im2row(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize) -> Vec<f32> {
     let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
     let mut rows = vec![0.0f32; ho * wo * k * k * c];
-    im2row_into(x, [h, w, c], k, s, p, &mut rows);
+    im2row_into(x, [h, w, c], k, s, [p, p], &mut rows);
     rows
 }
 
 /// [`im2row`] into `rows`, writing only the taps inside the input: those outside must
 /// already hold zeros.
-fn im2row_into(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize, rows: &mut [f32]) {
+/// `[p, q]`: zero padding before and after.
+fn im2row_into(
+    x: &[f32],
+    [h, w, c]: [usize; 3],
+    k: usize,
+    s: usize,
+    [p, q]: [usize; 2],
+    rows: &mut [f32],
+) {
     assert_eq!(x.len(), h * w * c, "input is not [{h}·{w}, {c}]");
-    let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+    let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
     let width = k * k * c;
     assert_eq!(rows.len(), ho * wo * width, "row matrix of the wrong size");
-    if k == 1 && s == 1 && p == 0 {
+    if k == 1 && s == 1 && p == 0 && q == 0 {
         rows.copy_from_slice(x);
         return;
     }
@@ -451,7 +501,7 @@ impl PreparedBlock {
     }
 
     fn forward(&self, x: &[f32], hw: [usize; 2], pass: &mut Pass) -> (TensorData, [usize; 2]) {
-        let (mut y, hw) = self.conv.forward_with(x, hw, pass);
+        let (mut y, hw) = self.conv.forward_with(x, hw, 1, pass);
         bias_relu_group_norm(values_mut(&mut y), &self.conv.bias, &self.norm);
         pass.fused();
         (y, hw)
@@ -475,7 +525,7 @@ impl PreparedResidual {
         };
         let device = block.conv1.weight.val().device();
         Ok(Self {
-            conv1: PreparedConv::from_matrix(features, bias, [c, c, 1, 1, 0], &device),
+            conv1: PreparedConv::from_matrix(features, bias, [c, c, 1, 1], [0, 0], &device),
             conv1_coords: [coords(c), coords(c + 1)],
             conv2: PreparedConv::new(&block.conv2)?,
             norm2: PreparedNorm::new(&block.norm2)?,
@@ -528,7 +578,7 @@ impl PreparedResidual {
         drop(cached);
         let identity = values(&identity);
         pass.fused();
-        let (mut y, _) = self.conv2.forward_with(identity, hw, pass);
+        let (mut y, _) = self.conv2.forward_with(identity, hw, 1, pass);
         let y_values = values_mut(&mut y);
         let (mean, scale) = self
             .norm2
@@ -679,7 +729,7 @@ impl PreparedFilm {
 }
 
 impl<'a> Pass<'a> {
-    fn new(scratch: &'a Scratch) -> Self {
+    pub(super) fn new(scratch: &'a Scratch) -> Self {
         Self {
             scratch,
             times: StageTimes::default(),

@@ -1,0 +1,474 @@
+//! EfficientNet-B0 (the `lelan_col` history encoder) for inference on a CPU device, with its
+//! weights prepared once, in the frame of `prepared.rs`: activations on the host channels
+//! last, all frames of a call stacked as the rows of one matrix product per dense 1×1 or
+//! stem convolution, and the rest as host loops that run over the channels of one position
+//! (so they vectorise): the depthwise convolutions, GroupNorm with swish fused into its
+//! normalising pass, squeeze-excitation (pooled mean, two small linear maps, gate multiplied
+//! in place) and the skip add. Inference only.
+
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::Conv2d;
+use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
+
+use super::efficientnet::{ConvNorm, EfficientNet, MbConv};
+use super::prepared::{
+    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, host, values, values_mut,
+};
+
+/// What follows a GroupNorm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Activation {
+    Identity,
+    Swish,
+}
+
+/// `e^x` in plain f32 arithmetic, so that loops over it vectorise (`f32::exp` is a libm
+/// call): Cody–Waite range reduction `x = n·ln 2 + r`, |r| ≤ ln 2 / 2, Cephes' degree-6
+/// polynomial for `e^r`, and `2^n` built in the exponent bits. Within 2 ulp of `f32::exp` on
+/// [−87, 88] (tested); clamped outside, where `e^x` leaves the normal range.
+pub(super) fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // Round to nearest by adding 1.5·2²³ (no libm call, unlike `round`).
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_1e-4_f32;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 0.5;
+    let e_r = p * r * r + r + 1.0;
+    e_r * f32::from_bits(((n as i32 + 127) << 23) as u32)
+}
+
+fn swish(v: f32) -> f32 {
+    v / (1.0 + exp(-v))
+}
+
+fn sigmoid(v: f32) -> f32 {
+    1.0 / (1.0 + exp(-v))
+}
+
+#[derive(Debug, Clone)]
+struct PreparedConvNorm {
+    conv: PreparedConv,
+    norm: PreparedNorm,
+}
+
+/// A depthwise convolution: weights `[k², C]` (tap-major, so a tap's weights run along the
+/// channels of a position).
+#[derive(Debug, Clone)]
+struct Depthwise {
+    weight: Vec<f32>,
+    channels: usize,
+    kernel: usize,
+    stride: usize,
+    padding: [usize; 2],
+    norm: PreparedNorm,
+}
+
+/// A 1×1 conv with bias as a host matrix `[c_in, c_out]` (squeeze-excitation's two maps).
+#[derive(Debug, Clone)]
+struct Dense {
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+    c_out: usize,
+}
+
+#[derive(Debug, Clone)]
+struct PreparedMbConv {
+    expand: Option<PreparedConvNorm>,
+    depthwise: Depthwise,
+    se_reduce: Dense,
+    se_expand: Dense,
+    project: PreparedConvNorm,
+    skip: bool,
+}
+
+/// [`EfficientNet`] with its weights prepared for [`PreparedEfficientNet::forward`].
+#[derive(Debug)]
+pub struct PreparedEfficientNet {
+    stem: PreparedConvNorm,
+    blocks: Vec<PreparedMbConv>,
+    head: PreparedConvNorm,
+    device: Device,
+    scratch: Scratch,
+}
+
+fn padding(conv: &Conv2d) -> Result<[usize; 2], String> {
+    match conv.padding {
+        PaddingConfig2d::Explicit(t, l, b, r) if t == l && b == r => Ok([t, b]),
+        PaddingConfig2d::Valid => Ok([0, 0]),
+        ref p => Err(format!("padding {p:?} differs between the axes")),
+    }
+}
+
+impl PreparedConvNorm {
+    fn new(block: &ConvNorm) -> Result<Self, String> {
+        Ok(Self {
+            conv: PreparedConv::new(&block.conv)?,
+            norm: PreparedNorm::new(&block.norm)?,
+        })
+    }
+
+    /// `frames` maps `[frames·h·w, c_in]` → conv → GroupNorm per frame → activation.
+    fn forward(
+        &self,
+        x: &[f32],
+        hw: [usize; 2],
+        frames: usize,
+        act: Activation,
+        pass: &mut Pass,
+    ) -> (TensorData, [usize; 2]) {
+        let (y, hw) = self.conv.forward_with(x, hw, frames, pass);
+        (self.norm_frames(y, frames, act, pass), hw)
+    }
+
+    /// A 1×1 conv on `x` `[frames·n, c_in]` (its own row matrix, moved in and handed back
+    /// unchanged), then GroupNorm per frame and `act`.
+    fn forward_1x1(
+        &self,
+        x: TensorData,
+        frames: usize,
+        act: Activation,
+        pass: &mut Pass,
+    ) -> (TensorData, TensorData) {
+        let n = x.num_elements() / self.conv.c_in();
+        let (y, x) = self.conv.multiply(x, n);
+        pass.matmul();
+        (self.norm_frames(y, frames, act, pass), x)
+    }
+
+    fn norm_frames(
+        &self,
+        mut y: TensorData,
+        frames: usize,
+        act: Activation,
+        pass: &mut Pass,
+    ) -> TensorData {
+        let per_frame = values(&y).len() / frames;
+        for frame in values_mut(&mut y).chunks_mut(per_frame) {
+            group_norm(frame, self.conv.bias(), &self.norm, act);
+        }
+        pass.fused();
+        y
+    }
+}
+
+/// In place on one frame `[n, C]`: `+ bias`, GroupNorm, activation.
+fn group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm, act: Activation) {
+    let c = bias.len();
+    let (mean, scale) = norm.add_bias_and_stats(y, bias, false);
+    let beta = norm.beta();
+    y.par_chunks_mut(ROWS_PER_TASK * c).for_each(|rows| {
+        for row in rows.chunks_mut(c) {
+            for (((v, m), a), b) in row.iter_mut().zip(&mean).zip(&scale).zip(beta) {
+                let z = (*v - m) * a + b;
+                *v = match act {
+                    Activation::Identity => z,
+                    Activation::Swish => swish(z),
+                };
+            }
+        }
+    });
+}
+
+impl Depthwise {
+    fn new(block: &ConvNorm) -> Result<Self, String> {
+        let conv = &block.conv;
+        let [c, one, k, kw] = conv.weight.val().dims();
+        if one != 1 || conv.groups != c || k != kw || conv.stride[0] != conv.stride[1] {
+            return Err(format!(
+                "depthwise conv [{c}, {one}, {k}, {kw}] with {} groups, stride {:?}",
+                conv.groups, conv.stride
+            ));
+        }
+        let w = host(conv.weight.val().reshape([c, k * k]))?;
+        let weight = (0..k * k * c).map(|i| w[(i % c) * k * k + i / c]).collect();
+        Ok(Self {
+            weight,
+            channels: c,
+            kernel: k,
+            stride: conv.stride[0],
+            padding: padding(conv)?,
+            norm: PreparedNorm::new(&block.norm)?,
+        })
+    }
+
+    fn output_side(&self, side: usize) -> usize {
+        (side + self.padding[0] + self.padding[1] - self.kernel) / self.stride + 1
+    }
+
+    /// One frame `[h·w, C]` → `out` `[h_o·w_o, C]` (zeros on entry), then GroupNorm and
+    /// swish.
+    fn forward_into(&self, x: &[f32], [h, w]: [usize; 2], out: &mut [f32], zeros: &[f32]) {
+        let (c, k, s, p) = (self.channels, self.kernel, self.stride, self.padding[0]);
+        let wo = self.output_side(w);
+        out.par_chunks_mut(wo * c)
+            .enumerate()
+            .for_each(|(oy, out_row)| {
+                for (ox, out) in out_row.chunks_mut(c).enumerate() {
+                    for i in 0..k {
+                        let yy = oy * s + i;
+                        if yy < p || yy - p >= h {
+                            continue;
+                        }
+                        for j in 0..k {
+                            let xx = ox * s + j;
+                            if xx < p || xx - p >= w {
+                                continue;
+                            }
+                            let src = &x[((yy - p) * w + xx - p) * c..][..c];
+                            let tap = &self.weight[(i * k + j) * c..][..c];
+                            for ((o, v), t) in out.iter_mut().zip(src).zip(tap) {
+                                *o += v * t;
+                            }
+                        }
+                    }
+                }
+            });
+        group_norm(out, zeros, &self.norm, Activation::Swish);
+    }
+}
+
+impl Dense {
+    fn new(conv: &Conv2d) -> Result<Self, String> {
+        let [c_out, c_in, _, _] = conv.weight.val().dims();
+        let w = host(conv.weight.val().reshape([c_out, c_in]))?;
+        Ok(Self {
+            weight: (0..c_in * c_out)
+                .map(|i| w[(i % c_out) * c_in + i / c_out])
+                .collect(),
+            bias: match &conv.bias {
+                Some(b) => host(b.val())?,
+                None => vec![0.0; c_out],
+            },
+            c_out,
+        })
+    }
+
+    /// `x [c_in]` → `bias + x·W`, summed in f64.
+    fn forward(&self, x: &[f32]) -> Vec<f32> {
+        let mut y: Vec<f64> = self.bias.iter().map(|&b| b as f64).collect();
+        for (v, row) in x.iter().zip(self.weight.chunks(self.c_out)) {
+            for (o, w) in y.iter_mut().zip(row) {
+                *o += *v as f64 * *w as f64;
+            }
+        }
+        y.into_iter().map(|v| v as f32).collect()
+    }
+}
+
+/// Per channel, the mean over the positions of one frame `[n, C]` (in f64).
+fn channel_means(x: &[f32], c: usize) -> Vec<f32> {
+    let mut sums = vec![0.0f64; c];
+    for row in x.chunks(c) {
+        for (s, v) in sums.iter_mut().zip(row) {
+            *s += *v as f64;
+        }
+    }
+    let n = (x.len() / c) as f64;
+    sums.into_iter().map(|s| (s / n) as f32).collect()
+}
+
+impl PreparedMbConv {
+    fn new(block: &MbConv) -> Result<Self, String> {
+        Ok(Self {
+            expand: block
+                .expand
+                .as_ref()
+                .map(PreparedConvNorm::new)
+                .transpose()?,
+            depthwise: Depthwise::new(&block.depthwise)?,
+            se_reduce: Dense::new(&block.se_reduce)?,
+            se_expand: Dense::new(&block.se_expand)?,
+            project: PreparedConvNorm::new(&block.project)?,
+            skip: block.skip,
+        })
+    }
+
+    /// `frames` maps `[frames·h·w, C_in]` → `[frames·h_o·w_o, C_out]`.
+    fn forward(
+        &self,
+        input: TensorData,
+        [h, w]: [usize; 2],
+        frames: usize,
+        pass: &mut Pass,
+    ) -> (TensorData, [usize; 2]) {
+        let (expanded, input) = match &self.expand {
+            Some(e) => {
+                let (y, x) = e.forward_1x1(input, frames, Activation::Swish, pass);
+                (y, Some(x))
+            }
+            None => (input, None),
+        };
+        let d = &self.depthwise;
+        let c = d.channels;
+        let (ho, wo) = (d.output_side(h), d.output_side(w));
+        let zeros = vec![0.0f32; c];
+        let mut gated = vec![0.0f32; frames * ho * wo * c];
+        let x = values(&expanded);
+        for (frame, out) in x
+            .chunks(x.len() / frames)
+            .zip(gated.chunks_mut(ho * wo * c))
+        {
+            d.forward_into(frame, [h, w], out, &zeros);
+            // Squeeze-excitation: the pooled mean through reduce → swish → expand → sigmoid.
+            let squeezed = channel_means(out, c);
+            let hidden: Vec<f32> = self
+                .se_reduce
+                .forward(&squeezed)
+                .into_iter()
+                .map(swish)
+                .collect();
+            let gate: Vec<f32> = self
+                .se_expand
+                .forward(&hidden)
+                .into_iter()
+                .map(sigmoid)
+                .collect();
+            out.par_chunks_mut(ROWS_PER_TASK * c).for_each(|rows| {
+                for row in rows.chunks_mut(c) {
+                    for (v, g) in row.iter_mut().zip(&gate) {
+                        *v *= g;
+                    }
+                }
+            });
+        }
+        pass.fused();
+        // Without an expansion the block's input is the depthwise conv's input.
+        let input = input.unwrap_or(expanded);
+        let n = gated.len();
+        let (mut y, _) = self.project.forward_1x1(
+            TensorData::new(gated, [n]),
+            frames,
+            Activation::Identity,
+            pass,
+        );
+        if self.skip {
+            for (v, i) in values_mut(&mut y).iter_mut().zip(values(&input)) {
+                *v += i;
+            }
+            pass.fused();
+        }
+        (y, [ho, wo])
+    }
+}
+
+impl EfficientNet {
+    /// This encoder with its weights prepared for fast inference on a CPU device; errors name
+    /// a layer that cannot be prepared.
+    pub fn prepare(&self) -> Result<PreparedEfficientNet, String> {
+        Ok(PreparedEfficientNet {
+            stem: PreparedConvNorm::new(&self.stem)?,
+            blocks: self
+                .blocks
+                .iter()
+                .map(PreparedMbConv::new)
+                .collect::<Result<_, _>>()?,
+            head: PreparedConvNorm::new(&self.head)?,
+            device: self.stem.conv.weight.val().device(),
+            scratch: Scratch::default(),
+        })
+    }
+}
+
+impl PreparedEfficientNet {
+    /// As [`EfficientNet::forward`]: `[frames, 3, H, W]` → `[frames, head_channels]`.
+    pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
+        self.forward_profiled(images).0
+    }
+
+    /// [`PreparedEfficientNet::forward`], and where its time went.
+    pub fn forward_profiled(&self, images: Tensor<4>) -> (Tensor<2>, StageTimes) {
+        let [frames, channels, h, w] = images.dims();
+        assert_eq!(
+            channels, 3,
+            "EfficientNet takes RGB images, got {channels} channels"
+        );
+        let pixels = images.into_data();
+        let pixels = values(&pixels);
+        rayon::scope(|_| {
+            let mut pass = Pass::new(&self.scratch);
+            // Each frame channels last.
+            let n = h * w;
+            let hwc: Vec<f32> = (0..frames * n * 3)
+                .map(|i| {
+                    let (f, r) = (i / (n * 3), i % (n * 3));
+                    pixels[f * 3 * n + (r % 3) * n + r / 3]
+                })
+                .collect();
+            let (mut x, mut hw) =
+                self.stem
+                    .forward(&hwc, [h, w], frames, Activation::Swish, &mut pass);
+            for block in &self.blocks {
+                (x, hw) = block.forward(x, hw, frames, &mut pass);
+            }
+            let _ = hw;
+            let (x, _) = self
+                .head
+                .forward_1x1(x, frames, Activation::Swish, &mut pass);
+            let x = values(&x);
+            let per_frame = x.len() / frames.max(1);
+            let c = self.head.norm.channels();
+            let pooled: Vec<f32> = x
+                .chunks(per_frame)
+                .flat_map(|frame| channel_means(frame, c))
+                .collect();
+            pass.fused();
+            let features = Tensor::from_data(TensorData::new(pooled, [frames, c]), &self.device);
+            (features, pass.times())
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vision::EfficientNetConfig;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn fast_exp_is_within_two_ulp_of_libm() {
+        let mut worst = 0u32;
+        for i in 0..=1_750_000 {
+            let x = -87.0 + i as f32 * 1e-4;
+            let (ours, libm) = (exp(x), x.exp());
+            worst = worst.max(ours.to_bits().abs_diff(libm.to_bits()));
+        }
+        assert!(worst <= 2, "worst difference {worst} ulp");
+        assert_eq!(exp(0.0), 1.0);
+        assert!(exp(-200.0) > 0.0 && exp(200.0).is_finite());
+    }
+
+    #[test]
+    fn prepared_efficientnet_equals_the_module_for_several_frames() {
+        let device = Device::flex();
+        let network = EfficientNetConfig::tiny().init(&device);
+        let prepared = network.prepare().expect("prepares");
+        // 3 frames at 64×64 (the nominal side), then 2 at 40×40 (padding computed for 64).
+        for [frames, side] in [[3, 64], [2, 40]] {
+            let images = Tensor::<4>::random(
+                [frames, 3, side, side],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let stock = host(network.forward(images.clone()).flatten::<1>(0, 1)).expect("f32");
+            let ours = prepared.forward(images);
+            assert_eq!(ours.dims(), [frames, 128]);
+            let ours = host(ours.flatten::<1>(0, 1)).expect("f32");
+            let (mut d, mut t) = (0.0f64, 0.0f64);
+            for (a, b) in ours.iter().zip(&stock) {
+                d += (*a as f64 - *b as f64).powi(2);
+                t += (*b as f64).powi(2);
+            }
+            let e = (d / t).sqrt();
+            assert!(e < 1e-5, "{frames} frames at {side}²: relative error {e:e}");
+        }
+    }
+}
