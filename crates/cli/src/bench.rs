@@ -300,7 +300,11 @@ fn prepared_stages(
     println!(
         "    {:<26} {:<22} {:>35.2} ms/frame (median)",
         "",
-        "token, history, transformer, head",
+        if policy.history.is_some() {
+            "token, transformer, head, history on the modules"
+        } else {
+            "token, transformer, head"
+        },
         rest / batch as f64
     );
 }
@@ -439,20 +443,21 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         };
         for &batch in &args.batch {
             let x = input(&config, batch, &device);
+            let prepared_forward = || {
+                let features = prepared.forward(x.image.clone(), x.text.clone());
+                let tokens = policy
+                    .history
+                    .as_ref()
+                    .zip(prepared_history.as_ref())
+                    .zip(x.history.clone())
+                    .map(|((h, p), frames)| h.forward_with(frames, |f| p.forward(f)));
+                finish(policy.forward_from_tokens(features, tokens).v_mps)
+            };
             let [prep, routes, stock] = interleaved(
                 &args,
                 &device,
                 [
-                    &|| {
-                        let features = prepared.forward(x.image.clone(), x.text.clone());
-                        let tokens = policy
-                            .history
-                            .as_ref()
-                            .zip(prepared_history.as_ref())
-                            .zip(x.history.clone())
-                            .map(|((h, p), frames)| h.forward_with(frames, |f| p.forward(f)));
-                        finish(policy.forward_from_tokens(features, tokens).v_mps)
-                    },
+                    &prepared_forward,
                     &|| finish(policy.forward(x.clone()).v_mps),
                     &|| {
                         lelan_model::vision::force_stock_conv(true);
@@ -468,6 +473,16 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 per_frame(prep.0),
                 per_frame(prep.1),
                 rate(prep.0),
+            );
+            // Alone, as a robot runs it: caches and kept buffers warm from its own last call.
+            let alone = median_ms(args.runs, args.warmup, &device, prepared_forward);
+            println!(
+                "{:<18} {:<21} {:>7.2} ms/frame (min {:.2}), {:>6.1} GFLOP/s",
+                "",
+                "prepared, run alone",
+                per_frame(alone.0),
+                per_frame(alone.1),
+                rate(alone.0),
             );
             for (name, (med, min)) in [
                 ("modules, conv routes", routes),

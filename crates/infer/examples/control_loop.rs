@@ -48,7 +48,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::process::exit(2);
     };
     let device = Device::flex();
-    let policy = Policy::load(weights.as_ref(), None, &device)?;
+    // On a CPU device, the prepared path: same outputs, 1.5–1.9× faster.
+    let policy = Policy::load(weights.as_ref(), None, &device)?.prepare_for_cpu()?;
     let mut controller = Controller::new(ControllerConfig::default());
 
     // The camera runs on its own thread and keeps only the newest frame.
