@@ -252,15 +252,15 @@ impl Dense {
         })
     }
 
-    /// `x [c_in]` → `bias + x·W`, summed in f64.
+    /// `x [c_in]` → `bias + x·W` (a vector update across the outputs per input).
     fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let mut y: Vec<f64> = self.bias.iter().map(|&b| b as f64).collect();
+        let mut y = self.bias.clone();
         for (v, row) in x.iter().zip(self.weight.chunks(self.c_out)) {
             for (o, w) in y.iter_mut().zip(row) {
-                *o += *v as f64 * *w as f64;
+                *o += v * w;
             }
         }
-        y.into_iter().map(|v| v as f32).collect()
+        y
     }
 }
 
