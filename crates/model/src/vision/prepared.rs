@@ -5,12 +5,13 @@
 //! (`../shared/reference/burn-cpu-speed.md` §3–4). Composing tensor ops could not get under
 //! that (`lowering.rs`). Here activations stay on the host between layers, channels last
 //! (`[h·w, C]`), and every convolution is one matrix product on the device,
-//! `rows[h_o·w_o, k²·c_in] × W[k²·c_in, c_out]`, with the OIHW weight permuted to that matrix
-//! once, at [`FilmNetwork::prepare`]. The row matrix is built on the host in parallel, one
-//! contiguous run of `c_in` values per tap, into a buffer kept for the next call; in this
-//! orientation burn's gemm runs the FiLM shapes 1.1–1.6× faster than `W × cols`
-//! (`lelan bench`). The cheap passes after each product are fused into host loops that read
-//! and write each activation as few times as they can:
+//! `rows[h_o·w_o, c_in·k²] × W[c_in·k², c_out]`, with the OIHW weight permuted to that matrix
+//! once, at [`FilmNetwork::prepare`]. The row matrix is built on the host in parallel (each
+//! position gathers its taps with contiguous copies, then writes its row in PyTorch's
+//! `(c, i, j)` order; [`PreparedConv::new`] says why that order) into a buffer kept for the
+//! next call. The whole forward runs on a rayon pool thread, so the many short parallel loops
+//! start where they are called. The cheap passes after each product are fused into host loops
+//! that read and write each activation as few times as they can:
 //!
 //! * stem and deep blocks: bias + ReLU + GroupNorm sums, the variance, then the normalisation;
 //! * residual blocks: the 1×1 conv over `[x, coord_x, coord_y]` is `x × W_x` plus a bias map
@@ -19,7 +20,9 @@
 //!
 //! GroupNorm statistics are summed in f32 over one group's channels of one position (16
 //! values in the official shapes) and in f64 over positions, the variance around the mean in a
-//! second pass. Inference only: nothing here records a gradient (training runs the modules).
+//! second pass (per-channel sums over positions, even in f64, moved the `lelan` parity fixture
+//! from 9.0e-5 to 1.7e-4: its error is dominated by the f32 conv sums, and this order happens
+//! to sit lower). Inference only: nothing here records a gradient (training runs the modules).
 //! It needs the matrix product on a CPU device (flex, ndarray). Batch samples run one after
 //! another.
 
@@ -75,9 +78,10 @@ struct PreparedResidual {
     bias_map: Mutex<Option<([usize; 2], Vec<f32>)>>,
 }
 
-/// Row matrices kept between calls, by geometry `(c_in, h, w, k, s, padding, frames)`. A matrix is only ever
-/// refilled by the same geometry, so the zeros of its padding stay zero and are written once;
-/// reusing them saves a zero-fill and fresh pages of up to 14 MB per convolution.
+/// Row matrices kept between calls, by geometry `(c_in, h, w, k, s, padding, frames)`. A
+/// matrix is only ever refilled by the same geometry, so the zeros of its padding stay zero
+/// and are written once; reusing them saves a zero-fill and fresh pages of up to 14 MB per
+/// convolution.
 #[derive(Debug, Default)]
 pub struct Scratch(Mutex<Vec<([usize; 8], TensorData)>>);
 
@@ -312,7 +316,7 @@ impl PreparedConv {
         (y, [ho, wo])
     }
 
-    /// `rows × weight` for `rows` `[n, k²·c_in]` (any shape of that length): the product
+    /// `rows × weight` for `rows` `[n, c_in·k²]` (any shape of that length): the product
     /// `[n, c_out]`, and `rows` back for reuse.
     pub(super) fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
         let (bytes, _, dtype) = rows.into_parts();
@@ -394,7 +398,7 @@ impl PreparedNorm {
     }
 }
 
-/// The per-group sums of fixed tasks, added in task order (so every run sums alike).
+/// The sums of fixed tasks, added in task order (so every run sums alike).
 pub(super) fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>) -> Vec<f64> {
     let partial: Vec<Vec<f64>> = tasks.collect();
     let groups = partial.first().map_or(0, Vec::len);
