@@ -57,17 +57,15 @@ fn check_variant(variant: &str, config: LelanConfig) {
         history: history.clone(),
     });
     // The runtime's CPU path: the FiLM network and EfficientNet with prepared weights.
-    let prepared = policy.film.prepare().expect("FiLM network prepares");
-    let features = prepared.forward(image, text);
-    let tokens = policy
-        .history
-        .as_ref()
-        .zip(history)
-        .map(|(encoder, frames)| {
-            let efficientnet = encoder.encoder.prepare().expect("EfficientNet prepares");
-            encoder.forward_with(frames, |x| efficientnet.forward(x))
-        });
-    let cpu_path = policy.forward_from_tokens(features, tokens);
+    let prepared = policy.prepare().expect("encoders prepare");
+    let cpu_path = policy.forward_prepared(
+        &prepared,
+        PolicyInput {
+            image,
+            text,
+            history,
+        },
+    );
     for (path, out) in [("modules", modules), ("prepared", cpu_path)] {
         let target = to_device::<2>(&inputs["target_pose"], &device);
         let teacher = to_device::<3>(&inputs["teacher_traj"], &device);

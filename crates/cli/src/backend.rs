@@ -32,14 +32,15 @@ pub fn device(name: &str) -> anyhow::Result<Device> {
     }
 }
 
-/// Whether a backend computes on the host CPU, where policies take their prepared FiLM path
+/// Whether a backend computes on the host CPU, where policies take their prepared encoders
 /// (`lelan_infer::Policy::prepare_for_cpu`).
 pub fn is_cpu(name: &str) -> bool {
     matches!(name, "flex" | "ndarray")
 }
 
-/// Loads a policy file for a backend by name: on a CPU backend with its FiLM network prepared
-/// for the host (same outputs within 1e-5, 1.3–1.7× faster; README "Speed").
+/// Loads a policy file for a backend by name: on a CPU backend with its FiLM network and
+/// history encoder prepared for the host (same outputs within 1e-5, 1.5–1.9× faster; README
+/// "Speed").
 pub fn load_policy(
     weights: &std::path::Path,
     clip: Option<&std::path::Path>,

@@ -153,7 +153,7 @@ fn act(args: &BenchArgs) -> anyhow::Result<()> {
                 "act {name:<12} on {backend}: {med:>8.2} ms per call (median of {}; min {min:.2}), 640×480 PNG in, prompt cached{}",
                 args.runs,
                 if policy.is_prepared_for_cpu() {
-                    ", prepared FiLM"
+                    ", prepared encoders"
                 } else {
                     ""
                 }
@@ -257,10 +257,15 @@ fn prepared_stages(
         }
     }
     let features = prepared.forward(x.image.clone(), x.text.clone());
+    let tokens = policy
+        .history
+        .as_ref()
+        .zip(x.history.clone())
+        .map(|(h, frames)| h.forward(frames));
     let (rest, _) = median_ms(args.runs, args.warmup, device, || {
         finish(
             policy
-                .forward_from_film(features.clone(), x.history.clone())
+                .forward_from_tokens(features.clone(), tokens.clone())
                 .v_mps,
         )
     });
@@ -300,11 +305,7 @@ fn prepared_stages(
     println!(
         "    {:<26} {:<22} {:>35.2} ms/frame (median)",
         "",
-        if policy.history.is_some() {
-            "token, transformer, head, history on the modules"
-        } else {
-            "token, transformer, head"
-        },
+        "token, transformer, head",
         rest / batch as f64
     );
 }
@@ -436,23 +437,10 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     for backend in &args.backend {
         let device = crate::backend::device(backend)?;
         let policy = config.init(&device);
-        let prepared = policy.film.prepare().map_err(anyhow::Error::msg)?;
-        let prepared_history = match &policy.history {
-            Some(h) => Some(h.encoder.prepare().map_err(anyhow::Error::msg)?),
-            None => None,
-        };
+        let prepared = policy.prepare().map_err(anyhow::Error::msg)?;
         for &batch in &args.batch {
             let x = input(&config, batch, &device);
-            let prepared_forward = || {
-                let features = prepared.forward(x.image.clone(), x.text.clone());
-                let tokens = policy
-                    .history
-                    .as_ref()
-                    .zip(prepared_history.as_ref())
-                    .zip(x.history.clone())
-                    .map(|((h, p), frames)| h.forward_with(frames, |f| p.forward(f)));
-                finish(policy.forward_from_tokens(features, tokens).v_mps)
-            };
+            let prepared_forward = || finish(policy.forward_prepared(&prepared, x.clone()).v_mps);
             let [prep, routes, stock] = interleaved(
                 &args,
                 &device,
@@ -500,9 +488,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             if args.stages {
                 stages(&policy, &config, batch, &args, &device);
                 let flops = forward_flops(&config);
-                prepared_stages((&prepared, &policy), &x, &flops, (&args, &device));
+                prepared_stages((&prepared.film, &policy), &x, &flops, (&args, &device));
                 if let (Some(h), Some(p), Some(frames)) =
-                    (&policy.history, &prepared_history, &x.history)
+                    (&policy.history, &prepared.history, &x.history)
                 {
                     let [modules, ours] = interleaved(
                         &args,
@@ -520,13 +508,13 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                     );
                     let mut split: Vec<_> = (0..args.runs)
                         .map(|_| {
-                            let stacked = frames.clone().reshape([
-                                batch * h.frames,
-                                3,
-                                frames.dims()[2],
-                                frames.dims()[3],
-                            ]);
-                            p.forward_profiled(stacked).1
+                            let mut times = Default::default();
+                            h.forward_with(frames.clone(), |f| {
+                                let (features, t) = p.forward_profiled(f);
+                                times = t;
+                                features
+                            });
+                            times
                         })
                         .collect();
                     split.sort_by(|a, b| a.total_s().total_cmp(&b.total_s()));
@@ -616,15 +604,8 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
             });
             let prepared =
                 lelan_model::vision::PreparedConv::new(&conv).map_err(anyhow::Error::msg)?;
-            let hwc: Vec<f32> = {
-                let chw = x
-                    .clone()
-                    .into_data()
-                    .try_into_vec_as::<f32>()
-                    .unwrap_or_default();
-                let n = side * side;
-                (0..n * ci).map(|i| chw[(i % ci) * n + i / ci]).collect()
-            };
+            let chw = x.clone().into_data().try_into_vec_as::<f32>()?;
+            let hwc = lelan_model::vision::channels_last(&chw, *ci);
             let buffers = lelan_model::vision::Scratch::default();
             let (prep, _) = median_ms(args.runs, args.warmup, &device, || {
                 let _ = prepared.forward(&hwc, [*side, *side], &buffers);

@@ -64,8 +64,8 @@ pub enum InferError {
         /// The policy's config name.
         config: String,
     },
-    /// The network could not be prepared for the CPU path.
-    #[error("cannot prepare the FiLM network for the CPU path: {reason}")]
+    /// The image encoders could not be prepared for the CPU path.
+    #[error("cannot prepare the policy for the CPU path: {reason}")]
     Prepare {
         /// Which layer, and why.
         reason: String,

@@ -7,11 +7,10 @@ use image::{ImageBuffer, Rgb};
 use lelan_model::text::{
     ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
 };
-use lelan_model::vision::{PreparedEfficientNet, PreparedFilm};
 use lelan_model::weights::{
     Naming, apply, is_pth, native_config, native_text, read_file, read_pth,
 };
-use lelan_model::{LelanConfig, LelanPolicy};
+use lelan_model::{LelanConfig, LelanPolicy, PolicyInput, PreparedEncoders};
 
 use crate::controller::Prediction;
 use crate::error::InferError;
@@ -70,10 +69,8 @@ impl Action {
 pub struct Policy {
     config: LelanConfig,
     network: LelanPolicy,
-    /// The FiLM network with host-lowered convolutions, when prepared for a CPU device.
-    prepared_film: Option<PreparedFilm>,
-    /// The history encoder likewise (`lelan_col`).
-    prepared_history: Option<PreparedEfficientNet>,
+    /// The image encoders prepared for a CPU device ([`Policy::prepare_for_cpu`]).
+    prepared: Option<PreparedEncoders>,
     text: PromptEncoder,
     device: Device,
 }
@@ -166,31 +163,29 @@ impl Policy {
         Ok(Self {
             config,
             network,
-            prepared_film: None,
-            prepared_history: None,
+            prepared: None,
             text,
             device: device.clone(),
         })
     }
 
     /// Runs the FiLM network and the history encoder through their prepared CPU paths from
-    /// now on ([`lelan_model::vision::PreparedFilm`], [`PreparedEfficientNet`]: weights laid
+    /// now on ([`LelanPolicy::prepare`]: weights laid
     /// out once, one matrix product per dense convolution, GroupNorm/activations/FiLM fused;
     /// same outputs within 1e-5 relative). For CPU devices (flex, ndarray) only: their
     /// activations live on the host between layers.
     pub fn prepare_for_cpu(mut self) -> Result<Self, InferError> {
-        let reason = |reason| InferError::Prepare { reason };
-        self.prepared_film = Some(self.network.film.prepare().map_err(reason)?);
-        self.prepared_history = match &self.network.history {
-            Some(h) => Some(h.encoder.prepare().map_err(reason)?),
-            None => None,
-        };
+        let prepared = self
+            .network
+            .prepare()
+            .map_err(|reason| InferError::Prepare { reason })?;
+        self.prepared = Some(prepared);
         Ok(self)
     }
 
     /// Whether [`Policy::prepare_for_cpu`] is in effect.
     pub fn is_prepared_for_cpu(&self) -> bool {
-        self.prepared_film.is_some()
+        self.prepared.is_some()
     }
 
     /// The policy's config.
@@ -231,18 +226,15 @@ impl Policy {
                 Some(Tensor::cat(frames, 1))
             }
         };
-        let film_features = match &self.prepared_film {
-            Some(film) => film.forward(image, encoded.feature),
-            None => self.network.film.forward(image, encoded.feature),
+        let input = PolicyInput {
+            image,
+            text: encoded.feature,
+            history,
         };
-        let tokens = match (&self.network.history, history) {
-            (Some(encoder), Some(frames)) => Some(match &self.prepared_history {
-                Some(prepared) => encoder.forward_with(frames, |x| prepared.forward(x)),
-                None => encoder.forward(frames),
-            }),
-            _ => None,
+        let out = match &self.prepared {
+            Some(prepared) => self.network.forward_prepared(prepared, input),
+            None => self.network.forward(input),
         };
-        let out = self.network.forward_from_tokens(film_features, tokens);
         let host = |t: Tensor<2>| t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
         Ok(Action {
             v_mps: host(out.v_mps),

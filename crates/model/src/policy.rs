@@ -9,7 +9,7 @@ use crate::config::LelanConfig;
 use crate::head::{VelocityHead, VelocityHeadConfig};
 use crate::kinematics::{CameraTrajectory, integrate};
 use crate::transformer::{EncoderLayer, EncoderLayerConfig, sinusoidal_positions};
-use crate::vision::{EfficientNet, FilmNetwork};
+use crate::vision::{EfficientNet, FilmNetwork, PreparedEfficientNet, PreparedFilm};
 
 /// What the policy sees at one instant.
 #[derive(Debug, Clone)]
@@ -47,6 +47,15 @@ pub struct HistoryEncoder {
     pub projection: Linear,
     /// Frames per sample (context + 1).
     pub frames: usize,
+}
+
+/// A policy's image encoders prepared for the CPU path, from [`LelanPolicy::prepare`].
+#[derive(Debug)]
+pub struct PreparedEncoders {
+    /// The FiLM network.
+    pub film: PreparedFilm,
+    /// The EfficientNet history encoder (`lelan_col`).
+    pub history: Option<PreparedEfficientNet>,
 }
 
 /// The whole policy network (text feature in, commands and poses out).
@@ -141,26 +150,55 @@ impl LelanPolicy {
     /// Runs the policy. Panics on shape mismatches with the offending shapes in the message
     /// (the runtime checks user input before it gets here).
     pub fn forward(&self, input: PolicyInput) -> PolicyOutput {
+        self.forward_with(input, None)
+    }
+
+    /// Both image encoders with their weights prepared for the CPU path
+    /// ([`crate::vision::PreparedFilm`], [`crate::vision::PreparedEfficientNet`]); errors name
+    /// a layer that cannot be prepared.
+    pub fn prepare(&self) -> Result<PreparedEncoders, String> {
+        Ok(PreparedEncoders {
+            film: self.film.prepare()?,
+            history: self
+                .history
+                .as_ref()
+                .map(|h| h.encoder.prepare())
+                .transpose()?,
+        })
+    }
+
+    /// [`LelanPolicy::forward`] with the image encoders of [`LelanPolicy::prepare`] (made
+    /// from this policy): the same outputs within 1e-5, faster on a CPU device.
+    pub fn forward_prepared(
+        &self,
+        prepared: &PreparedEncoders,
+        input: PolicyInput,
+    ) -> PolicyOutput {
+        self.forward_with(input, Some(prepared))
+    }
+
+    fn forward_with(
+        &self,
+        input: PolicyInput,
+        prepared: Option<&PreparedEncoders>,
+    ) -> PolicyOutput {
         let [_, _, h, w] = input.image.dims();
         assert!(
             h == self.image_size_px && w == self.image_size_px,
             "current image is {h}×{w}, the policy expects {0}×{0}",
             self.image_size_px
         );
-        let film_features = self.film.forward(input.image, input.text);
-        self.forward_from_film(film_features, input.history)
-    }
-
-    /// [`LelanPolicy::forward`] after the FiLM network: `film_features` `[batch, feature_dim]`
-    /// (from [`FilmNetwork::forward`] or a [`crate::vision::PreparedFilm`]) and the history
-    /// stack. Panics on shape mismatches as `forward` does.
-    pub fn forward_from_film(
-        &self,
-        film_features: Tensor<2>,
-        history: Option<Tensor<4>>,
-    ) -> PolicyOutput {
-        let tokens = match (&self.history, history) {
-            (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
+        let film_features = match prepared {
+            Some(p) => p.film.forward(input.image, input.text),
+            None => self.film.forward(input.image, input.text),
+        };
+        let tokens = match (&self.history, input.history) {
+            (Some(encoder), Some(frames)) => {
+                Some(match prepared.and_then(|p| p.history.as_ref()) {
+                    Some(efficientnet) => encoder.forward_with(frames, |x| efficientnet.forward(x)),
+                    None => encoder.forward(frames),
+                })
+            }
             (None, _) => None,
             (Some(encoder), None) => {
                 panic!(

@@ -18,6 +18,7 @@ pub use lowering::{
     conv2d_taps, force_stock_conv, route,
 };
 pub use prepared::{
-    FilmProfile, PreparedConv, PreparedFilm, PreparedNorm, Scratch, StageTimes, im2row,
+    FilmProfile, PreparedConv, PreparedFilm, PreparedNorm, Scratch, StageTimes, channel_major,
+    channels_last, im2row,
 };
 pub use prepared_efficientnet::PreparedEfficientNet;

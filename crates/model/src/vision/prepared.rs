@@ -76,6 +76,7 @@ struct PreparedResidual {
     norm2: PreparedNorm,
     /// The 1×1 conv's bias plus its coordinate terms `[h·w, C]`, for the last map size.
     bias_map: Mutex<Option<([usize; 2], Vec<f32>)>>,
+    device: Device,
 }
 
 /// Row matrices kept between calls, by geometry `(c_in, h, w, k, s, padding, frames)`. A
@@ -150,6 +151,7 @@ impl Pass<'_> {
     pub(super) fn matmul(&mut self) {
         self.times.matmul_s += self.lap();
     }
+
     /// The times so far.
     pub(super) fn times(&self) -> StageTimes {
         self.times
@@ -192,17 +194,34 @@ pub(super) fn values_mut(data: &mut TensorData) -> &mut [f32] {
 /// same order on every run whatever the threads do.
 pub(super) const ROWS_PER_TASK: usize = 64;
 
+/// A convolution's zero padding `[before, after]`, equal on both axes.
+pub(super) fn padding(conv: &Conv2d) -> Result<[usize; 2], String> {
+    match conv.padding {
+        PaddingConfig2d::Explicit(t, l, b, r) if t == l && b == r => Ok([t, b]),
+        PaddingConfig2d::Valid => Ok([0, 0]),
+        ref p => Err(format!("padding {p:?} differs between the axes")),
+    }
+}
+
+/// Maps `[C, n]` (channel-major, PyTorch's) → `[n, C]` (channels last), for `c` channels.
+pub fn channels_last(chw: &[f32], c: usize) -> Vec<f32> {
+    let n = chw.len() / c.max(1);
+    (0..n * c).map(|i| chw[(i % c) * n + i / c]).collect()
+}
+
+/// Maps `[n, C]` (channels last) → `[C, n]` (channel-major), for `c` channels.
+pub fn channel_major(hwc: &[f32], c: usize) -> Vec<f32> {
+    let n = hwc.len() / c.max(1);
+    (0..n * c).map(|i| hwc[(i % n) * c + i / n]).collect()
+}
+
 impl PreparedConv {
     /// Prepares `conv`: square kernel, equal strides, explicit padding equal on both axes
     /// (before may differ from after), no dilation or groups (every dense convolution of the
     /// FiLM network and of EfficientNet), else an error naming what differs.
     pub fn new(conv: &Conv2d) -> Result<Self, String> {
         let [c_out, c_in, kh, kw] = conv.weight.val().dims();
-        let padding = match conv.padding {
-            PaddingConfig2d::Explicit(t, l, b, r) if t == l && b == r => [t, b],
-            PaddingConfig2d::Valid => [0, 0],
-            ref p => return Err(format!("padding {p:?} differs between the axes")),
-        };
+        let padding = padding(conv)?;
         if kh != kw || conv.stride[0] != conv.stride[1] || conv.stride[0] == 0 {
             return Err(format!(
                 "kernel {kh}×{kw} with stride {:?}: only square kernels and equal strides",
@@ -534,14 +553,16 @@ impl PreparedResidual {
             conv2: PreparedConv::new(&block.conv2)?,
             norm2: PreparedNorm::new(&block.norm2)?,
             bias_map: Mutex::new(None),
+            device,
         })
     }
 
     /// `b1[o] + W1[o, coord_x]·coord_x[p] + W1[o, coord_y]·coord_y[p]`, `[h·w, C]`.
     fn coordinate_bias(&self, [h, w]: [usize; 2]) -> Vec<f32> {
         let c = self.conv1.c_out;
-        let coords = coordinate_rows(h, w);
-        let (cx, cy) = coords.split_at(h * w);
+        let maps = super::film::coordinate_maps(1, h, w, &self.device, burn::tensor::DType::F32);
+        let cx = host(maps.0.flatten::<1>(0, 3)).expect("coordinates are f32");
+        let cy = host(maps.1.flatten::<1>(0, 3)).expect("coordinates are f32");
         let mut map = Vec::with_capacity(h * w * c);
         for (x, y) in cx.iter().zip(cy) {
             for o in 0..c {
@@ -631,21 +652,6 @@ impl FilmNetwork {
     }
 }
 
-/// Coordinate rows `[2, h·w]` (x then y), as [`super::film::coordinate_maps`] makes them.
-fn coordinate_rows(h: usize, w: usize) -> Vec<f32> {
-    let coords = |d: usize, i: usize| -> f32 {
-        if d == 1 {
-            -1.0
-        } else {
-            (-1.0 + i as f64 * 2.0 / (d - 1) as f64) as f32
-        }
-    };
-    let mut rows = Vec::with_capacity(2 * h * w);
-    rows.extend((0..h * w).map(|p| coords(w, p % w)));
-    rows.extend((0..h * w).map(|p| coords(h, p / w)));
-    rows
-}
-
 impl PreparedFilm {
     /// As [`FilmNetwork::forward`]: `image` `[batch, 3, H, W]`, `text` `[batch, text_dim]` →
     /// `[batch, feature_dim]` (channel-major, as the module flattens), on the network's device.
@@ -703,10 +709,10 @@ impl PreparedFilm {
             stage.matmul_s += t.matmul_s;
             stage.fused_s += t.fused_s;
         };
-        let hwc: Vec<f32> = (0..h * w * 3)
-            .map(|i| image[(i % 3) * h * w + i / 3])
-            .collect();
-        let (mut x, mut hw) = (TensorData::new(hwc, [h * w * 3]), [h, w]);
+        let (mut x, mut hw) = (
+            TensorData::new(channels_last(image, 3), [h * w * 3]),
+            [h, w],
+        );
         pass.rows();
         for block in &self.stem {
             (x, hw) = block.forward(values(&x), hw, pass);
@@ -721,11 +727,8 @@ impl PreparedFilm {
         for block in &self.deep {
             (x, hw) = block.forward(values(&x), hw, pass);
         }
-        // Channels last → channel-major.
         let f = values(&x);
-        let n = hw[0] * hw[1];
-        let c = f.len() / n.max(1);
-        let features = (0..c * n).map(|i| f[(i % n) * c + i / n]).collect();
+        let features = channel_major(f, f.len() / (hw[0] * hw[1]).max(1));
         pass.rows();
         add(&mut profile.deep, pass);
         features
@@ -743,7 +746,7 @@ impl<'a> Pass<'a> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     use crate::vision::FilmNetworkConfig;
     use burn::tensor::Distribution;
@@ -755,6 +758,16 @@ mod tests {
             t += (*y as f64).powi(2);
         }
         (d / t).sqrt()
+    }
+
+    /// Gives a GroupNorm a non-trivial affine map, so that the fused passes' γ and β terms
+    /// are checked.
+    pub(in crate::vision) fn randomise_affine(norm: &mut GroupNorm) {
+        let device = norm.gamma.val().device();
+        let [ch] = norm.gamma.val().dims();
+        let random = |d| burn::module::Param::from_tensor(Tensor::random([ch], d, &device));
+        norm.gamma = random(Distribution::Uniform(0.5, 1.5));
+        norm.beta = random(Distribution::Normal(0.0, 0.3));
     }
 
     #[test]
@@ -782,10 +795,7 @@ mod tests {
             .try_into_vec_as::<f32>()
             .expect("f32");
             // Ours is channels last in and transposed out: positions × (c, i, j).
-            let hwc: Vec<f32> = (0..h * w * c)
-                .map(|i| host_x[(i % c) * h * w + i / c])
-                .collect();
-            let ours = im2row(&hwc, [h, w, c], k, s, p);
+            let ours = im2row(&channels_last(&host_x, c), [h, w, c], k, s, p);
             let (n, width) = (stock.len() / (c * k * k), c * k * k);
             for pos in 0..n {
                 for ch in 0..c {
@@ -805,28 +815,34 @@ mod tests {
     fn prepared_conv_equals_burn_conv() {
         use burn::nn::conv::Conv2dConfig;
         let device = Device::flex();
-        for ((c_in, c_out, k, st, p), [h, w]) in [
-            ((3, 8, 5, 2, 2), [17, 12]),
-            ((6, 5, 3, 1, 1), [7, 9]),
-            ((4, 7, 1, 1, 0), [5, 6]),
+        // [before, after] padding: symmetric, none, and EfficientNet's asymmetric "same".
+        for ((c_in, c_out, k, st, [p, q]), [h, w]) in [
+            ((3, 8, 5, 2, [2, 2]), [17, 12]),
+            ((6, 5, 3, 1, [1, 1]), [7, 9]),
+            ((4, 7, 1, 1, [0, 0]), [5, 6]),
+            ((3, 6, 3, 2, [0, 1]), [10, 9]),
         ] {
             let conv = Conv2dConfig::new([c_in, c_out], [k, k])
                 .with_stride([st, st])
-                .with_padding(PaddingConfig2d::Explicit(p, p, p, p))
+                .with_padding(PaddingConfig2d::Explicit(p, p, q, q))
                 .init(&device);
             let x = Tensor::<4>::random([1, c_in, h, w], Distribution::Normal(0.0, 1.0), &device);
             let stock = host(conv.forward(x.clone()).flatten::<1>(0, 3)).expect("f32");
             let chw = host(x.flatten::<1>(0, 3)).expect("f32");
-            let hwc: Vec<f32> = (0..h * w * c_in)
-                .map(|i| chw[(i % c_in) * h * w + i / c_in])
-                .collect();
             let prepared = PreparedConv::new(&conv).expect("prepares");
-            let (y, [ho, wo]) = prepared.forward(&hwc, [h, w], &Scratch::default());
-            let y = values(&y);
+            let (y, [ho, wo]) =
+                prepared.forward(&channels_last(&chw, c_in), [h, w], &Scratch::default());
             let n = ho * wo;
-            let ours: Vec<f32> = (0..c_out * n)
-                .map(|i| y[(i % n) * c_out + i / n] + prepared.bias[i / n])
+            let ours: Vec<f32> = channel_major(values(&y), c_out)
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v + prepared.bias[i / n])
                 .collect();
+            assert_eq!(
+                ours.len(),
+                stock.len(),
+                "{c_in}→{c_out} k{k} p{p},{q}: size"
+            );
             let e = relative(&ours, &stock);
             assert!(e < 1e-5, "{c_in}→{c_out} k{k}: relative error {e:e}");
         }
@@ -840,18 +856,12 @@ mod tests {
         let network = config.init(&device);
         // Non-trivial norm affines and biases, so every term of the fused passes is checked.
         let mut network = network;
-        for block in network.stem.iter_mut().chain(network.deep.iter_mut()) {
-            let [ch] = block.norm.gamma.val().dims();
-            block.norm.gamma = burn::module::Param::from_tensor(Tensor::random(
-                [ch],
-                Distribution::Uniform(0.5, 1.5),
-                &device,
-            ));
-            block.norm.beta = burn::module::Param::from_tensor(Tensor::random(
-                [ch],
-                Distribution::Normal(0.0, 0.3),
-                &device,
-            ));
+        let norms = network.stem.iter_mut().chain(network.deep.iter_mut());
+        for norm in norms.map(|b| &mut b.norm) {
+            randomise_affine(norm);
+        }
+        for block in &mut network.residual {
+            randomise_affine(&mut block.norm2);
         }
         let image = Tensor::<4>::random([3, 3, 37, 37], Distribution::Normal(0.0, 1.0), &device);
         let text = Tensor::<2>::random([3, 12], Distribution::Normal(0.0, 1.0), &device);

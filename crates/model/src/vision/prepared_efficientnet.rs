@@ -6,14 +6,14 @@
 //! normalising pass, squeeze-excitation (pooled mean, two small linear maps, gate multiplied
 //! in place) and the skip add. Inference only.
 
-use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
 use super::efficientnet::{ConvNorm, EfficientNet, MbConv};
 use super::prepared::{
-    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, host, values, values_mut,
+    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, channels_last, host,
+    padding, values, values_mut,
 };
 
 /// What follows a GroupNorm.
@@ -98,14 +98,6 @@ pub struct PreparedEfficientNet {
     head: PreparedConvNorm,
     device: Device,
     scratch: Scratch,
-}
-
-fn padding(conv: &Conv2d) -> Result<[usize; 2], String> {
-    match conv.padding {
-        PaddingConfig2d::Explicit(t, l, b, r) if t == l && b == r => Ok([t, b]),
-        PaddingConfig2d::Valid => Ok([0, 0]),
-        ref p => Err(format!("padding {p:?} differs between the axes")),
-    }
 }
 
 impl PreparedConvNorm {
@@ -396,20 +388,16 @@ impl PreparedEfficientNet {
         rayon::scope(|_| {
             let mut pass = Pass::new(&self.scratch);
             // Each frame channels last.
-            let n = h * w;
-            let hwc: Vec<f32> = (0..frames * n * 3)
-                .map(|i| {
-                    let (f, r) = (i / (n * 3), i % (n * 3));
-                    pixels[f * 3 * n + (r % 3) * n + r / 3]
-                })
+            let hwc: Vec<f32> = pixels
+                .chunks(3 * h * w)
+                .flat_map(|frame| channels_last(frame, 3))
                 .collect();
-            let (mut x, mut hw) =
-                self.stem
-                    .forward(&hwc, [h, w], frames, Activation::Swish, &mut pass);
-            for block in &self.blocks {
-                (x, hw) = block.forward(x, hw, frames, &mut pass);
-            }
-            let _ = hw;
+            let stem = self
+                .stem
+                .forward(&hwc, [h, w], frames, Activation::Swish, &mut pass);
+            let (x, _) = self.blocks.iter().fold(stem, |(x, hw), block| {
+                block.forward(x, hw, frames, &mut pass)
+            });
             let (x, _) = self
                 .head
                 .forward_1x1(x, frames, Activation::Swish, &mut pass);
@@ -431,6 +419,7 @@ impl PreparedEfficientNet {
 mod tests {
     use super::*;
     use crate::vision::EfficientNetConfig;
+    use crate::vision::prepared::tests::randomise_affine;
     use burn::tensor::Distribution;
 
     #[test]
@@ -449,7 +438,17 @@ mod tests {
     #[test]
     fn prepared_efficientnet_equals_the_module_for_several_frames() {
         let device = Device::flex();
-        let network = EfficientNetConfig::tiny().init(&device);
+        let mut network = EfficientNetConfig::tiny().init(&device);
+        // Non-trivial GroupNorm affines everywhere, so the fused passes' γ and β are checked.
+        randomise_affine(&mut network.stem.norm);
+        randomise_affine(&mut network.head.norm);
+        for block in &mut network.blocks {
+            if let Some(e) = &mut block.expand {
+                randomise_affine(&mut e.norm);
+            }
+            randomise_affine(&mut block.depthwise.norm);
+            randomise_affine(&mut block.project.norm);
+        }
         let prepared = network.prepare().expect("prepares");
         // 3 frames at 64×64 (the nominal side), then 2 at 40×40 (padding computed for 64).
         for [frames, side] in [[3, 64], [2, 40]] {
