@@ -71,37 +71,63 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                     burn::tensor::Distribution::Normal(0.0, 1.0),
                     &device,
                 );
-                let (mut fwd, mut bwd, mut total) = (Vec::new(), Vec::new(), Vec::new());
+                // Both paths on the same weights, alternating in every round, so their ratio
+                // is measured under the same machine load.
+                let mut times = [[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]];
                 for run in 0..args.runs + args.warmup {
-                    let t0 = Instant::now();
-                    let out = policy.forward(x.clone());
-                    let loss = pose_objective(&out.trajectory, target.clone())
-                        + smooth_objective(out.v_mps, out.w_radps);
-                    let _ = loss.clone().into_scalar::<f32>();
-                    let t1 = Instant::now();
-                    let grads = GradientsParams::from_grads(loss.backward(), &policy);
-                    let t2 = Instant::now();
-                    policy = optim.step(1e-4, policy, grads);
-                    finish(policy.head.layers[0].weight.val());
-                    let t3 = Instant::now();
-                    if run >= args.warmup {
-                        fwd.push((t1 - t0).as_secs_f64());
-                        bwd.push((t3 - t1).as_secs_f64());
-                        total.push((t3 - t0).as_secs_f64());
-                        let _ = t2;
+                    for (path, times) in times.iter_mut().enumerate() {
+                        let t0 = Instant::now();
+                        let loss = |out: &lelan_model::PolicyOutput| {
+                            pose_objective(&out.trajectory, target.clone())
+                                + smooth_objective(out.v_mps.clone(), out.w_radps.clone())
+                        };
+                        let (grads, t1) = if path == 0 {
+                            let out = policy.forward(x.clone());
+                            let loss = loss(&out);
+                            let _ = loss.clone().into_scalar::<f32>();
+                            let t1 = Instant::now();
+                            (GradientsParams::from_grads(loss.backward(), &policy), t1)
+                        } else {
+                            let taped = policy
+                                .forward_taped(x.clone())
+                                .map_err(|e| anyhow::anyhow!(e))?;
+                            let loss = loss(&taped.output);
+                            let _ = loss.clone().into_scalar::<f32>();
+                            let t1 = Instant::now();
+                            let grads = taped
+                                .backward(&policy, loss)
+                                .map_err(|e| anyhow::anyhow!(e))?;
+                            (lelan_train::gradients_params(grads, &policy), t1)
+                        };
+                        policy = optim.step(1e-4, policy, grads);
+                        finish(policy.head.layers[0].weight.val());
+                        let t2 = Instant::now();
+                        if run >= args.warmup {
+                            times[0].push((t1 - t0).as_secs_f64());
+                            times[1].push((t2 - t0).as_secs_f64());
+                        }
                     }
                 }
                 let median = |v: &mut Vec<f64>| {
                     v.sort_by(f64::total_cmp);
                     v[v.len() / 2]
                 };
-                let (f, b, t) = (median(&mut fwd), median(&mut bwd), median(&mut total));
+                let mut totals = [0.0; 2];
+                for (path, [fwd, total]) in times.iter_mut().enumerate() {
+                    let (f, t) = (median(fwd), median(total));
+                    totals[path] = t;
+                    println!(
+                        "train {name:<12} {backend} batch {batch:>3} {:<26} {:>7.1} samples/s ({:.0} ms per step; forward {:.0}%, backward + AdamW {:.0}%)",
+                        ["modules (burn autodiff)", "host FiLM (forward_taped)"][path],
+                        batch as f64 / t,
+                        t * 1e3,
+                        100.0 * f / t,
+                        100.0 * (t - f) / t
+                    );
+                }
                 println!(
-                    "train {name:<12} {backend} batch {batch:>3}: {:>7.1} samples/s ({:.0} ms per step; forward {:.0}%, backward + AdamW {:.0}%)",
-                    batch as f64 / t,
-                    t * 1e3,
-                    100.0 * f / (f + b),
-                    100.0 * b / (f + b)
+                    "train {name:<12} {backend} batch {batch:>3}: host FiLM {:.2}× the modules (same run, interleaved)",
+                    totals[0] / totals[1]
                 );
             }
         }

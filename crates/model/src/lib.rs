@@ -37,5 +37,8 @@ pub use kinematics::{CameraTrajectory, integrate};
 pub use objective::{
     Objectives, collision_objective, collision_objective_masked, pose_objective, smooth_objective,
 };
-pub use policy::{HistoryEncoder, LelanPolicy, PolicyInput, PolicyOutput, PreparedEncoders};
+pub use policy::{
+    HistoryEncoder, LelanPolicy, PolicyInput, PolicyOutput, PreparedEncoders, TapedForward,
+    TapedGradients,
+};
 pub use weights::{LoadReport, WeightError};

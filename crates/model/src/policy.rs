@@ -9,7 +9,9 @@ use crate::config::LelanConfig;
 use crate::head::{VelocityHead, VelocityHeadConfig};
 use crate::kinematics::{CameraTrajectory, integrate};
 use crate::transformer::{EncoderLayer, EncoderLayerConfig, sinusoidal_positions};
-use crate::vision::{EfficientNet, FilmNetwork, PreparedEfficientNet, PreparedFilm};
+use crate::vision::{
+    EfficientNet, FilmGradients, FilmNetwork, FilmTape, PreparedEfficientNet, PreparedFilm,
+};
 
 /// What the policy sees at one instant.
 #[derive(Debug, Clone)]
@@ -210,6 +212,42 @@ impl LelanPolicy {
         self.forward_from_tokens(film_features, tokens)
     }
 
+    /// [`LelanPolicy::forward`] for training on a CPU device: the FiLM network runs on the
+    /// host ([`FilmNetwork::forward_taped`]) and everything else on the modules, on the
+    /// autodiff device. The outputs equal [`LelanPolicy::forward`]'s within 1e-5, and
+    /// [`TapedForward::backward`] gives the same gradients (tested within 1e-5); a training
+    /// step of `official()` at batch 16 runs 2.4× faster than through the modules' autodiff,
+    /// `tiny()` at batch 32 1.4× (README "Speed"). Errors name a FiLM layer the host path
+    /// cannot run, a wrong image size or missing history frames.
+    pub fn forward_taped(&self, input: PolicyInput) -> Result<TapedForward, String> {
+        let [_, _, h, w] = input.image.dims();
+        if h != self.image_size_px || w != self.image_size_px {
+            return Err(format!(
+                "current image is {h}×{w}, the policy expects {0}×{0}",
+                self.image_size_px
+            ));
+        }
+        let film = self.film.film_parameters(input.text);
+        let (features, tape) = self.film.forward_taped(input.image, film.clone())?;
+        let features = Tensor::from_inner(features).require_grad();
+        let tokens = match (&self.history, input.history) {
+            (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
+            (None, _) => None,
+            (Some(encoder), None) => {
+                return Err(format!(
+                    "this policy needs {} history frames, none were given",
+                    encoder.frames
+                ));
+            }
+        };
+        Ok(TapedForward {
+            output: self.forward_from_tokens(features.clone(), tokens),
+            features,
+            film,
+            tape,
+        })
+    }
+
     /// [`LelanPolicy::forward`] after both encoders: `film_features` `[batch, feature_dim]`
     /// and, for `lelan_col`, the history tokens `[batch, frames, d_model]` (from
     /// [`HistoryEncoder::forward`] or [`HistoryEncoder::forward_with`]).
@@ -243,5 +281,51 @@ impl LelanPolicy {
             w_radps,
             trajectory,
         }
+    }
+}
+
+/// [`LelanPolicy::forward_taped`]'s outputs and what its backward needs.
+#[derive(Debug)]
+pub struct TapedForward {
+    /// The policy's outputs; `film_features` is a leaf of the autodiff graph.
+    pub output: PolicyOutput,
+    features: Tensor<2>,
+    film: Tensor<4>,
+    tape: FilmTape,
+}
+
+/// The gradients of a loss through [`TapedForward::backward`], in three parts that together
+/// cover every parameter the loss depends on.
+pub struct TapedGradients {
+    /// Autodiff of the loss through everything after the FiLM network (transformer, head,
+    /// history encoder, projections).
+    pub after_film: burn::tensor::Gradients,
+    /// The FiLM network's convolutions and GroupNorms, from its host backward.
+    pub film: FilmGradients,
+    /// Autodiff of the FiLM parameters' gradient through the generator and whatever made the
+    /// text feature (a trained text tower); `None` when nothing there is tracked.
+    pub before_film: Option<burn::tensor::Gradients>,
+}
+
+impl TapedForward {
+    /// Back-propagates `loss` (a scalar computed from [`TapedForward::output`]) through
+    /// `policy`, the policy that ran the forward.
+    pub fn backward(self, policy: &LelanPolicy, loss: Tensor<1>) -> Result<TapedGradients, String> {
+        let mut after_film = loss.backward();
+        let d_features = self
+            .features
+            .grad_remove(&mut after_film)
+            .ok_or("the loss does not depend on the FiLM features")?;
+        let film = self.tape.backward(&policy.film, d_features)?;
+        let before_film = self.film.is_tracked().then(|| {
+            (self.film * Tensor::from_inner(film.film.clone()))
+                .sum()
+                .backward()
+        });
+        Ok(TapedGradients {
+            after_film,
+            film,
+            before_film,
+        })
     }
 }

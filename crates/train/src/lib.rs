@@ -13,4 +13,6 @@ mod trainer;
 pub use checkpoint::CheckpointError;
 pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device};
 pub use schedule::learning_rate;
-pub use trainer::{StepStats, TrainModel, Trainer, TrainerConfig, ValidationStats};
+pub use trainer::{
+    StepStats, TrainModel, Trainer, TrainerConfig, ValidationStats, gradients_params,
+};

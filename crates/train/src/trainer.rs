@@ -1,16 +1,16 @@
 //! The training step: batch → text features → policy → objectives → AdamW.
 
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use lelan_data::batch::{SampleRng, Sampler};
 use lelan_model::text::{
     ClipTextConfig, ClipTextTower, ClipTokenizer, Padding, PromptEncoder, load_clip,
 };
 use lelan_model::weights::WeightError;
 use lelan_model::{
-    LelanConfig, LelanPolicy, PolicyInput, collision_objective_masked, pose_objective,
-    smooth_objective,
+    LelanConfig, LelanPolicy, PolicyInput, TapedGradients, collision_objective_masked,
+    pose_objective, smooth_objective,
 };
 
 use crate::schedule::learning_rate;
@@ -53,6 +53,12 @@ pub struct TrainerConfig {
     /// once per prompt and cached) instead of a trainable one; the policy's `text_dim` must be
     /// 512.
     pub frozen_clip: Option<std::path::PathBuf>,
+    /// Run the FiLM network's forward and backward on the host
+    /// ([`LelanPolicy::forward_taped`]: the same gradients; on a CPU device a step of
+    /// `official()` at batch 16 is 2.4× faster, `tiny()` at batch 32 1.4×) instead of through
+    /// the modules' autodiff. Default true; set it false on a GPU device (wgpu), where the
+    /// host path would copy every activation to the CPU.
+    pub host_film: bool,
 }
 
 impl Default for TrainerConfig {
@@ -69,6 +75,7 @@ impl Default for TrainerConfig {
             collision_weight: 0.0,
             image_px: None,
             frozen_clip: None,
+            host_film: true,
         }
     }
 }
@@ -232,16 +239,14 @@ impl Trainer {
         }
     }
 
-    /// Draws a batch of `batch_size` samples with `rng` and runs the text tower and the policy
-    /// on it: the outputs and the targets.
-    fn forward_batch(
+    /// Draws a batch of `batch_size` samples with `rng` and runs the text tower on it: the
+    /// policy's input and the targets.
+    fn draw_batch(
         &self,
         sampler: &Sampler<'_>,
         rng: &mut SampleRng,
-    ) -> Result<
-        (lelan_model::PolicyOutput, lelan_data::batch::Batch),
-        Box<dyn std::error::Error + Send + Sync>,
-    > {
+    ) -> Result<(PolicyInput, lelan_data::batch::Batch), Box<dyn std::error::Error + Send + Sync>>
+    {
         let draws = (0..self.config.batch_size)
             .map(|_| sampler.draw(rng))
             .collect::<Result<Vec<_>, _>>()?;
@@ -252,12 +257,25 @@ impl Trainer {
             .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
         let batch = sampler.assemble(&draws, history_px, &self.device)?;
         let text = self.text_features(&batch.prompts)?;
-        let out = self.model.policy.forward(PolicyInput {
+        let input = PolicyInput {
             image: batch.image.clone(),
             text,
             history: batch.history.clone(),
-        });
-        Ok((out, batch))
+        };
+        Ok((input, batch))
+    }
+
+    /// [`Trainer::draw_batch`], then the policy on it: the outputs and the targets.
+    fn forward_batch(
+        &self,
+        sampler: &Sampler<'_>,
+        rng: &mut SampleRng,
+    ) -> Result<
+        (lelan_model::PolicyOutput, lelan_data::batch::Batch),
+        Box<dyn std::error::Error + Send + Sync>,
+    > {
+        let (input, batch) = self.draw_batch(sampler, rng)?;
+        Ok((self.model.policy.forward(input), batch))
     }
 
     /// Evaluates `batches` batches drawn from `sampler` with a generator seeded by `seed`
@@ -317,7 +335,13 @@ impl Trainer {
         sampler: &Sampler<'_>,
     ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
         let mut rng = self.rng.clone();
-        let (out, batch) = self.forward_batch(sampler, &mut rng)?;
+        let (input, batch) = self.draw_batch(sampler, &mut rng)?;
+        let (out, taped) = if self.config.host_film {
+            let taped = self.model.policy.forward_taped(input)?;
+            (taped.output.clone(), Some(taped))
+        } else {
+            (self.model.policy.forward(input), None)
+        };
         self.rng = rng;
         let pose = pose_objective(&out.trajectory, batch.target_m.clone());
         let collision = collision_objective_masked(
@@ -331,7 +355,10 @@ impl Trainer {
         if self.config.collision_weight > 0.0 {
             loss = loss + collision.clone() * self.config.collision_weight;
         }
-        let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+        let grads = match taped {
+            Some(taped) => gradients_params(taped.backward(&self.model.policy, loss)?, &self.model),
+            None => GradientsParams::from_grads(loss.backward(), &self.model),
+        };
         let lr = learning_rate(
             self.step,
             self.config.learning_rate,
@@ -349,5 +376,48 @@ impl Trainer {
         };
         self.step += 1;
         Ok(stats)
+    }
+}
+
+/// The [`GradientsParams`] of `module` (which holds the policy that ran the taped forward)
+/// from the three parts of a taped backward; a parameter in more than one part (none in the
+/// network as built) gets the sum.
+pub fn gradients_params<M: Module>(grads: TapedGradients, module: &M) -> GradientsParams {
+    let mut params = GradientsParams::from_grads(grads.after_film, module);
+    for (id, g) in grads.film.weights {
+        add(&mut params, id, g);
+    }
+    for (id, g) in grads.film.vectors {
+        add(&mut params, id, g);
+    }
+    if let Some(before) = grads.before_film {
+        let mut before = GradientsParams::from_grads(before, module);
+        module.visit(&mut MoveInto {
+            from: &mut before,
+            into: &mut params,
+        });
+    }
+    params
+}
+
+fn add<const D: usize>(params: &mut GradientsParams, id: ParamId, g: Tensor<D>) {
+    let g = match params.remove::<D>(id) {
+        Some(old) => old + g,
+        None => g,
+    };
+    params.register(id, g);
+}
+
+/// Moves every gradient of `from` into `into`, adding where both hold one.
+struct MoveInto<'a> {
+    from: &'a mut GradientsParams,
+    into: &'a mut GradientsParams,
+}
+
+impl ModuleVisitor for MoveInto<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.from.remove::<D>(param.id) {
+            add(self.into, param.id, g);
+        }
     }
 }

@@ -150,6 +150,8 @@ pub fn force_stock_conv(on: bool) {
 /// [`Route::Stock`] when a gradient is wanted (the input or the weight requires one): the
 /// backward of `unfold` + matmul is slower than burn's conv backward (`lelan bench --train`:
 /// official() at batch 16 trained at 2.1 samples/s with the routes, 3.7 with stock conv).
+/// The trainer's default on a CPU device does not run these convolutions at all: it trains
+/// through the host path of [`super::FilmNetwork::forward_taped`] (8.8 samples/s).
 pub fn route(conv: &Conv2d, x: &Tensor<4>) -> Route {
     if x.is_require_grad() || conv.weight.val().is_require_grad() {
         return Route::Stock;

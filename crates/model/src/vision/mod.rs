@@ -4,6 +4,7 @@
 mod conv_block;
 mod efficientnet;
 mod film;
+mod film_tape;
 mod group_norm;
 mod lowering;
 mod prepared;
@@ -12,6 +13,7 @@ mod prepared_efficientnet;
 pub use conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
 pub use efficientnet::{EfficientNet, EfficientNetConfig, MbConv, MbConvConfig, SamePadding};
 pub use film::{FilmNetwork, FilmNetworkConfig, FilmResidualBlock, coordinate_maps};
+pub use film_tape::{FilmGradients, FilmTape};
 pub use group_norm::{GroupNorm, GroupNormConfig};
 pub use lowering::{
     CONCAT_TAPS_BELOW_CHANNELS, MATMUL_CONV_MAX_SIDE, Route, conv_as_matmul, conv2d_lowered,

@@ -87,13 +87,18 @@ struct PreparedResidual {
 pub struct Scratch(Mutex<Vec<([usize; 8], TensorData)>>);
 
 impl Scratch {
-    fn take(&self, key: [usize; 8]) -> Option<TensorData> {
+    /// No buffers yet.
+    pub const fn new() -> Self {
+        Self(Mutex::new(Vec::new()))
+    }
+
+    pub(super) fn take(&self, key: [usize; 8]) -> Option<TensorData> {
         let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
         let i = kept.iter().position(|(k, _)| *k == key)?;
         Some(kept.swap_remove(i).1)
     }
 
-    fn put(&self, key: [usize; 8], data: TensorData) {
+    pub(super) fn put(&self, key: [usize; 8], data: TensorData) {
         self.0
             .lock()
             .unwrap_or_else(|e| e.into_inner())
@@ -439,7 +444,7 @@ pub fn im2row(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize) ->
 /// [`im2row`] into `rows`, writing only the taps inside the input: those outside must
 /// already hold zeros.
 /// `[p, q]`: zero padding before and after.
-fn im2row_into(
+pub(super) fn im2row_into(
     x: &[f32],
     [h, w, c]: [usize; 3],
     k: usize,

@@ -1,0 +1,1176 @@
+//! The FiLM network's forward and backward on the host, for training on a CPU device.
+//!
+//! burn 0.22's autodiff runs a convolution's backward as flex's conv and transposed conv,
+//! which re-lay out the weight, run one small product per sample and scatter the result: for
+//! `official()` at batch 16 its convolutions took 3.3 s of a 4.9-s step, 40 GFLOP/s where the
+//! gemm underneath reaches 200 (`lelan bench --train`; README "Speed"). Here the network's
+//! forward keeps, channels last on the host (`[batch·h·w, C]`), what its backward needs, and
+//! every convolution is three products over the whole batch through burn's matmul:
+//!
+//! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`super::im2row`] (taps in
+//!   PyTorch's `(c, i, j)` order, so `W` is the OIHW weight read as `[c_out, c_in·k²]`, a view);
+//! * weight gradient `dW = dYᵀ · rows`, `[c_out, c_in·k²]`, which is OIHW again;
+//! * input gradient `d_rows = dY · W`, folded back onto the input by the adjoint of the row
+//!   building ([`row2im_into`]: each input position gathers the taps that read it, so the
+//!   parallel tasks write disjoint rows).
+//!
+//! Bias, ReLU, GroupNorm, the FiLM scale and shift and the residual add run as host loops,
+//! forward and backward, with their sums in f64. The generator stays outside: its output (the
+//! FiLM parameters) comes in as values and its gradient goes out as a tensor, which the caller
+//! back-propagates through the generator and the text tower ([`crate::LelanPolicy::forward_taped`]).
+//! The result equals the modules' autodiff within 1e-5 (tests, including batch 3 and odd
+//! non-square maps). The modules are untouched: inference, wgpu and any other backend use them.
+
+use burn::module::{Param, ParamId};
+use burn::nn::conv::Conv2d;
+use burn::tensor::{DType, Device, Tensor, TensorData};
+use rayon::prelude::*;
+
+use super::conv_block::ConvReluNorm;
+use super::film::{FilmNetwork, FilmResidualBlock, coordinate_maps};
+use super::group_norm::GroupNorm;
+use super::prepared::{ROWS_PER_TASK, Scratch, channels_last, host, im2row_into, padding};
+
+/// f32 values on the host held in a `TensorData`, so they move to and from flex tensors without
+/// a copy (`TensorData::into_vec` copies: flex's allocations are more aligned than a `Vec`'s).
+#[derive(Debug)]
+struct Buf(TensorData);
+
+impl From<Vec<f32>> for Buf {
+    fn from(v: Vec<f32>) -> Self {
+        let n = v.len();
+        Self(TensorData::new(v, [n]))
+    }
+}
+
+impl Buf {
+    fn of<const D: usize>(t: Tensor<D>) -> Result<Self, String> {
+        let data = t.into_data();
+        if data.dtype() != DType::F32 {
+            return Err(format!("the host path runs in f32, got {:?}", data.dtype()));
+        }
+        Ok(Self(data))
+    }
+
+    fn zeros(n: usize) -> Self {
+        vec![0.0f32; n].into()
+    }
+}
+
+impl std::ops::Deref for Buf {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        self.0.as_slice::<f32>().expect("host buffers are f32")
+    }
+}
+
+impl std::ops::DerefMut for Buf {
+    fn deref_mut(&mut self) -> &mut [f32] {
+        self.0.as_mut_slice::<f32>().expect("host buffers are f32")
+    }
+}
+
+/// A batch of maps, channels last: `data` is `[batch·h·w, c]`.
+#[derive(Debug)]
+struct Maps {
+    data: Buf,
+    batch: usize,
+    h: usize,
+    w: usize,
+    c: usize,
+}
+
+/// A convolution on one input size.
+#[derive(Debug, Clone, Copy)]
+struct Geometry {
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    s: usize,
+    p: [usize; 2],
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geometry {
+    fn of(conv: &Conv2d, x: &Maps) -> Result<Self, String> {
+        let [c_out, c_in, kh, kw] = conv.weight.val().dims();
+        let p = padding(conv)?;
+        if kh != kw
+            || conv.stride[0] != conv.stride[1]
+            || conv.dilation != [1, 1]
+            || conv.groups != 1
+        {
+            return Err(format!(
+                "conv {kh}×{kw}, stride {:?}, dilation {:?}, groups {}: the host path takes square dense undilated convolutions",
+                conv.stride, conv.dilation, conv.groups
+            ));
+        }
+        if c_in != x.c {
+            return Err(format!("conv over {c_in} channels got {} channels", x.c));
+        }
+        let (k, s) = (kh, conv.stride[0]);
+        let side = |d: usize| -> Result<usize, String> {
+            if d + p[0] + p[1] < k {
+                return Err(format!(
+                    "{}×{} map smaller than the {k}×{k} kernel",
+                    x.h, x.w
+                ));
+            }
+            Ok((d + p[0] + p[1] - k) / s + 1)
+        };
+        Ok(Self {
+            c_in,
+            c_out,
+            k,
+            s,
+            p,
+            h: x.h,
+            w: x.w,
+            ho: side(x.h)?,
+            wo: side(x.w)?,
+        })
+    }
+
+    fn width(&self) -> usize {
+        self.c_in * self.k * self.k
+    }
+}
+
+/// What a convolution's backward needs: its geometry and row matrix.
+#[derive(Debug)]
+struct ConvTape {
+    geometry: Geometry,
+    batch: usize,
+    rows: Tensor<2>,
+    /// `rows`' key in [`ROWS`].
+    key: [usize; 8],
+}
+
+/// Per (sample, group) mean and `1/σ` of a GroupNorm's input.
+#[derive(Debug)]
+struct NormTape {
+    mean: Vec<f32>,
+    rstd: Vec<f32>,
+    groups: usize,
+}
+
+#[derive(Debug)]
+struct BlockTape {
+    conv: ConvTape,
+    /// The GroupNorm's input: the conv output after bias and ReLU.
+    relu: Buf,
+    norm: NormTape,
+}
+
+#[derive(Debug)]
+struct ResidualTape {
+    /// The block's input features `[n, C]` (without the coordinate maps).
+    x: Tensor<2>,
+    /// `coord_x`, `coord_y` per position of one map.
+    coords: [Vec<f32>; 2],
+    /// `relu(conv1(·))`, the identity branch.
+    identity: Buf,
+    conv2: ConvTape,
+    /// conv2's output with bias: the GroupNorm's input.
+    y2: Buf,
+    norm: NormTape,
+    /// The FiLM output before its ReLU.
+    pre: Buf,
+    /// FiLM scale and shift `[batch, C]`.
+    film: [Vec<f32>; 2],
+}
+
+/// What [`FilmNetwork::forward_taped`] kept for [`FilmTape::backward`].
+#[derive(Debug)]
+pub struct FilmTape {
+    batch: usize,
+    device: Device,
+    stem: Vec<BlockTape>,
+    residual: Vec<ResidualTape>,
+    deep: Vec<BlockTape>,
+    /// The last map's `[h, w, c]`.
+    out: [usize; 3],
+    film_dims: [usize; 4],
+}
+
+/// The FiLM network's gradients from [`FilmTape::backward`].
+#[derive(Debug)]
+pub struct FilmGradients {
+    /// Gradient of the FiLM parameters `[batch, blocks, 2, C]` (the generator's output).
+    pub film: Tensor<4>,
+    /// Gradients of the convolution weights (OIHW), by parameter; on the device without
+    /// autodiff, as `GradientsParams` holds them.
+    pub weights: Vec<(ParamId, Tensor<4>)>,
+    /// Gradients of the biases and the GroupNorm scales and shifts.
+    pub vectors: Vec<(ParamId, Tensor<1>)>,
+}
+
+impl FilmGradients {
+    fn weight(&mut self, param: &Param<Tensor<4>>, grad: Tensor<4>) {
+        if param.val().is_require_grad() {
+            self.weights.push((param.id, grad));
+        }
+    }
+
+    fn vector(&mut self, param: &Param<Tensor<1>>, grad: Vec<f32>, device: &Device) {
+        if param.val().is_require_grad() {
+            let n = grad.len();
+            let grad = Tensor::<1>::from_data(TensorData::new(grad, [n]), device);
+            self.vectors.push((param.id, grad));
+        }
+    }
+}
+
+/// Element-wise sums of per-task partial sums, added in task order (the same on every run).
+fn task_totals(partial: &[Vec<f64>]) -> Vec<f32> {
+    let n = partial.first().map_or(0, Vec::len);
+    (0..n)
+        .map(|j| partial.iter().map(|p| p[j]).sum::<f64>() as f32)
+        .collect()
+}
+
+/// Column sums of `[n, c]`, in f32 within fixed tasks and f64 across them.
+fn column_sums(v: &[f32], c: usize) -> Vec<f32> {
+    let partial: Vec<Vec<f64>> = v
+        .par_chunks(ROWS_PER_TASK * c)
+        .map(|rows| {
+            let mut acc = vec![0.0f32; c];
+            for row in rows.chunks(c) {
+                for (a, x) in acc.iter_mut().zip(row) {
+                    *a += x;
+                }
+            }
+            acc.into_iter().map(f64::from).collect()
+        })
+        .collect();
+    task_totals(&partial)
+}
+
+fn bias_of(conv: &Conv2d) -> Result<Vec<f32>, String> {
+    match &conv.bias {
+        Some(b) => host(b.val().inner()),
+        None => Ok(vec![0.0; conv.weight.val().dims()[0]]),
+    }
+}
+
+fn matrix(data: impl Into<Buf>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    let (bytes, _, dtype) = data.into().0.into_parts();
+    Tensor::from_data(TensorData::from_bytes(bytes, [rows, cols], dtype), device)
+}
+
+/// Floats per product output of a strided convolution's input gradient (16 MB).
+const CHUNK_FLOATS: usize = if cfg!(test) { 1 << 12 } else { 1 << 22 };
+
+/// Row matrices kept between training steps, by geometry `(c, h, w, k, s, p, q, batch)`: every
+/// step builds the same ones, so their pages are faulted in once and their padding zeros
+/// written once (fresh zeroed buffers cost 0.13 s of a 2.4-s `official()` step at batch 16).
+static ROWS: Scratch = Scratch::new();
+
+/// The row matrix `[batch·h_o·w_o, c·k²]` of `x` `[batch·h·w, c]` for a `k × k` kernel,
+/// stride `s`, padding `[p, q]`, in a buffer from [`ROWS`]; and its key there.
+fn rows_of(
+    x: &[f32],
+    [batch, h, w, c]: [usize; 4],
+    k: usize,
+    s: usize,
+    [p, q]: [usize; 2],
+    device: &Device,
+) -> (Tensor<2>, [usize; 8]) {
+    let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
+    let (n, width) = (batch * ho * wo, c * k * k);
+    let key = [c, h, w, k, s, p, q, batch];
+    let mut rows = ROWS
+        .take(key)
+        .unwrap_or_else(|| TensorData::new(vec![0.0f32; n * width], [n * width]));
+    let input = h * w * c;
+    let out = rows.as_mut_slice::<f32>().expect("row buffers are f32");
+    for (sample, out) in out.chunks_mut(ho * wo * width).enumerate() {
+        im2row_into(&x[sample * input..][..input], [h, w, c], k, s, [p, q], out);
+    }
+    let (bytes, _, dtype) = rows.into_parts();
+    let rows = Tensor::from_data(TensorData::from_bytes(bytes, [n, width], dtype), device);
+    (rows, key)
+}
+
+/// Gives a row matrix back to [`ROWS`] (when nothing else holds it).
+fn recycle(rows: Tensor<2>, key: [usize; 8]) {
+    let data = rows.into_data();
+    let n = data.num_elements();
+    let (bytes, _, dtype) = data.into_parts();
+    ROWS.put(key, TensorData::from_bytes(bytes, [n], dtype));
+}
+
+/// `x` → `(rows · Wᵀ` without the bias, the tape`)`.
+fn conv_forward(conv: &Conv2d, x: &Maps, device: &Device) -> Result<(Buf, ConvTape), String> {
+    let g = Geometry::of(conv, x)?;
+    let (rows, key) = rows_of(&x.data, [x.batch, x.h, x.w, x.c], g.k, g.s, g.p, device);
+    let weight = conv.weight.val().inner().reshape([g.c_out, g.width()]);
+    let y = Buf::of(rows.clone().matmul(weight.transpose()))?;
+    Ok((
+        y,
+        ConvTape {
+            geometry: g,
+            batch: x.batch,
+            rows,
+            key,
+        },
+    ))
+}
+
+/// The weight and bias gradients of `conv` from `d_y` `[n, c_out]` (into `grads`), and the
+/// input gradient `[batch·h·w, c_in]` when `input_grad`.
+///
+/// The input gradient of a stride-1 convolution is itself a convolution, of `d_y` with the
+/// kernel flipped and its channel axes swapped, padding `k − 1 − p`: one product with
+/// `K = c_out·k²` (the gemm's fast shape; 0.2 s less per `official()` step at batch 16 than the
+/// product below for its residual convs). Strided convolutions take `d_rows = d_y · W`
+/// folded back by [`row2im_into`].
+fn conv_backward(
+    conv: &Conv2d,
+    tape: ConvTape,
+    d_y: Buf,
+    input_grad: bool,
+    grads: &mut FilmGradients,
+    device: &Device,
+) -> Result<Option<Buf>, String> {
+    let g = tape.geometry;
+    let n = tape.batch * g.ho * g.wo;
+    if let Some(bias) = &conv.bias {
+        grads.vector(bias, column_sums(&d_y, g.c_out), device);
+    }
+    let transposed = (input_grad && g.s == 1 && g.p[0] < g.k && g.p[1] < g.k).then(|| {
+        let q = [g.k - 1 - g.p[0], g.k - 1 - g.p[1]];
+        rows_of(&d_y, [tape.batch, g.ho, g.wo, g.c_out], g.k, 1, q, device)
+    });
+    let d_y = matrix(d_y, n, g.c_out, device);
+    let d_w = d_y.clone().transpose().matmul(tape.rows.clone());
+    recycle(tape.rows, tape.key);
+    grads.weight(&conv.weight, d_w.reshape([g.c_out, g.c_in, g.k, g.k]));
+    if !input_grad {
+        return Ok(None);
+    }
+    let weight = conv.weight.val().inner();
+    if let Some((rows, key)) = transposed {
+        let flipped = weight
+            .swap_dims(0, 1)
+            .flip([2, 3])
+            .reshape([g.c_in, g.c_out * g.k * g.k]);
+        let d_x = Buf::of(rows.clone().matmul(flipped.transpose()))?;
+        recycle(rows, key);
+        return Ok(Some(d_x));
+    }
+    // In chunks of samples, so the product's output (14 MB per 112² sample of the official
+    // stem) is a buffer the allocator hands out again for the next chunk, not fresh pages
+    // (freshly mapped memory costs ~1.6 ms/MB on the 2-core machines).
+    let weight = weight.reshape([g.c_out, g.width()]);
+    let (input, per_sample) = (g.h * g.w * g.c_in, g.ho * g.wo * g.width());
+    let chunk = (CHUNK_FLOATS / per_sample).clamp(1, tape.batch);
+    let mut d_x = Buf::zeros(tape.batch * input);
+    let positions = g.ho * g.wo;
+    for (i, d_x) in d_x.chunks_mut(chunk * input).enumerate() {
+        let samples = d_x.len() / input;
+        let rows = d_y.clone().slice([
+            i * chunk * positions..(i * chunk + samples) * positions,
+            0..g.c_out,
+        ]);
+        let d_rows = rows.matmul(weight.clone()).into_data();
+        let d_rows = d_rows.as_slice::<f32>().expect("f32 products");
+        for (d_x, d_rows) in d_x.chunks_mut(input).zip(d_rows.chunks(per_sample)) {
+            row2im_into(d_rows, &g, d_x);
+        }
+    }
+    Ok(Some(d_x))
+}
+
+/// The adjoint of the row building (`im2row_into`) for one sample: `d_x[(y, x), c]` is the sum
+/// of `d_rows[(oy, ox), (c, i, j)]` over the taps with `s·oy + i − p = y`, `s·ox + j − p = x`.
+/// One task per input row, so the tasks write disjoint memory.
+fn row2im_into(d_rows: &[f32], g: &Geometry, d_x: &mut [f32]) {
+    let (k, s, p, c) = (g.k, g.s, g.p[0], g.c_in);
+    let (kk, width) = (k * k, g.width());
+    // The (tap, output index) pairs reading input index `y` along one axis.
+    let taps = |y: usize, outputs: usize| -> Vec<(usize, usize)> {
+        (0..k)
+            .filter_map(|i| {
+                let t = (y + p).checked_sub(i)?;
+                (t % s == 0 && t / s < outputs).then_some((i, t / s))
+            })
+            .collect()
+    };
+    let columns: Vec<Vec<(usize, usize)>> = (0..g.w).map(|x| taps(x, g.wo)).collect();
+    d_x.par_chunks_mut(g.w * c)
+        .enumerate()
+        .for_each(|(y, d_row)| {
+            for (i, oy) in taps(y, g.ho) {
+                for (x, d) in d_row.chunks_mut(c).enumerate() {
+                    for &(j, ox) in &columns[x] {
+                        let row = &d_rows[(oy * g.wo + ox) * width..][..width];
+                        let tap = i * k + j;
+                        for (ch, v) in d.iter_mut().enumerate() {
+                            *v += row[ch * kk + tap];
+                        }
+                    }
+                }
+            }
+        });
+}
+
+/// In place on `x` `[batch·hw, c]`: `v ← v + bias[c]` (then ReLU when `relu`); and the (mean,
+/// 1/σ) of every (sample, group) of the result, in two passes (the first fused with the bias),
+/// f32 within a row's group, f64 across rows.
+fn bias_and_group_stats(
+    x: &mut [f32],
+    bias: &[f32],
+    relu: bool,
+    batch: usize,
+    norm: &GroupNorm,
+) -> NormTape {
+    let c = bias.len();
+    let groups = norm.num_groups;
+    let per_group = c / groups;
+    let per_sample = x.len() / batch;
+    let m = (per_sample / c * per_group) as f64;
+    let stats: Vec<(f32, f32)> = x
+        .par_chunks_mut(per_sample)
+        .flat_map_iter(|sample| {
+            let mut sum = vec![0.0f64; groups];
+            for row in sample.chunks_mut(c) {
+                for ((s, vs), bs) in sum
+                    .iter_mut()
+                    .zip(row.chunks_mut(per_group))
+                    .zip(bias.chunks(per_group))
+                {
+                    let mut acc = 0.0f32;
+                    for (v, b) in vs.iter_mut().zip(bs) {
+                        *v = if relu { (*v + b).max(0.0) } else { *v + b };
+                        acc += *v;
+                    }
+                    *s += acc as f64;
+                }
+            }
+            let mean: Vec<f32> = sum.iter().map(|s| (s / m) as f32).collect();
+            let mut var = vec![0.0f64; groups];
+            for row in sample.chunks(c) {
+                for ((v, vs), mu) in var.iter_mut().zip(row.chunks(per_group)).zip(&mean) {
+                    *v += vs.iter().map(|&x| (x - mu) * (x - mu)).sum::<f32>() as f64;
+                }
+            }
+            mean.into_iter()
+                .zip(var)
+                .map(|(mu, v)| (mu, (1.0 / (v / m + norm.epsilon).sqrt()) as f32))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    NormTape {
+        mean: stats.iter().map(|s| s.0).collect(),
+        rstd: stats.iter().map(|s| s.1).collect(),
+        groups,
+    }
+}
+
+impl NormTape {
+    /// Sample `n`'s mean and 1/σ per channel (`c` channels).
+    fn per_channel(&self, n: usize, c: usize) -> (Vec<f32>, Vec<f32>) {
+        let per_group = c / self.groups;
+        let g = |ch: usize| n * self.groups + ch / per_group;
+        (
+            (0..c).map(|ch| self.mean[g(ch)]).collect(),
+            (0..c).map(|ch| self.rstd[g(ch)]).collect(),
+        )
+    }
+}
+
+/// GroupNorm's output `γ·x̂ + β` of `x` `[batch·hw, c]`.
+fn group_norm(
+    x: &[f32],
+    batch: usize,
+    c: usize,
+    tape: &NormTape,
+    gamma: &[f32],
+    beta: &[f32],
+) -> Buf {
+    let per_sample = x.len() / batch;
+    let mut out = vec![0.0f32; x.len()];
+    out.par_chunks_mut(per_sample)
+        .zip(x.par_chunks(per_sample))
+        .enumerate()
+        .for_each(|(n, (out, x))| {
+            let (mean, rstd) = tape.per_channel(n, c);
+            let a: Vec<f32> = rstd.iter().zip(gamma).map(|(r, g)| r * g).collect();
+            for (o, x) in out.chunks_mut(c).zip(x.chunks(c)) {
+                for ((((o, x), m), a), b) in o.iter_mut().zip(x).zip(&mean).zip(&a).zip(beta) {
+                    *o = (x - m) * a + b;
+                }
+            }
+        });
+    out.into()
+}
+
+/// Adds `f32` partial sums, accumulated over at most [`ROWS_PER_TASK`] rows, into f64 totals.
+fn flush(total: &mut [f64], partial: &mut [f32]) {
+    for (t, p) in total.iter_mut().zip(partial.iter_mut()) {
+        *t += *p as f64;
+        *p = 0.0;
+    }
+}
+
+/// GroupNorm's backward: from `d_out` and its input `x` (`[batch·hw, c]`), the input gradient
+/// `dx = (1/σ)·(g − mean(g) − x̂·mean(g·x̂))` per group, with `g = d_out·γ`, and the
+/// per-channel gradients of γ and β. With `relu_input`, `x` is a ReLU's output and the
+/// gradient goes on through that ReLU (0 where `x` is 0).
+fn group_norm_backward(
+    d_out: &[f32],
+    x: &[f32],
+    batch: usize,
+    c: usize,
+    tape: &NormTape,
+    gamma: &[f32],
+    relu_input: bool,
+) -> (Buf, Vec<f32>, Vec<f32>) {
+    let per_sample = x.len() / batch;
+    let groups = tape.groups;
+    let per_group = c / groups;
+    let m = (per_sample / c * per_group) as f64;
+    let mut d_x = vec![0.0f32; x.len()];
+    let partial: Vec<(Vec<f64>, Vec<f64>)> = d_x
+        .par_chunks_mut(per_sample)
+        .zip(d_out.par_chunks(per_sample).zip(x.par_chunks(per_sample)))
+        .enumerate()
+        .map(|(n, (d_x, (d_out, x)))| {
+            let (mean, rstd) = tape.per_channel(n, c);
+            // Per channel: Σ d·x̂ and Σ d (γ's and β's gradients), in f32 over blocks of rows.
+            let (mut d_gamma, mut d_beta) = (vec![0.0f64; c], vec![0.0f64; c]);
+            let (mut p_gamma, mut p_beta) = (vec![0.0f32; c], vec![0.0f32; c]);
+            for (block_d, block_x) in d_out
+                .chunks(ROWS_PER_TASK * c)
+                .zip(x.chunks(ROWS_PER_TASK * c))
+            {
+                for (d, x) in block_d.chunks(c).zip(block_x.chunks(c)) {
+                    for ((((pg, pb), d), x), (m, r)) in p_gamma
+                        .iter_mut()
+                        .zip(p_beta.iter_mut())
+                        .zip(d)
+                        .zip(x)
+                        .zip(mean.iter().zip(&rstd))
+                    {
+                        *pg += d * (x - m) * r;
+                        *pb += d;
+                    }
+                }
+                flush(&mut d_gamma, &mut p_gamma);
+                flush(&mut d_beta, &mut p_beta);
+            }
+            // With g = d·γ: Σ g = γ·Σ d and Σ g·x̂ = γ·Σ d·x̂, per group.
+            let mut mean_g = vec![0.0f64; groups];
+            let mut mean_gx = vec![0.0f64; groups];
+            for ch in 0..c {
+                mean_g[ch / per_group] += gamma[ch] as f64 * d_beta[ch] / m;
+                mean_gx[ch / per_group] += gamma[ch] as f64 * d_gamma[ch] / m;
+            }
+            let mg: Vec<f32> = (0..c).map(|ch| mean_g[ch / per_group] as f32).collect();
+            let mgx: Vec<f32> = (0..c).map(|ch| mean_gx[ch / per_group] as f32).collect();
+            for ((o, d), x) in d_x.chunks_mut(c).zip(d_out.chunks(c)).zip(x.chunks(c)) {
+                for ((((((o, d), x), (m, r)), g), a), b) in o
+                    .iter_mut()
+                    .zip(d)
+                    .zip(x)
+                    .zip(mean.iter().zip(&rstd))
+                    .zip(gamma)
+                    .zip(&mg)
+                    .zip(&mgx)
+                {
+                    *o = if relu_input && *x <= 0.0 {
+                        0.0
+                    } else {
+                        r * (d * g - a - (x - m) * r * b)
+                    };
+                }
+            }
+            (d_gamma, d_beta)
+        })
+        .collect();
+    let (d_gamma, d_beta): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
+    (d_x.into(), task_totals(&d_gamma), task_totals(&d_beta))
+}
+
+fn block_forward(
+    block: &ConvReluNorm,
+    x: &Maps,
+    device: &Device,
+) -> Result<(Maps, BlockTape), String> {
+    let (mut y, conv) = conv_forward(&block.conv, x, device)?;
+    let g = conv.geometry;
+    let bias = bias_of(&block.conv)?;
+    let norm = bias_and_group_stats(&mut y, &bias, true, x.batch, &block.norm);
+    let gamma = host(block.norm.gamma.val().inner())?;
+    let beta = host(block.norm.beta.val().inner())?;
+    let out = group_norm(&y, x.batch, g.c_out, &norm, &gamma, &beta);
+    Ok((
+        Maps {
+            data: out,
+            batch: x.batch,
+            h: g.ho,
+            w: g.wo,
+            c: g.c_out,
+        },
+        BlockTape {
+            conv,
+            relu: y,
+            norm,
+        },
+    ))
+}
+
+fn block_backward(
+    block: &ConvReluNorm,
+    tape: BlockTape,
+    d_out: Buf,
+    input_grad: bool,
+    grads: &mut FilmGradients,
+    device: &Device,
+) -> Result<Option<Buf>, String> {
+    let c = tape.conv.geometry.c_out;
+    let gamma = host(block.norm.gamma.val().inner())?;
+    let (d_y, d_gamma, d_beta) = group_norm_backward(
+        &d_out,
+        &tape.relu,
+        tape.conv.batch,
+        c,
+        &tape.norm,
+        &gamma,
+        true,
+    );
+    grads.vector(&block.norm.gamma, d_gamma, device);
+    grads.vector(&block.norm.beta, d_beta, device);
+    conv_backward(&block.conv, tape.conv, d_y, input_grad, grads, device)
+}
+
+/// `coord_x`, `coord_y` of every position of an `h × w` map ([`coordinate_maps`]).
+fn coordinates(h: usize, w: usize, device: &Device) -> Result<[Vec<f32>; 2], String> {
+    let (x, y) = coordinate_maps(1, h, w, device, DType::F32);
+    Ok([host(x.flatten::<1>(0, 3))?, host(y.flatten::<1>(0, 3))?])
+}
+
+fn residual_forward(
+    block: &FilmResidualBlock,
+    x: Maps,
+    film: [Vec<f32>; 2],
+    device: &Device,
+) -> Result<(Maps, ResidualTape), String> {
+    let (c, hw) = (x.c, x.h * x.w);
+    let [c1, c2, _, _] = block.conv1.weight.val().dims();
+    if c1 != c || c2 != c + 2 {
+        return Err(format!(
+            "residual 1×1 conv maps {c2} → {c1} channels, expected {} + 2 → {c}",
+            c
+        ));
+    }
+    let w1 = block.conv1.weight.val().inner().reshape([c, c + 2]);
+    let w1_host = host(w1.clone())?;
+    let b1 = bias_of(&block.conv1)?;
+    let coords = coordinates(x.h, x.w, device)?;
+    let x_t = matrix(x.data, x.batch * hw, c, device);
+    let mut identity = Buf::of(x_t.clone().matmul(w1.slice([0..c, 0..c]).transpose()))?;
+    identity
+        .par_chunks_mut(c)
+        .enumerate()
+        .for_each(|(pos, row)| {
+            let (cx, cy) = (coords[0][pos % hw], coords[1][pos % hw]);
+            for (o, v) in row.iter_mut().enumerate() {
+                let w = &w1_host[o * (c + 2)..];
+                *v = (*v + b1[o] + w[c] * cx + w[c + 1] * cy).max(0.0);
+            }
+        });
+    let ids = Maps {
+        data: identity,
+        batch: x.batch,
+        h: x.h,
+        w: x.w,
+        c,
+    };
+    let (mut y2, conv2) = conv_forward(&block.conv2, &ids, device)?;
+    let b2 = bias_of(&block.conv2)?;
+    let norm = bias_and_group_stats(&mut y2, &b2, false, x.batch, &block.norm2);
+    let gamma = host(block.norm2.gamma.val().inner())?;
+    let beta = host(block.norm2.beta.val().inner())?;
+    let mut pre = group_norm(&y2, x.batch, c, &norm, &gamma, &beta);
+    let mut out = vec![0.0f32; pre.len()];
+    let [scale, shift] = &film;
+    out.par_chunks_mut(c)
+        .zip(pre.par_chunks_mut(c))
+        .zip(ids.data.par_chunks(c))
+        .enumerate()
+        .for_each(|(pos, ((o, p), id))| {
+            let n = pos / hw;
+            for ch in 0..c {
+                p[ch] = p[ch] * scale[n * c + ch] + shift[n * c + ch];
+                o[ch] = p[ch].max(0.0) + id[ch];
+            }
+        });
+    Ok((
+        Maps {
+            data: out.into(),
+            batch: x.batch,
+            h: x.h,
+            w: x.w,
+            c,
+        },
+        ResidualTape {
+            x: x_t,
+            coords,
+            identity: ids.data,
+            conv2,
+            y2,
+            norm,
+            pre,
+            film,
+        },
+    ))
+}
+
+/// The residual block's backward: its parameters' gradients into `grads`, the FiLM scale and
+/// shift gradients `[batch, C]` each, and the input gradient `[n, C]`.
+fn residual_backward(
+    block: &FilmResidualBlock,
+    tape: ResidualTape,
+    d_out: Buf,
+    grads: &mut FilmGradients,
+    device: &Device,
+) -> Result<([Vec<f32>; 2], Buf), String> {
+    let [n_pos, c] = tape.x.dims();
+    let batch = tape.conv2.batch;
+    let hw = n_pos / batch;
+    let gamma = host(block.norm2.gamma.val().inner())?;
+    let beta = host(block.norm2.beta.val().inner())?;
+    let [scale, _] = &tape.film;
+    // Through relu(pre): d_pre, then the FiLM map pre = gn·scale + shift, per sample.
+    let mut d_gn = vec![0.0f32; d_out.len()];
+    let film_grads: Vec<(Vec<f64>, Vec<f64>)> = d_gn
+        .par_chunks_mut(hw * c)
+        .zip(d_out.par_chunks(hw * c))
+        .zip(tape.pre.par_chunks(hw * c).zip(tape.y2.par_chunks(hw * c)))
+        .enumerate()
+        .map(|(n, ((d_gn, d_out), (pre, y2)))| {
+            let (mean, rstd) = tape.norm.per_channel(n, c);
+            let a: Vec<f32> = rstd.iter().zip(&gamma).map(|(r, g)| r * g).collect();
+            let scale = &scale[n * c..][..c];
+            let (mut d_scale, mut d_shift) = (vec![0.0f64; c], vec![0.0f64; c]);
+            let (mut p_scale, mut p_shift) = (vec![0.0f32; c], vec![0.0f32; c]);
+            let rows = ROWS_PER_TASK * c;
+            for (((g, d), p), y) in d_gn
+                .chunks_mut(rows)
+                .zip(d_out.chunks(rows))
+                .zip(pre.chunks(rows))
+                .zip(y2.chunks(rows))
+            {
+                for (((g, d), p), y) in g
+                    .chunks_mut(c)
+                    .zip(d.chunks(c))
+                    .zip(p.chunks(c))
+                    .zip(y.chunks(c))
+                {
+                    for (((((((g, d), p), y), (m, a)), b), s), (ps, pt)) in g
+                        .iter_mut()
+                        .zip(d)
+                        .zip(p)
+                        .zip(y)
+                        .zip(mean.iter().zip(&a))
+                        .zip(&beta)
+                        .zip(scale)
+                        .zip(p_scale.iter_mut().zip(p_shift.iter_mut()))
+                    {
+                        let d = if *p > 0.0 { *d } else { 0.0 };
+                        *ps += d * ((y - m) * a + b);
+                        *pt += d;
+                        *g = d * s;
+                    }
+                }
+                flush(&mut d_scale, &mut p_scale);
+                flush(&mut d_shift, &mut p_shift);
+            }
+            (d_scale, d_shift)
+        })
+        .collect();
+    let d_film = [
+        film_grads
+            .iter()
+            .flat_map(|f| f.0.iter().map(|v| *v as f32))
+            .collect(),
+        film_grads
+            .iter()
+            .flat_map(|f| f.1.iter().map(|v| *v as f32))
+            .collect(),
+    ];
+    let (d_y2, d_gamma, d_beta) =
+        group_norm_backward(&d_gn, &tape.y2, batch, c, &tape.norm, &gamma, false);
+    drop(d_gn);
+    grads.vector(&block.norm2.gamma, d_gamma, device);
+    grads.vector(&block.norm2.beta, d_beta, device);
+    let mut d_identity = conv_backward(&block.conv2, tape.conv2, d_y2, true, grads, device)?
+        .expect("input gradient asked for");
+    // identity = relu(a) feeds conv2 and the residual add.
+    d_identity
+        .par_iter_mut()
+        .zip(d_out.par_iter().zip(tape.identity.par_iter()))
+        .for_each(|(d, (d_out, id))| {
+            *d = if *id > 0.0 { *d + d_out } else { 0.0 };
+        });
+    let d_a = d_identity;
+    if let Some(bias) = &block.conv1.bias {
+        grads.vector(bias, column_sums(&d_a, c), device);
+    }
+    // The coordinate columns: Σ_p d_a[p, o]·coord[p].
+    let partial: Vec<[Vec<f64>; 2]> = d_a
+        .par_chunks(ROWS_PER_TASK * c)
+        .enumerate()
+        .map(|(task, rows)| {
+            let mut acc = [vec![0.0f32; c], vec![0.0f32; c]];
+            for (r, row) in rows.chunks(c).enumerate() {
+                let pos = (task * ROWS_PER_TASK + r) % hw;
+                let (cx, cy) = (tape.coords[0][pos], tape.coords[1][pos]);
+                let [ax, ay] = &mut acc;
+                for ((ax, ay), d) in ax.iter_mut().zip(ay.iter_mut()).zip(row) {
+                    *ax += d * cx;
+                    *ay += d * cy;
+                }
+            }
+            acc.map(|a| a.into_iter().map(f64::from).collect())
+        })
+        .collect();
+    let (cx, cy): (Vec<_>, Vec<_>) = partial.into_iter().map(|[x, y]| (x, y)).unzip();
+    let coord_grads = [task_totals(&cx), task_totals(&cy)];
+    let d_a_t = matrix(d_a, n_pos, c, device);
+    let d_w1x = host(d_a_t.clone().transpose().matmul(tape.x))?;
+    let mut d_w1 = Vec::with_capacity(c * (c + 2));
+    for o in 0..c {
+        d_w1.extend_from_slice(&d_w1x[o * c..][..c]);
+        d_w1.push(coord_grads[0][o]);
+        d_w1.push(coord_grads[1][o]);
+    }
+    grads.weight(
+        &block.conv1.weight,
+        Tensor::<4>::from_data(TensorData::new(d_w1, [c, c + 2, 1, 1]), device),
+    );
+    let w1x = block
+        .conv1
+        .weight
+        .val()
+        .inner()
+        .reshape([c, c + 2])
+        .slice([0..c, 0..c]);
+    let d_x = Buf::of(d_a_t.matmul(w1x))?;
+    Ok((d_film, d_x))
+}
+
+impl FilmNetwork {
+    /// [`FilmNetwork::forward`] after the generator, on the host, keeping what
+    /// [`FilmTape::backward`] needs (module docs). `image`: `[batch, 3, H, W]`; `film`: the
+    /// generator's output `[batch, blocks, 2, C]` ([`FilmNetwork::film_parameters`]), read as
+    /// values. Returns the features `[batch, C_deep·h'·w']` on the device without autodiff.
+    /// Errors name a layer the host path cannot run or a shape that does not fit.
+    pub fn forward_taped(
+        &self,
+        image: Tensor<4>,
+        film: Tensor<4>,
+    ) -> Result<(Tensor<2>, FilmTape), String> {
+        let [batch, channels, h, w] = image.dims();
+        if channels != 3 {
+            return Err(format!(
+                "FiLM network takes RGB images, got {channels} channels"
+            ));
+        }
+        let film_dims = film.dims();
+        let expected = [batch, self.residual.len(), 2, self.channels];
+        if film_dims != expected {
+            return Err(format!(
+                "FiLM parameters are {film_dims:?}, expected {expected:?}"
+            ));
+        }
+        let image = image.inner();
+        let device = image.device();
+        let pixels = host(image)?;
+        let data = pixels
+            .chunks(3 * h * w)
+            .flat_map(|sample| channels_last(sample, 3))
+            .collect::<Vec<f32>>()
+            .into();
+        let mut x = Maps {
+            data,
+            batch,
+            h,
+            w,
+            c: 3,
+        };
+        let mut stem = Vec::with_capacity(self.stem.len());
+        for block in &self.stem {
+            let (y, tape) = block_forward(block, &x, &device)?;
+            stem.push(tape);
+            x = y;
+        }
+        let film = host(film.inner())?;
+        let (blocks, c) = (self.residual.len(), self.channels);
+        let mut residual = Vec::with_capacity(blocks);
+        for (i, block) in self.residual.iter().enumerate() {
+            let part = |k: usize| -> Vec<f32> {
+                (0..batch)
+                    .flat_map(|n| film[((n * blocks + i) * 2 + k) * c..][..c].iter().copied())
+                    .collect()
+            };
+            let (y, tape) = residual_forward(block, x, [part(0), part(1)], &device)?;
+            residual.push(tape);
+            x = y;
+        }
+        let mut deep = Vec::with_capacity(self.deep.len());
+        for block in &self.deep {
+            let (y, tape) = block_forward(block, &x, &device)?;
+            deep.push(tape);
+            x = y;
+        }
+        let (hw, c_out) = (x.h * x.w, x.c);
+        let features: Vec<f32> = x
+            .data
+            .chunks(hw * c_out)
+            .flat_map(|sample| super::prepared::channel_major(sample, c_out))
+            .collect();
+        let features = matrix(features, batch, hw * c_out, &device);
+        Ok((
+            features,
+            FilmTape {
+                batch,
+                device,
+                stem,
+                residual,
+                deep,
+                out: [x.h, x.w, c_out],
+                film_dims,
+            },
+        ))
+    }
+}
+
+impl FilmTape {
+    /// The gradients of `net`'s convolutions and GroupNorms and of the FiLM parameters, from
+    /// the gradient of the features `[batch, C_deep·h'·w']`. `net` must be the network
+    /// [`FilmNetwork::forward_taped`] ran, with the same weights.
+    pub fn backward(
+        self,
+        net: &FilmNetwork,
+        d_features: Tensor<2>,
+    ) -> Result<FilmGradients, String> {
+        let [h, w, c] = self.out;
+        let dims = d_features.dims();
+        if dims != [self.batch, h * w * c] {
+            return Err(format!(
+                "feature gradient is {dims:?}, the features were [{}, {}]",
+                self.batch,
+                h * w * c
+            ));
+        }
+        let device = self.device;
+        let d_features = host(d_features.inner())?;
+        let mut d: Buf = d_features
+            .chunks(h * w * c)
+            .flat_map(|sample| channels_last(sample, c))
+            .collect::<Vec<f32>>()
+            .into();
+        let mut grads = FilmGradients {
+            film: Tensor::zeros([1, 1, 1, 1], &device),
+            weights: Vec::new(),
+            vectors: Vec::new(),
+        };
+        for (block, tape) in net.deep.iter().zip(self.deep).rev() {
+            d = block_backward(block, tape, d, true, &mut grads, &device)?
+                .expect("input gradient asked for");
+        }
+        let [batch, blocks, _, channels] = self.film_dims;
+        let mut d_film = vec![0.0f32; batch * blocks * 2 * channels];
+        for (i, (block, tape)) in net.residual.iter().zip(self.residual).enumerate().rev() {
+            let (parts, d_x) = residual_backward(block, tape, d, &mut grads, &device)?;
+            for (k, part) in parts.iter().enumerate() {
+                for n in 0..batch {
+                    d_film[((n * blocks + i) * 2 + k) * channels..][..channels]
+                        .copy_from_slice(&part[n * channels..][..channels]);
+                }
+            }
+            d = d_x;
+        }
+        let stages = net.stem.len();
+        for (index, (block, tape)) in net.stem.iter().zip(self.stem).enumerate().rev() {
+            // The image needs no gradient.
+            match block_backward(block, tape, d, index > 0, &mut grads, &device)? {
+                Some(d_x) => d = d_x,
+                None => {
+                    debug_assert_eq!(index, 0, "only the first of {stages} stem convs");
+                    d = Buf::zeros(0);
+                }
+            }
+        }
+        grads.film = Tensor::from_data(TensorData::new(d_film, self.film_dims), &device);
+        Ok(grads)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vision::FilmNetworkConfig;
+    use burn::tensor::Distribution;
+
+    fn relative(a: Tensor<1>, b: Tensor<1>) -> f32 {
+        let d = (a - b.clone()).square().sum().into_scalar::<f32>().sqrt();
+        d / b.square().sum().into_scalar::<f32>().sqrt().max(1e-30)
+    }
+
+    /// Every gradient of the host path against burn's autodiff through the modules, on a
+    /// network with two groups per norm, random affine maps and biases, batch 3 and an odd
+    /// non-square image.
+    #[test]
+    fn taped_backward_equals_autodiff_of_the_modules() {
+        let device = Device::flex().autodiff();
+        let config = FilmNetworkConfig::new(6, 32, vec![5, 3, 3], 2, vec![48, 32]);
+        let mut net = config.init(&device);
+        for block in net.stem.iter_mut().chain(net.deep.iter_mut()) {
+            crate::vision::prepared::tests::randomise_affine(&mut block.norm);
+        }
+        for block in &mut net.residual {
+            crate::vision::prepared::tests::randomise_affine(&mut block.norm2);
+        }
+        let [batch, h, w] = [3, 45, 38];
+        let image = Tensor::<4>::random([batch, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
+        let text = Tensor::<2>::random([batch, 6], Distribution::Normal(0.0, 1.0), &device);
+        // The reference: autodiff through the modules of a weighted sum of the features.
+        let features = net.forward(image.clone(), text.clone());
+        let weights = Tensor::<2>::random(features.dims(), Distribution::Normal(0.0, 1.0), &device);
+        let reference = (features.clone() * weights.clone()).sum().backward();
+
+        let film = net.film_parameters(text.clone());
+        let (taped_features, tape) = net
+            .forward_taped(image, film.clone())
+            .expect("host forward");
+        let e = relative(
+            taped_features.clone().flatten(0, 1),
+            features.inner().flatten(0, 1),
+        );
+        assert!(e < 1e-5, "features: relative error {e:e}");
+        let grads = tape.backward(&net, weights.inner()).expect("host backward");
+        // The generator's gradient through the FiLM parameters' gradient.
+        let generator = (film * Tensor::from_inner(grads.film.clone()))
+            .sum()
+            .backward();
+        let e = relative(
+            net.generator
+                .weight
+                .grad(&generator)
+                .expect("generator grad")
+                .flatten(0, 1),
+            net.generator
+                .weight
+                .grad(&reference)
+                .expect("generator grad")
+                .flatten(0, 1),
+        );
+        assert!(e < 1e-5, "generator weight: relative error {e:e}");
+
+        let mut checked = 0;
+        let mut check4 = |p: &Param<Tensor<4>>, what: &str| {
+            let ours = grads
+                .weights
+                .iter()
+                .find(|(id, _)| *id == p.id)
+                .expect(what);
+            let e = relative(
+                ours.1.clone().flatten(0, 3),
+                p.grad(&reference).expect(what).flatten(0, 3),
+            );
+            assert!(e < 1e-5, "{what}: relative error {e:e}");
+            checked += 1;
+        };
+        for (i, b) in net.stem.iter().chain(&net.deep).enumerate() {
+            check4(&b.conv.weight, &format!("block {i} conv weight"));
+        }
+        for (i, b) in net.residual.iter().enumerate() {
+            check4(&b.conv1.weight, &format!("residual {i} conv1 weight"));
+            check4(&b.conv2.weight, &format!("residual {i} conv2 weight"));
+        }
+        assert_eq!(checked, 3 + 2 + 2 * 2);
+        let mut vectors = 0;
+        let mut check1 = |p: &Param<Tensor<1>>, what: &str| {
+            let ours = grads
+                .vectors
+                .iter()
+                .find(|(id, _)| *id == p.id)
+                .expect(what);
+            let e = relative(ours.1.clone(), p.grad(&reference).expect(what));
+            assert!(e < 1e-5, "{what}: relative error {e:e}");
+            vectors += 1;
+        };
+        for (i, b) in net.stem.iter().chain(&net.deep).enumerate() {
+            check1(
+                b.conv.bias.as_ref().expect("bias"),
+                &format!("block {i} bias"),
+            );
+            check1(&b.norm.gamma, &format!("block {i} γ"));
+            check1(&b.norm.beta, &format!("block {i} β"));
+        }
+        for (i, b) in net.residual.iter().enumerate() {
+            check1(
+                b.conv1.bias.as_ref().expect("bias"),
+                &format!("residual {i} conv1 bias"),
+            );
+            check1(
+                b.conv2.bias.as_ref().expect("bias"),
+                &format!("residual {i} conv2 bias"),
+            );
+            check1(&b.norm2.gamma, &format!("residual {i} γ"));
+            check1(&b.norm2.beta, &format!("residual {i} β"));
+        }
+        assert_eq!(vectors, 5 * 3 + 2 * 4);
+        assert_eq!(grads.weights.len() + grads.vectors.len(), 9 + 23);
+    }
+
+    #[test]
+    fn row2im_is_the_adjoint_of_im2row() {
+        // ⟨im2row(x), r⟩ = ⟨x, row2im(r)⟩ for random x and r, odd sizes, strides 1 and 2,
+        // kernels 1, 3 and 5, asymmetric padding.
+        let mut seed = 7u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        };
+        for (c, h, w, k, s, p) in [
+            (3, 11, 8, 5, 2, [2, 2]),
+            (4, 7, 9, 3, 1, [1, 1]),
+            (5, 9, 6, 3, 2, [0, 1]),
+            (2, 5, 5, 1, 1, [0, 0]),
+        ] {
+            let g = Geometry {
+                c_in: c,
+                c_out: 1,
+                k,
+                s,
+                p,
+                h,
+                w,
+                ho: (h + p[0] + p[1] - k) / s + 1,
+                wo: (w + p[0] + p[1] - k) / s + 1,
+            };
+            let x: Vec<f32> = (0..h * w * c).map(|_| next()).collect();
+            let r: Vec<f32> = (0..g.ho * g.wo * g.width()).map(|_| next()).collect();
+            let mut rows = vec![0.0f32; r.len()];
+            im2row_into(&x, [h, w, c], k, s, p, &mut rows);
+            let mut back = vec![0.0f32; x.len()];
+            row2im_into(&r, &g, &mut back);
+            let lhs: f64 = rows.iter().zip(&r).map(|(a, b)| (a * b) as f64).sum();
+            let rhs: f64 = x.iter().zip(&back).map(|(a, b)| (a * b) as f64).sum();
+            assert!(
+                (lhs - rhs).abs() < 1e-5 * lhs.abs().max(1.0),
+                "c{c} {h}×{w} k{k} s{s} p{p:?}: ⟨im2row x, r⟩ = {lhs}, ⟨x, row2im r⟩ = {rhs}"
+            );
+        }
+    }
+}

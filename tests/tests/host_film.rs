@@ -1,0 +1,132 @@
+//! The host FiLM path of training (`LelanPolicy::forward_taped`, the trainer's default on a CPU
+//! device) gives the gradients burn's autodiff gives through the modules: every parameter of
+//! the policy *and* of the text tower feeding it (reached through the FiLM parameters'
+//! gradient, a second backward), within 1e-4 relative per tensor.
+
+use burn::module::{Module, ModuleVisitor, Param, list_param_ids};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Distribution, Tensor};
+use lelan_model::text::{ClipTextConfig, ClipTokenizer, Padding};
+use lelan_model::{
+    LelanConfig, PolicyInput, PolicyOutput, collision_objective_masked, pose_objective,
+    smooth_objective,
+};
+use lelan_train::{TrainModel, gradients_params};
+
+/// The worst difference between two sets of gradients of `model`, relative to the tensor's
+/// norm in `b` — or, for a gradient that is zero in exact arithmetic and only rounding here
+/// (an attention key bias: softmax ignores a shift shared by all keys), to 1e-3 of the largest
+/// gradient norm, whichever is larger — with its parameter, and how many parameters both hold.
+fn compare(model: &TrainModel, a: &GradientsParams, b: &GradientsParams) -> (f32, String, usize) {
+    struct Visit<'a> {
+        a: &'a GradientsParams,
+        b: &'a GradientsParams,
+        path: Vec<String>,
+        norms: Vec<(String, f32, f32)>,
+    }
+    impl ModuleVisitor for Visit<'_> {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let name = self.path.join(".");
+            let (Some(a), Some(b)) = (self.a.get::<D>(param.id), self.b.get::<D>(param.id)) else {
+                panic!("{name}: a gradient on one path only");
+            };
+            let d = (a - b.clone()).square().sum().into_scalar::<f32>().sqrt();
+            let n = b.square().sum().into_scalar::<f32>().sqrt();
+            self.norms.push((name, d, n));
+        }
+    }
+    let mut v = Visit {
+        a,
+        b,
+        path: Vec::new(),
+        norms: Vec::new(),
+    };
+    model.visit(&mut v);
+    let largest = v.norms.iter().map(|n| n.2).fold(0.0f32, f32::max);
+    let worst = v
+        .norms
+        .iter()
+        .map(|(name, d, n)| (d / n.max(1e-3 * largest), name.clone()))
+        .fold(
+            (0.0f32, String::new()),
+            |w, x| if x.0 > w.0 { x } else { w },
+        );
+    (worst.0, worst.1, v.norms.len())
+}
+
+#[test]
+fn host_film_gradients_equal_autodiff_through_the_modules() {
+    let device = Device::flex().autodiff();
+    device.seed(5);
+    let config = LelanConfig::tiny();
+    let model = TrainModel {
+        policy: config.init(&device),
+        text: Some(ClipTextConfig::tiny().init(&device)),
+    };
+    let tokenizer = ClipTokenizer::openai();
+    let tokens: Vec<_> = ["go to the red chair", "find the white table", "the plant"]
+        .iter()
+        .map(|p| tokenizer.tokenize(p))
+        .collect();
+    let s = config.image_size_px;
+    let image = Tensor::<4>::random([3, 3, s, s], Distribution::Normal(0.0, 1.0), &device);
+    let target = Tensor::<2>::from_floats([[2.0, 0.5], [1.0, -1.0], [3.0, 0.2]], &device);
+    let teacher = Tensor::<3>::random(
+        [3, config.horizon, 2],
+        Distribution::Normal(0.0, 1.0),
+        &device,
+    );
+    let valid = Tensor::<1>::ones([3], &device);
+    // J_pose + J_smooth + 10·J_col, as a fine-tuning step.
+    let loss_of = |out: &PolicyOutput| {
+        pose_objective(&out.trajectory, target.clone())
+            + smooth_objective(out.v_mps.clone(), out.w_radps.clone())
+            + collision_objective_masked(
+                &out.trajectory,
+                target.clone(),
+                teacher.clone(),
+                valid.clone(),
+            ) * 10.0
+    };
+    let input = || PolicyInput {
+        image: image.clone(),
+        text: model.text.as_ref().expect("trained tower").forward(
+            &tokens,
+            Padding::RealLength,
+            &device,
+        ),
+        history: None,
+    };
+
+    let out = model.policy.forward(input());
+    let modules_loss = loss_of(&out);
+    let modules = GradientsParams::from_grads(modules_loss.clone().backward(), &model);
+
+    let taped = model.policy.forward_taped(input()).expect("host forward");
+    let host_loss = loss_of(&taped.output);
+    let e = ((host_loss.clone().into_scalar::<f64>() - modules_loss.into_scalar::<f64>())
+        / host_loss.clone().into_scalar::<f64>())
+    .abs();
+    assert!(e < 1e-5, "loss differs by {e:e} relative");
+    let host = gradients_params(
+        taped
+            .backward(&model.policy, host_loss)
+            .expect("host backward"),
+        &model,
+    );
+
+    let (worst, name, both) = compare(&model, &host, &modules);
+    println!("{both} gradients; worst relative difference {worst:.2e} ({name})");
+    assert_eq!(
+        both,
+        list_param_ids(&model).len(),
+        "every parameter on both paths"
+    );
+    assert!(worst < 1e-4, "gradient of {name} off by {worst:e}");
+}
