@@ -261,7 +261,8 @@ fn matrix(data: impl Into<Buf>, rows: usize, cols: usize, device: &Device) -> Te
     Tensor::from_data(TensorData::from_bytes(bytes, [rows, cols], dtype), device)
 }
 
-/// Floats per product output of a strided convolution's input gradient (16 MB).
+/// Floats per product output of a strided convolution's input gradient (16 MB; 16 KB in
+/// tests, so they run several chunks).
 const CHUNK_FLOATS: usize = if cfg!(test) { 1 << 12 } else { 1 << 22 };
 
 /// Row matrices kept between training steps, by geometry `(c, h, w, k, s, p, q, batch)`: every
@@ -1047,6 +1048,7 @@ mod tests {
         let reference = (features.clone() * weights.clone()).sum().backward();
 
         let film = net.film_parameters(text.clone());
+        let (image_again, film_again) = (image.clone(), film.clone());
         let (taped_features, tape) = net
             .forward_taped(image, film.clone())
             .expect("host forward");
@@ -1055,7 +1057,9 @@ mod tests {
             features.inner().flatten(0, 1),
         );
         assert!(e < 1e-5, "features: relative error {e:e}");
-        let grads = tape.backward(&net, weights.inner()).expect("host backward");
+        let grads = tape
+            .backward(&net, weights.clone().inner())
+            .expect("host backward");
         // The generator's gradient through the FiLM parameters' gradient.
         let generator = (film * Tensor::from_inner(grads.film.clone()))
             .sum()
@@ -1129,6 +1133,25 @@ mod tests {
         }
         assert_eq!(vectors, 5 * 3 + 2 * 4);
         assert_eq!(grads.weights.len() + grads.vectors.len(), 9 + 23);
+
+        // Again, now on the row buffers the first pass left (kept, not zeroed): the same bits.
+        let (_, tape) = net
+            .forward_taped(image_again, film_again)
+            .expect("host forward");
+        let again = tape
+            .backward(&net, weights.clone().inner())
+            .expect("host backward");
+        let bits = |t: &Tensor<1>| t.clone().into_data().try_to_vec::<f32>().expect("f32");
+        for ((id, a), (id2, b)) in grads.vectors.iter().zip(&again.vectors) {
+            assert_eq!(id, id2);
+            assert_eq!(bits(a), bits(b), "second pass differs");
+        }
+        for ((_, a), (_, b)) in grads.weights.iter().zip(&again.weights) {
+            assert_eq!(
+                bits(&a.clone().flatten(0, 3)),
+                bits(&b.clone().flatten(0, 3))
+            );
+        }
     }
 
     #[test]
