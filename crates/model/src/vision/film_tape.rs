@@ -347,7 +347,17 @@ fn conv_backward(
         rows_of(&d_y, [tape.batch, g.ho, g.wo, g.c_out], g.k, 1, q, device)
     });
     let d_y = matrix(d_y, n, g.c_out, device);
-    let d_w = d_y.clone().transpose().matmul(tape.rows.clone());
+    // Oriented so the gemm's output is the wider side: for the RGB stem (75 columns against
+    // 128 channels) `(rowsᵀ·dY)ᵀ` takes 57 ms at batch 16 where `dYᵀ·rows` takes 88.
+    let d_w = if g.width() < g.c_out {
+        tape.rows
+            .clone()
+            .transpose()
+            .matmul(d_y.clone())
+            .transpose()
+    } else {
+        d_y.clone().transpose().matmul(tape.rows.clone())
+    };
     recycle(tape.rows, tape.key);
     grads.weight(&conv.weight, d_w.reshape([g.c_out, g.c_in, g.k, g.k]));
     if !input_grad {
@@ -1026,12 +1036,14 @@ mod tests {
     }
 
     /// Every gradient of the host path against burn's autodiff through the modules, on a
-    /// network with two groups per norm, random affine maps and biases, batch 3 and an odd
+    /// network with several groups per norm, random affine maps and biases, batch 3 and an odd
     /// non-square image.
     #[test]
     fn taped_backward_equals_autodiff_of_the_modules() {
         let device = Device::flex().autodiff();
-        let config = FilmNetworkConfig::new(6, 32, vec![5, 3, 3], 2, vec![48, 32]);
+        // 80 channels: more than the RGB stem's 75 row columns, so its weight gradient takes
+        // the other orientation; 5, 3 and 2 groups per norm.
+        let config = FilmNetworkConfig::new(6, 80, vec![5, 3, 3], 2, vec![48, 32]);
         let mut net = config.init(&device);
         for block in net.stem.iter_mut().chain(net.deep.iter_mut()) {
             crate::vision::prepared::tests::randomise_affine(&mut block.norm);
