@@ -1,6 +1,8 @@
 //! Parity with the official PyTorch code: formula weights under the official names are
 //! written to a safetensors file, loaded through the real loader, and run on the stored
-//! inputs; every stored output must match within relative error 1e-4 (fixtures/README.md).
+//! inputs; every stored output must match within relative error 1e-4 (fixtures/README.md),
+//! on each of three paths: the modules, the prepared CPU path of inference, and the host FiLM
+//! forward that training takes on a CPU (`LelanPolicy::forward_taped`).
 
 use lelan_model::weights::{load_official, to_bytes, write_atomic};
 
@@ -66,7 +68,24 @@ fn check_variant(variant: &str, config: LelanConfig) {
             history,
         },
     );
-    for (path, out) in [("modules", modules), ("prepared", cpu_path)] {
+    // The trainer's host FiLM path (`forward_taped`), on an autodiff device as in training.
+    let training = device.clone().autodiff();
+    let (trained, _) = load_official(&config, &file, &training).expect("official weights load");
+    let taped = trained
+        .forward_taped(PolicyInput {
+            image: to_device::<4>(&inputs["current_image"], &training),
+            text: to_device::<2>(&inputs["text_feature"], &training),
+            history: inputs
+                .get("history_images")
+                .map(|h| to_device(h, &training)),
+        })
+        .expect("host forward")
+        .output;
+    for (path, out) in [
+        ("modules", modules),
+        ("prepared", cpu_path),
+        ("host training forward", taped),
+    ] {
         let target = to_device::<2>(&inputs["target_pose"], &device);
         let teacher = to_device::<3>(&inputs["teacher_traj"], &device);
         let j_pose = pose_objective(&out.trajectory, target.clone());

@@ -29,7 +29,10 @@ use rayon::prelude::*;
 use super::conv_block::ConvReluNorm;
 use super::film::{FilmNetwork, FilmResidualBlock, coordinate_maps};
 use super::group_norm::GroupNorm;
-use super::prepared::{ROWS_PER_TASK, Scratch, channels_last, host, im2row_into, padding};
+use super::prepared::{
+    ROWS_PER_TASK, Scratch, add_bias_and_group_sums, add_group_squared_deviations, channels_last,
+    host, im2row_into, padding,
+};
 
 /// f32 values on the host held in a `TensorData`, so they move to and from flex tensors without
 /// a copy (`TensorData::into_vec` copies: flex's allocations are more aligned than a `Vec`'s).
@@ -449,25 +452,12 @@ fn bias_and_group_stats(
         .flat_map_iter(|sample| {
             let mut sum = vec![0.0f64; groups];
             for row in sample.chunks_mut(c) {
-                for ((s, vs), bs) in sum
-                    .iter_mut()
-                    .zip(row.chunks_mut(per_group))
-                    .zip(bias.chunks(per_group))
-                {
-                    let mut acc = 0.0f32;
-                    for (v, b) in vs.iter_mut().zip(bs) {
-                        *v = if relu { (*v + b).max(0.0) } else { *v + b };
-                        acc += *v;
-                    }
-                    *s += acc as f64;
-                }
+                add_bias_and_group_sums(row, bias, relu, &mut sum);
             }
             let mean: Vec<f32> = sum.iter().map(|s| (s / m) as f32).collect();
             let mut var = vec![0.0f64; groups];
             for row in sample.chunks(c) {
-                for ((v, vs), mu) in var.iter_mut().zip(row.chunks(per_group)).zip(&mean) {
-                    *v += vs.iter().map(|&x| (x - mu) * (x - mu)).sum::<f32>() as f64;
-                }
+                add_group_squared_deviations(row, &mean, &mut var);
             }
             mean.into_iter()
                 .zip(var)
@@ -692,7 +682,8 @@ fn residual_forward(
             let (cx, cy) = (coords[0][pos % hw], coords[1][pos % hw]);
             for (o, v) in row.iter_mut().enumerate() {
                 let w = &w1_host[o * (c + 2)..];
-                *v = (*v + b1[o] + w[c] * cx + w[c + 1] * cy).max(0.0);
+                // The bias and coordinate terms first, as the prepared path's bias map.
+                *v = (*v + (b1[o] + w[c] * cx + w[c + 1] * cy)).max(0.0);
             }
         });
     let ids = Maps {
@@ -707,20 +698,35 @@ fn residual_forward(
     let norm = bias_and_group_stats(&mut y2, &b2, false, x.batch, &block.norm2);
     let gamma = host(block.norm2.gamma.val().inner())?;
     let beta = host(block.norm2.beta.val().inner())?;
-    let mut pre = group_norm(&y2, x.batch, c, &norm, &gamma, &beta);
-    let mut out = vec![0.0f32; pre.len()];
+    // pre = (γ·x̂ + β)·scale + shift as one map per channel, a·(y − μ) + b, rounded as the
+    // prepared path rounds it. The `lelan` parity fixture is that sensitive: with this and the
+    // bias-map order above the host forward gives the prepared path's 9.0e-5; normalising
+    // first and adding the coordinate terms one by one gave 1.9e-4.
+    let mut pre = vec![0.0f32; y2.len()];
+    let mut out = vec![0.0f32; y2.len()];
     let [scale, shift] = &film;
-    out.par_chunks_mut(c)
-        .zip(pre.par_chunks_mut(c))
-        .zip(ids.data.par_chunks(c))
+    out.par_chunks_mut(hw * c)
+        .zip(pre.par_chunks_mut(hw * c))
+        .zip(y2.par_chunks(hw * c).zip(ids.data.par_chunks(hw * c)))
         .enumerate()
-        .for_each(|(pos, ((o, p), id))| {
-            let n = pos / hw;
-            for ch in 0..c {
-                p[ch] = p[ch] * scale[n * c + ch] + shift[n * c + ch];
-                o[ch] = p[ch].max(0.0) + id[ch];
+        .for_each(|(n, ((out, pre), (y2, ids)))| {
+            let (mean, rstd) = norm.per_channel(n, c);
+            let (scale, shift) = (&scale[n * c..][..c], &shift[n * c..][..c]);
+            let a: Vec<f32> = (0..c).map(|ch| rstd[ch] * gamma[ch] * scale[ch]).collect();
+            let b: Vec<f32> = (0..c).map(|ch| beta[ch] * scale[ch] + shift[ch]).collect();
+            for (((o, p), y), id) in out
+                .chunks_mut(c)
+                .zip(pre.chunks_mut(c))
+                .zip(y2.chunks(c))
+                .zip(ids.chunks(c))
+            {
+                for ch in 0..c {
+                    p[ch] = (y[ch] - mean[ch]) * a[ch] + b[ch];
+                    o[ch] = p[ch].max(0.0) + id[ch];
+                }
             }
         });
+    let pre: Buf = pre.into();
     Ok((
         Maps {
             data: out.into(),
@@ -1030,9 +1036,21 @@ mod tests {
     use crate::vision::FilmNetworkConfig;
     use burn::tensor::Distribution;
 
-    fn relative(a: Tensor<1>, b: Tensor<1>) -> f32 {
+    fn relative<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
         let d = (a - b.clone()).square().sum().into_scalar::<f32>().sqrt();
         d / b.square().sum().into_scalar::<f32>().sqrt().max(1e-30)
+    }
+
+    /// `param`'s gradient in `ours` against autodiff's in `reference`, within 1e-5.
+    fn check<const D: usize>(
+        ours: &[(ParamId, Tensor<D>)],
+        param: &Param<Tensor<D>>,
+        reference: &burn::tensor::Gradients,
+        what: &str,
+    ) {
+        let (_, grad) = ours.iter().find(|(id, _)| *id == param.id).expect(what);
+        let e = relative(grad.clone(), param.grad(reference).expect(what));
+        assert!(e < 1e-5, "{what}: relative error {e:e}");
     }
 
     /// Every gradient of the host path against burn's autodiff through the modules, on a
@@ -1064,10 +1082,7 @@ mod tests {
         let (taped_features, tape) = net
             .forward_taped(image, film.clone())
             .expect("host forward");
-        let e = relative(
-            taped_features.clone().flatten(0, 1),
-            features.inner().flatten(0, 1),
-        );
+        let e = relative(taped_features.clone(), features.inner());
         assert!(e < 1e-5, "features: relative error {e:e}");
         let grads = tape
             .backward(&net, weights.clone().inner())
@@ -1076,72 +1091,69 @@ mod tests {
         let generator = (film * Tensor::from_inner(grads.film.clone()))
             .sum()
             .backward();
-        let e = relative(
-            net.generator
-                .weight
-                .grad(&generator)
-                .expect("generator grad")
-                .flatten(0, 1),
-            net.generator
-                .weight
-                .grad(&reference)
-                .expect("generator grad")
-                .flatten(0, 1),
-        );
+        let generator_grad = |g| net.generator.weight.grad(g).expect("generator grad");
+        let e = relative(generator_grad(&generator), generator_grad(&reference));
         assert!(e < 1e-5, "generator weight: relative error {e:e}");
 
         let mut checked = 0;
-        let mut check4 = |p: &Param<Tensor<4>>, what: &str| {
-            let ours = grads
-                .weights
-                .iter()
-                .find(|(id, _)| *id == p.id)
-                .expect(what);
-            let e = relative(
-                ours.1.clone().flatten(0, 3),
-                p.grad(&reference).expect(what).flatten(0, 3),
-            );
-            assert!(e < 1e-5, "{what}: relative error {e:e}");
-            checked += 1;
-        };
         for (i, b) in net.stem.iter().chain(&net.deep).enumerate() {
-            check4(&b.conv.weight, &format!("block {i} conv weight"));
+            check(
+                &grads.weights,
+                &b.conv.weight,
+                &reference,
+                &format!("block {i} conv weight"),
+            );
+            checked += 1;
         }
         for (i, b) in net.residual.iter().enumerate() {
-            check4(&b.conv1.weight, &format!("residual {i} conv1 weight"));
-            check4(&b.conv2.weight, &format!("residual {i} conv2 weight"));
+            check(
+                &grads.weights,
+                &b.conv1.weight,
+                &reference,
+                &format!("residual {i} conv1"),
+            );
+            check(
+                &grads.weights,
+                &b.conv2.weight,
+                &reference,
+                &format!("residual {i} conv2"),
+            );
+            checked += 2;
         }
         assert_eq!(checked, 3 + 2 + 2 * 2);
         let mut vectors = 0;
-        let mut check1 = |p: &Param<Tensor<1>>, what: &str| {
-            let ours = grads
-                .vectors
-                .iter()
-                .find(|(id, _)| *id == p.id)
-                .expect(what);
-            let e = relative(ours.1.clone(), p.grad(&reference).expect(what));
-            assert!(e < 1e-5, "{what}: relative error {e:e}");
-            vectors += 1;
-        };
         for (i, b) in net.stem.iter().chain(&net.deep).enumerate() {
-            check1(
-                b.conv.bias.as_ref().expect("bias"),
-                &format!("block {i} bias"),
+            let bias = b.conv.bias.as_ref().expect("bias");
+            check(&grads.vectors, bias, &reference, &format!("block {i} bias"));
+            check(
+                &grads.vectors,
+                &b.norm.gamma,
+                &reference,
+                &format!("block {i} γ"),
             );
-            check1(&b.norm.gamma, &format!("block {i} γ"));
-            check1(&b.norm.beta, &format!("block {i} β"));
+            check(
+                &grads.vectors,
+                &b.norm.beta,
+                &reference,
+                &format!("block {i} β"),
+            );
+            vectors += 3;
         }
         for (i, b) in net.residual.iter().enumerate() {
-            check1(
-                b.conv1.bias.as_ref().expect("bias"),
-                &format!("residual {i} conv1 bias"),
-            );
-            check1(
-                b.conv2.bias.as_ref().expect("bias"),
-                &format!("residual {i} conv2 bias"),
-            );
-            check1(&b.norm2.gamma, &format!("residual {i} γ"));
-            check1(&b.norm2.beta, &format!("residual {i} β"));
+            for (p, what) in [
+                (b.conv1.bias.as_ref().expect("bias"), "conv1 bias"),
+                (b.conv2.bias.as_ref().expect("bias"), "conv2 bias"),
+                (&b.norm2.gamma, "γ"),
+                (&b.norm2.beta, "β"),
+            ] {
+                check(
+                    &grads.vectors,
+                    p,
+                    &reference,
+                    &format!("residual {i} {what}"),
+                );
+                vectors += 1;
+            }
         }
         assert_eq!(vectors, 5 * 3 + 2 * 4);
         assert_eq!(grads.weights.len() + grads.vectors.len(), 9 + 23);

@@ -386,18 +386,7 @@ impl PreparedNorm {
         let sums = per_task_sums(y.par_chunks_mut(ROWS_PER_TASK * c).map(|rows| {
             let mut acc = vec![0.0f64; self.groups];
             for row in rows.chunks_mut(c) {
-                for ((a, vs), bs) in acc
-                    .iter_mut()
-                    .zip(row.chunks_mut(per_group))
-                    .zip(bias.chunks(per_group))
-                {
-                    let mut sum = 0.0f32;
-                    for (v, b) in vs.iter_mut().zip(bs) {
-                        *v = if relu { (*v + b).max(0.0) } else { *v + b };
-                        sum += *v;
-                    }
-                    *a += sum as f64;
-                }
+                add_bias_and_group_sums(row, bias, relu, &mut acc);
             }
             acc
         }));
@@ -405,9 +394,7 @@ impl PreparedNorm {
         let var = per_task_sums(y.par_chunks(ROWS_PER_TASK * c).map(|rows| {
             let mut acc = vec![0.0f64; self.groups];
             for row in rows.chunks(c) {
-                for ((a, vs), m) in acc.iter_mut().zip(row.chunks(per_group)).zip(&mean) {
-                    *a += vs.iter().map(|v| (v - m) * (v - m)).sum::<f32>() as f64;
-                }
+                add_group_squared_deviations(row, &mean, &mut acc);
             }
             acc
         }));
@@ -419,6 +406,33 @@ impl PreparedNorm {
             })
             .collect();
         (mean_c, scale_c)
+    }
+}
+
+/// On one channels-last row: `v ← v + bias[c]` (then ReLU when `relu`), and each group's sum
+/// of the result (f32 within the group) added to `sums` (one per group).
+pub(super) fn add_bias_and_group_sums(row: &mut [f32], bias: &[f32], relu: bool, sums: &mut [f64]) {
+    let per_group = row.len() / sums.len();
+    for ((s, vs), bs) in sums
+        .iter_mut()
+        .zip(row.chunks_mut(per_group))
+        .zip(bias.chunks(per_group))
+    {
+        let mut sum = 0.0f32;
+        for (v, b) in vs.iter_mut().zip(bs) {
+            *v = if relu { (*v + b).max(0.0) } else { *v + b };
+            sum += *v;
+        }
+        *s += sum as f64;
+    }
+}
+
+/// Each group's `Σ (v − mean)²` over one channels-last row (f32 within the group) added to
+/// `sums`.
+pub(super) fn add_group_squared_deviations(row: &[f32], mean: &[f32], sums: &mut [f64]) {
+    let per_group = row.len() / sums.len();
+    for ((s, vs), m) in sums.iter_mut().zip(row.chunks(per_group)).zip(mean) {
+        *s += vs.iter().map(|v| (v - m) * (v - m)).sum::<f32>() as f64;
     }
 }
 
