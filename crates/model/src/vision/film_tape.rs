@@ -720,9 +720,16 @@ fn residual_forward(
                 .zip(y2.chunks(c))
                 .zip(ids.chunks(c))
             {
-                for ch in 0..c {
-                    p[ch] = (y[ch] - mean[ch]) * a[ch] + b[ch];
-                    o[ch] = p[ch].max(0.0) + id[ch];
+                for (((((o, p), y), id), m), (a, b)) in o
+                    .iter_mut()
+                    .zip(p.iter_mut())
+                    .zip(y)
+                    .zip(id)
+                    .zip(&mean)
+                    .zip(a.iter().zip(&b))
+                {
+                    *p = (y - m) * a + b;
+                    *o = p.max(0.0) + id;
                 }
             }
         });
