@@ -10,16 +10,20 @@
 //! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`super::im2row`] (taps in
 //!   PyTorch's `(c, i, j)` order, so `W` is the OIHW weight read as `[c_out, c_in·k²]`, a view);
 //! * weight gradient `dW = dYᵀ · rows`, `[c_out, c_in·k²]`, which is OIHW again;
-//! * input gradient `d_rows = dY · W`, folded back onto the input by the adjoint of the row
-//!   building ([`row2im_into`]: each input position gathers the taps that read it, so the
-//!   parallel tasks write disjoint rows).
+//! * input gradient: for stride 1 the convolution of `dY` with the kernel flipped and its
+//!   channel axes swapped (one more product of the forward's kind, `K = c_out·k²`); for
+//!   stride 2 `d_rows = dY · W` in chunks of samples, folded back onto the input by the
+//!   adjoint of the row building ([`row2im_into`]: each input position gathers the taps that
+//!   read it, so the parallel tasks write disjoint rows).
 //!
 //! Bias, ReLU, GroupNorm, the FiLM scale and shift and the residual add run as host loops,
-//! forward and backward, with their sums in f64. The generator stays outside: its output (the
-//! FiLM parameters) comes in as values and its gradient goes out as a tensor, which the caller
-//! back-propagates through the generator and the text tower ([`crate::LelanPolicy::forward_taped`]).
-//! The result equals the modules' autodiff within 1e-5 (tests, including batch 3 and odd
-//! non-square maps). The modules are untouched: inference, wgpu and any other backend use them.
+//! forward and backward, their sums in f32 within a row and f64 across rows; the forward
+//! rounds as the prepared inference path does, so it meets the official parity fixtures as
+//! that path does. The generator stays outside: its output (the FiLM parameters) comes in as
+//! values and its gradient goes out as a tensor, which the caller back-propagates through the
+//! generator and the text tower ([`crate::LelanPolicy::forward_taped`]). The gradients equal
+//! the modules' autodiff within 1e-5 (tests, including batch 3 and odd non-square maps). The
+//! modules are unchanged; a GPU device trains through them.
 
 use burn::module::{Param, ParamId};
 use burn::nn::conv::Conv2d;
