@@ -22,7 +22,8 @@
 //! values in the official shapes) and in f64 over positions, the variance around the mean in a
 //! second pass (per-channel sums over positions, even in f64, moved the `lelan` parity fixture
 //! from 9.0e-5 to 1.7e-4: its error is dominated by the f32 conv sums, and this order happens
-//! to sit lower). Inference only: nothing here records a gradient (training runs the modules).
+//! to sit lower). Inference only: nothing here records a gradient (training on a CPU takes
+//! `film_tape.rs`, on a GPU the modules).
 //! It needs the matrix product on a CPU device (flex, ndarray). Batch samples run one after
 //! another.
 
