@@ -10,9 +10,7 @@
 //! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`super::im2row`] (taps in
 //!   PyTorch's `(c, i, j)` order, so `W` is the OIHW weight read as `[c_out, c_in·k²]`, a view);
 //! * weight gradient `dW = dYᵀ · rows`, `[c_out, c_in·k²]`, which is OIHW again;
-//! * input gradient: for stride 1 the convolution of `dY` with the kernel flipped and its
-//!   channel axes swapped (one more product of the forward's kind, `K = c_out·k²`); for
-//!   stride 2 `d_rows = dY · W` in chunks of samples, folded back onto the input by the
+//! * input gradient `d_rows = dY · W` in chunks of samples, folded back onto the input by the
 //!   adjoint of the row building ([`row2im_into`]: each input position gathers the taps that
 //!   read it, so the parallel tasks write disjoint rows).
 //!
@@ -329,13 +327,10 @@ fn conv_forward(conv: &Conv2d, x: &Maps, device: &Device) -> Result<(Buf, ConvTa
 }
 
 /// The weight and bias gradients of `conv` from `d_y` `[n, c_out]` (into `grads`), and the
-/// input gradient `[batch·h·w, c_in]` when `input_grad`.
-///
-/// The input gradient of a stride-1 convolution is itself a convolution, of `d_y` with the
-/// kernel flipped and its channel axes swapped, padding `k − 1 − p`: one product with
-/// `K = c_out·k²` (the gemm's fast shape; 0.2 s less per `official()` step at batch 16 than the
-/// product below for its residual convs). Strided convolutions take `d_rows = d_y · W`
-/// folded back by [`row2im_into`].
+/// input gradient `[batch·h·w, c_in]` when `input_grad`: `d_rows = d_y · W` folded back by
+/// [`row2im_into`]. (For stride 1 the input gradient is also the convolution of `d_y` with the
+/// kernel flipped, one product with `K = c_out·k²`; interleaved in one process it was no
+/// faster, 2.21–2.66 against 2.29–2.50 s per `official()` step at batch 16, and is not kept.)
 fn conv_backward(
     conv: &Conv2d,
     tape: ConvTape,
@@ -349,10 +344,6 @@ fn conv_backward(
     if let Some(bias) = &conv.bias {
         grads.vector(bias, column_sums(&d_y, g.c_out), device);
     }
-    let transposed = (input_grad && g.s == 1 && g.p[0] < g.k && g.p[1] < g.k).then(|| {
-        let q = [g.k - 1 - g.p[0], g.k - 1 - g.p[1]];
-        rows_of(&d_y, [tape.batch, g.ho, g.wo, g.c_out], g.k, 1, q, device)
-    });
     let d_y = matrix(d_y, n, g.c_out, device);
     // Oriented so the gemm's output is the wider side: for the RGB stem (75 columns against
     // 128 channels) `(rowsᵀ·dY)ᵀ` takes 57 ms at batch 16 where `dYᵀ·rows` takes 88.
@@ -370,20 +361,10 @@ fn conv_backward(
     if !input_grad {
         return Ok(None);
     }
-    let weight = conv.weight.val().inner();
-    if let Some((rows, key)) = transposed {
-        let flipped = weight
-            .swap_dims(0, 1)
-            .flip([2, 3])
-            .reshape([g.c_in, g.c_out * g.k * g.k]);
-        let d_x = Buf::of(rows.clone().matmul(flipped.transpose()))?;
-        recycle(rows, key);
-        return Ok(Some(d_x));
-    }
     // In chunks of samples, so the product's output (14 MB per 112² sample of the official
     // stem) is a buffer the allocator hands out again for the next chunk, not fresh pages
     // (freshly mapped memory costs ~1.6 ms/MB on the 2-core machines).
-    let weight = weight.reshape([g.c_out, g.width()]);
+    let weight = conv.weight.val().inner().reshape([g.c_out, g.width()]);
     let (input, per_sample) = (g.h * g.w * g.c_in, g.ho * g.wo * g.width());
     let chunk = (CHUNK_FLOATS / per_sample).clamp(1, tape.batch);
     let mut d_x = Buf::zeros(tape.batch * input);
