@@ -129,4 +129,17 @@ fn host_film_gradients_equal_autodiff_through_the_modules() {
         "every parameter on both paths"
     );
     assert!(worst < 1e-4, "gradient of {name} off by {worst:e}");
+
+    // Bad input is an error naming what is wrong, not a panic.
+    let wrong = PolicyInput {
+        image: Tensor::<4>::zeros([3, 3, s + 1, s], &device),
+        ..input()
+    };
+    let Err(e) = model.policy.forward_taped(wrong) else {
+        panic!("a {}×{s} image was accepted", s + 1);
+    };
+    assert_eq!(
+        e,
+        format!("current image is {}×{s}, the policy expects {s}×{s}", s + 1)
+    );
 }

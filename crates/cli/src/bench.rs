@@ -73,14 +73,14 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                 );
                 // Both paths on the same weights, alternating in every round, so their ratio
                 // is measured under the same machine load.
+                let loss = |out: &lelan_model::PolicyOutput| {
+                    pose_objective(&out.trajectory, target.clone())
+                        + smooth_objective(out.v_mps.clone(), out.w_radps.clone())
+                };
                 let mut times = [[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]];
                 for run in 0..args.runs + args.warmup {
                     for (path, times) in times.iter_mut().enumerate() {
                         let t0 = Instant::now();
-                        let loss = |out: &lelan_model::PolicyOutput| {
-                            pose_objective(&out.trajectory, target.clone())
-                                + smooth_objective(out.v_mps.clone(), out.w_radps.clone())
-                        };
                         let (grads, t1) = if path == 0 {
                             let out = policy.forward(x.clone());
                             let loss = loss(&out);

@@ -179,17 +179,32 @@ impl LelanPolicy {
         self.forward_with(input, Some(prepared))
     }
 
+    /// What is wrong with `input` for this policy: the image size, or missing history frames.
+    fn check_input(&self, input: &PolicyInput) -> Result<(), String> {
+        let [_, _, h, w] = input.image.dims();
+        if h != self.image_size_px || w != self.image_size_px {
+            return Err(format!(
+                "current image is {h}×{w}, the policy expects {0}×{0}",
+                self.image_size_px
+            ));
+        }
+        match (&self.history, &input.history) {
+            (Some(encoder), None) => Err(format!(
+                "this policy needs {} history frames, none were given",
+                encoder.frames
+            )),
+            _ => Ok(()),
+        }
+    }
+
     fn forward_with(
         &self,
         input: PolicyInput,
         prepared: Option<&PreparedEncoders>,
     ) -> PolicyOutput {
-        let [_, _, h, w] = input.image.dims();
-        assert!(
-            h == self.image_size_px && w == self.image_size_px,
-            "current image is {h}×{w}, the policy expects {0}×{0}",
-            self.image_size_px
-        );
+        if let Err(e) = self.check_input(&input) {
+            panic!("{e}");
+        }
         let film_features = match prepared {
             Some(p) => p.film.forward(input.image, input.text),
             None => self.film.forward(input.image, input.text),
@@ -201,13 +216,7 @@ impl LelanPolicy {
                     None => encoder.forward(frames),
                 })
             }
-            (None, _) => None,
-            (Some(encoder), None) => {
-                panic!(
-                    "this policy needs {} history frames, none were given",
-                    encoder.frames
-                )
-            }
+            _ => None,
         };
         self.forward_from_tokens(film_features, tokens)
     }
@@ -220,25 +229,13 @@ impl LelanPolicy {
     /// `tiny()` at batch 32 1.4× (README "Speed"). Errors name a FiLM layer the host path
     /// cannot run, a wrong image size or missing history frames.
     pub fn forward_taped(&self, input: PolicyInput) -> Result<TapedForward, String> {
-        let [_, _, h, w] = input.image.dims();
-        if h != self.image_size_px || w != self.image_size_px {
-            return Err(format!(
-                "current image is {h}×{w}, the policy expects {0}×{0}",
-                self.image_size_px
-            ));
-        }
+        self.check_input(&input)?;
         let film = self.film.film_parameters(input.text);
         let (features, tape) = self.film.forward_taped(input.image, film.clone())?;
         let features = Tensor::from_inner(features).require_grad();
         let tokens = match (&self.history, input.history) {
             (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
-            (None, _) => None,
-            (Some(encoder), None) => {
-                return Err(format!(
-                    "this policy needs {} history frames, none were given",
-                    encoder.frames
-                ));
-            }
+            _ => None,
         };
         Ok(TapedForward {
             output: self.forward_from_tokens(features.clone(), tokens),

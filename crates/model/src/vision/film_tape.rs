@@ -174,8 +174,6 @@ struct BlockTape {
 struct ResidualTape {
     /// The block's input features `[n, C]` (without the coordinate maps).
     x: Tensor<2>,
-    /// `coord_x`, `coord_y` per position of one map.
-    coords: [Vec<f32>; 2],
     /// `relu(conv1(·))`, the identity branch.
     identity: Buf,
     conv2: ConvTape,
@@ -195,6 +193,8 @@ pub struct FilmTape {
     device: Device,
     stem: Vec<BlockTape>,
     residual: Vec<ResidualTape>,
+    /// `coord_x`, `coord_y` per position of the residual blocks' maps.
+    coords: [Vec<f32>; 2],
     deep: Vec<BlockTape>,
     /// The last map's `[h, w, c]`.
     out: [usize; 3],
@@ -640,10 +640,12 @@ fn coordinates(h: usize, w: usize, device: &Device) -> Result<[Vec<f32>; 2], Str
     Ok([host(x.flatten::<1>(0, 3))?, host(y.flatten::<1>(0, 3))?])
 }
 
+/// `coords`: [`coordinates`] of the block's map size.
 fn residual_forward(
     block: &FilmResidualBlock,
     x: Maps,
     film: [Vec<f32>; 2],
+    coords: &[Vec<f32>; 2],
     device: &Device,
 ) -> Result<(Maps, ResidualTape), String> {
     let (c, hw) = (x.c, x.h * x.w);
@@ -657,7 +659,6 @@ fn residual_forward(
     let w1 = block.conv1.weight.val().inner().reshape([c, c + 2]);
     let w1_host = host(w1.clone())?;
     let b1 = bias_of(&block.conv1)?;
-    let coords = coordinates(x.h, x.w, device)?;
     let x_t = matrix(x.data, x.batch * hw, c, device);
     let mut identity = Buf::of(x_t.clone().matmul(w1.slice([0..c, 0..c]).transpose()))?;
     identity
@@ -729,7 +730,6 @@ fn residual_forward(
         },
         ResidualTape {
             x: x_t,
-            coords,
             identity: ids.data,
             conv2,
             y2,
@@ -745,6 +745,7 @@ fn residual_forward(
 fn residual_backward(
     block: &FilmResidualBlock,
     tape: ResidualTape,
+    coords: &[Vec<f32>; 2],
     d_out: Buf,
     grads: &mut FilmGradients,
     device: &Device,
@@ -839,7 +840,7 @@ fn residual_backward(
             let mut acc = [vec![0.0f32; c], vec![0.0f32; c]];
             for (r, row) in rows.chunks(c).enumerate() {
                 let pos = (task * ROWS_PER_TASK + r) % hw;
-                let (cx, cy) = (tape.coords[0][pos], tape.coords[1][pos]);
+                let (cx, cy) = (coords[0][pos], coords[1][pos]);
                 let [ax, ay] = &mut acc;
                 for ((ax, ay), d) in ax.iter_mut().zip(ay.iter_mut()).zip(row) {
                     *ax += d * cx;
@@ -922,13 +923,14 @@ impl FilmNetwork {
         let film = host(film.inner())?;
         let (blocks, c) = (self.residual.len(), self.channels);
         let mut residual = Vec::with_capacity(blocks);
+        let coords = coordinates(x.h, x.w, &device)?;
         for (i, block) in self.residual.iter().enumerate() {
             let part = |k: usize| -> Vec<f32> {
                 (0..batch)
                     .flat_map(|n| film[((n * blocks + i) * 2 + k) * c..][..c].iter().copied())
                     .collect()
             };
-            let (y, tape) = residual_forward(block, x, [part(0), part(1)], &device)?;
+            let (y, tape) = residual_forward(block, x, [part(0), part(1)], &coords, &device)?;
             residual.push(tape);
             x = y;
         }
@@ -952,6 +954,7 @@ impl FilmNetwork {
                 device,
                 stem,
                 residual,
+                coords,
                 deep,
                 out: [x.h, x.w, c_out],
                 film_dims,
@@ -997,7 +1000,8 @@ impl FilmTape {
         let [batch, blocks, _, channels] = self.film_dims;
         let mut d_film = vec![0.0f32; batch * blocks * 2 * channels];
         for (i, (block, tape)) in net.residual.iter().zip(self.residual).enumerate().rev() {
-            let (parts, d_x) = residual_backward(block, tape, d, &mut grads, &device)?;
+            let (parts, d_x) =
+                residual_backward(block, tape, &self.coords, d, &mut grads, &device)?;
             for (k, part) in parts.iter().enumerate() {
                 for n in 0..batch {
                     d_film[((n * blocks + i) * 2 + k) * channels..][..channels]
