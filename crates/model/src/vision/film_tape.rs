@@ -273,6 +273,7 @@ const CHUNK_FLOATS: usize = if cfg!(test) { 1 << 12 } else { 1 << 22 };
 /// Row matrices kept between training steps, by geometry `(c, h, w, k, s, p, q, batch)`: every
 /// step builds the same ones, so their pages are faulted in once and their padding zeros
 /// written once (fresh zeroed buffers cost 0.13 s of a 2.4-s `official()` step at batch 16).
+/// At most [`Scratch::MAX_BYTES`]; held by the process until then.
 static ROWS: Scratch = Scratch::new();
 
 /// The row matrix `[batch·h_o·w_o, c·k²]` of `x` `[batch·h·w, c]` for a `k × k` kernel,
@@ -329,8 +330,9 @@ fn conv_forward(conv: &Conv2d, x: &Maps, device: &Device) -> Result<(Buf, ConvTa
 /// The weight and bias gradients of `conv` from `d_y` `[n, c_out]` (into `grads`), and the
 /// input gradient `[batch·h·w, c_in]` when `input_grad`: `d_rows = d_y · W` folded back by
 /// [`row2im_into`]. (For stride 1 the input gradient is also the convolution of `d_y` with the
-/// kernel flipped, one product with `K = c_out·k²`; interleaved in one process it was no
-/// faster, 2.21–2.66 against 2.29–2.50 s per `official()` step at batch 16, and is not kept.)
+/// kernel flipped, one product with `K = c_out·k²`. Six runs of 8 interleaved `official()`
+/// steps at batch 16 put it between 196 ms faster and 158 ms slower per 2.2–2.7-s step, 32 ms
+/// faster on average: within this machine's noise, so the one mechanism stays.)
 fn conv_backward(
     conv: &Conv2d,
     tape: ConvTape,

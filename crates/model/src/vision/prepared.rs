@@ -84,26 +84,62 @@ struct PreparedResidual {
 /// matrix is only ever refilled by the same geometry, so the zeros of its padding stay zero
 /// and are written once; reusing them saves a zero-fill and fresh pages of up to 14 MB per
 /// convolution.
-#[derive(Debug, Default)]
-pub struct Scratch(Mutex<Vec<([usize; 8], TensorData)>>);
+/// At most [`Scratch::MAX_BYTES`] are kept; past that the buffers given back longest ago go
+/// first (a geometry that is no longer used is not held for ever).
+#[derive(Debug)]
+pub struct Scratch {
+    kept: Mutex<Vec<([usize; 8], TensorData)>>,
+    max_bytes: usize,
+}
+
+impl Default for Scratch {
+    fn default() -> Self {
+        Self::new()
+    }
+}
 
 impl Scratch {
+    /// What a [`Scratch`] keeps at most: 4 GiB (an `official()` training step at batch 16
+    /// keeps about 0.85 GB of row matrices, inference at batch 1 about 30 MB).
+    pub const MAX_BYTES: usize = 4 << 30;
+
     /// No buffers yet.
     pub const fn new() -> Self {
-        Self(Mutex::new(Vec::new()))
+        Self::with_max_bytes(Self::MAX_BYTES)
+    }
+
+    /// No buffers yet; at most `max_bytes` kept.
+    pub const fn with_max_bytes(max_bytes: usize) -> Self {
+        Self {
+            kept: Mutex::new(Vec::new()),
+            max_bytes,
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Vec<([usize; 8], TensorData)>> {
+        self.kept.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     pub(super) fn take(&self, key: [usize; 8]) -> Option<TensorData> {
-        let mut kept = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let mut kept = self.lock();
         let i = kept.iter().position(|(k, _)| *k == key)?;
-        Some(kept.swap_remove(i).1)
+        Some(kept.remove(i).1)
     }
 
     pub(super) fn put(&self, key: [usize; 8], data: TensorData) {
-        self.0
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .push((key, data));
+        let mut kept = self.lock();
+        kept.push((key, data));
+        let bytes = |kept: &[([usize; 8], TensorData)]| -> usize {
+            kept.iter().map(|(_, d)| d.as_bytes().len()).sum()
+        };
+        while bytes(&kept) > self.max_bytes {
+            kept.remove(0);
+        }
+    }
+
+    /// Bytes kept now.
+    pub fn bytes(&self) -> usize {
+        self.lock().iter().map(|(_, d)| d.as_bytes().len()).sum()
     }
 }
 
@@ -782,6 +818,22 @@ pub(super) mod tests {
 
     /// Gives a GroupNorm a non-trivial affine map, so that the fused passes' γ and β terms
     /// are checked.
+    #[test]
+    fn scratch_keeps_at_most_its_bytes_and_drops_the_oldest_first() {
+        let buffer = |v: f32| TensorData::new(vec![v; 256], [256]); // 1 KiB each
+        let scratch = Scratch::with_max_bytes(2048);
+        scratch.put([1; 8], buffer(1.0));
+        scratch.put([2; 8], buffer(2.0));
+        assert_eq!(scratch.bytes(), 2048);
+        scratch.put([3; 8], buffer(3.0));
+        assert_eq!(scratch.bytes(), 2048, "one buffer had to go");
+        assert!(scratch.take([1; 8]).is_none(), "the oldest went");
+        let two = scratch.take([2; 8]).expect("kept");
+        assert_eq!(two.as_slice::<f32>().expect("f32")[0], 2.0);
+        assert!(scratch.take([3; 8]).is_some());
+        assert_eq!(scratch.bytes(), 0);
+    }
+
     pub(in crate::vision) fn randomise_affine(norm: &mut GroupNorm) {
         let device = norm.gamma.val().device();
         let [ch] = norm.gamma.val().dims();
