@@ -225,7 +225,7 @@ impl LelanPolicy {
     /// host ([`FilmNetwork::forward_taped`]) and everything else on the modules, on the
     /// autodiff device. The outputs equal [`LelanPolicy::forward`]'s within 1e-5, and
     /// [`TapedForward::backward`] gives the same gradients (tested within 1e-5); a training
-    /// step of `official()` at batch 16 runs 2.3–2.5× faster than through the modules' autodiff,
+    /// step of `official()` at batch 16 runs 2.1–2.5× faster than through the modules' autodiff,
     /// `tiny()` at batch 32 1.4× (README "Speed"). Errors name a FiLM layer the host path
     /// cannot run, a wrong image size or missing history frames.
     pub fn forward_taped(&self, input: PolicyInput) -> Result<TapedForward, String> {

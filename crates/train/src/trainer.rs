@@ -55,7 +55,7 @@ pub struct TrainerConfig {
     pub frozen_clip: Option<std::path::PathBuf>,
     /// Run the FiLM network's forward and backward on the host
     /// ([`LelanPolicy::forward_taped`]: the same gradients; on a CPU device a step of
-    /// `official()` at batch 16 is 2.3–2.5× faster, `tiny()` at batch 32 1.4×) instead of through
+    /// `official()` at batch 16 is 2.1–2.5× faster, `tiny()` at batch 32 1.4×) instead of through
     /// the modules' autodiff. Default true; set it false on a GPU device (wgpu), where the
     /// host path would copy every activation to the CPU.
     pub host_film: bool,
