@@ -38,6 +38,9 @@ fn picture() -> ImageBuffer<Rgb<u8>, Vec<u8>> {
 fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
     let dir = scratch_dir("runtime-native");
     let device = device();
+    // Fixed weights, so a failure can be rerun bit for bit with `--test runtime native_bundle`
+    // (run beside this file's other tests, which draw from the same generator, they vary).
+    device.seed(7);
     let (config, text_config) = (LelanConfig::tiny(), ClipTextConfig::tiny());
     let network = config.init(&device);
     let tower = text_config.init(&device);
@@ -69,20 +72,25 @@ fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
     assert_eq!(action.z_m, as_f32(out.trajectory.z_m));
     assert_eq!(action.v_mps.len(), 24);
 
-    // The CPU path (prepared FiLM network): the same action within 1e-5.
+    // The CPU path (prepared FiLM network): the same action within 1e-5. The velocities are
+    // compared each against its own size. The path's points are compared against the size of
+    // the whole path: x is the lateral offset, which for a random network driving nearly
+    // straight can be a hundredth of z (measured over 15 random inits: max |x| 0.03–0.4 m
+    // against max |z| ≈ 2 m). Its own norm is then no scale for rounding: its absolute error
+    // stayed at 2e-8–4e-7 m, while ‖Δx‖/‖x‖ reached 1.6e-5 once in CI.
     let prepared = Policy::load(&path, None, &device)
         .expect("load")
         .prepare_for_cpu()
         .expect("prepares");
     assert!(prepared.is_prepared_for_cpu() && !policy.is_prepared_for_cpu());
     let fast = prepared.act_rgb(&rgb, None, prompt).expect("act");
+    let points = |a: &lelan_infer::Action| [a.x_m.clone(), a.z_m.clone()].concat();
     for (name, a, b) in [
-        ("v", &fast.v_mps, &action.v_mps),
-        ("ω", &fast.w_radps, &action.w_radps),
-        ("x", &fast.x_m, &action.x_m),
-        ("z", &fast.z_m, &action.z_m),
+        ("v", fast.v_mps.clone(), action.v_mps.clone()),
+        ("ω", fast.w_radps.clone(), action.w_radps.clone()),
+        ("(x, z)", points(&fast), points(&action)),
     ] {
-        let e = relative(a, b);
+        let e = relative(&a, &b);
         assert!(e < 1e-5, "prepared path {name}: relative error {e:e}");
     }
 
