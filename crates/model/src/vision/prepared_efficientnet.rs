@@ -204,7 +204,10 @@ impl Depthwise {
         out.par_chunks_mut(wo * c)
             .enumerate()
             .for_each(|(oy, out_row)| {
+                // (input offset, weight offset) of each tap inside the image, in (i, j) order.
+                let mut taps = Vec::with_capacity(k * k);
                 for (ox, out) in out_row.chunks_mut(c).enumerate() {
+                    taps.clear();
                     for i in 0..k {
                         let yy = oy * s + i;
                         if yy < p || yy - p >= h {
@@ -212,19 +215,50 @@ impl Depthwise {
                         }
                         for j in 0..k {
                             let xx = ox * s + j;
-                            if xx < p || xx - p >= w {
-                                continue;
-                            }
-                            let src = &x[((yy - p) * w + xx - p) * c..][..c];
-                            let tap = &self.weight[(i * k + j) * c..][..c];
-                            for ((o, v), t) in out.iter_mut().zip(src).zip(tap) {
-                                *o += v * t;
+                            if xx >= p && xx - p < w {
+                                taps.push((((yy - p) * w + xx - p) * c, (i * k + j) * c));
                             }
                         }
                     }
+                    depthwise_position(x, &self.weight, &taps, out);
                 }
             });
         group_norm(out, zeros, &self.norm, Activation::Swish);
+    }
+}
+
+/// Channels summed in registers at a time by [`depthwise_position`].
+const LANES: usize = 16;
+
+/// One output position of a depthwise convolution: `out[ch] = Σ_taps x[src + ch]·w[tap + ch]`,
+/// the taps summed in their order, [`LANES`] channels at a time in a register block (so the
+/// output is written once, not once per tap).
+fn depthwise_position(x: &[f32], weight: &[f32], taps: &[(usize, usize)], out: &mut [f32]) {
+    let mut blocks = out.chunks_exact_mut(LANES);
+    let mut c0 = 0;
+    for block in &mut blocks {
+        let mut acc = [0.0f32; LANES];
+        for &(src, tap) in taps {
+            let v = &x[src + c0..][..LANES];
+            let t = &weight[tap + c0..][..LANES];
+            for l in 0..LANES {
+                acc[l] += v[l] * t[l];
+            }
+        }
+        block.copy_from_slice(&acc);
+        c0 += LANES;
+    }
+    let rest = blocks.into_remainder();
+    let n = rest.len();
+    rest.fill(0.0);
+    for &(src, tap) in taps {
+        for ((o, v), t) in rest
+            .iter_mut()
+            .zip(&x[src + c0..][..n])
+            .zip(&weight[tap + c0..][..n])
+        {
+            *o += v * t;
+        }
     }
 }
 
@@ -433,6 +467,25 @@ mod tests {
         assert!(worst <= 2, "worst difference {worst} ulp");
         assert_eq!(exp(0.0), 1.0);
         assert!(exp(-200.0) > 0.0 && exp(200.0).is_finite());
+    }
+
+    #[test]
+    fn depthwise_position_sums_each_channel_over_its_taps_in_order() {
+        // 37 channels: two register blocks of 16 and a remainder of 5.
+        let c = 37;
+        let x: Vec<f32> = (0..4 * c).map(|i| (i as f32 * 0.37).sin()).collect();
+        let weight: Vec<f32> = (0..3 * c).map(|i| (i as f32 * 0.11).cos()).collect();
+        let taps = [(2 * c, 0), (0, 2 * c), (3 * c, c)];
+        let mut out = vec![f32::NAN; c];
+        depthwise_position(&x, &weight, &taps, &mut out);
+        for (ch, o) in out.iter().enumerate() {
+            // The taps in their order from zero, as the module's convolution sums them here.
+            let mut want = 0.0f32;
+            for &(src, tap) in &taps {
+                want += x[src + ch] * weight[tap + ch];
+            }
+            assert_eq!(o.to_bits(), want.to_bits(), "channel {ch}");
+        }
     }
 
     #[test]
