@@ -4,7 +4,7 @@
 use burn::tensor::Tensor;
 use image::{ImageBuffer, Rgb};
 use lelan_infer::image::{normalised_tensor, resize_square};
-use lelan_infer::{ImageRef, InferError, Observation, PixelLayout, Policy};
+use lelan_infer::{HistoryCacheStats, ImageRef, InferError, Observation, PixelLayout, Policy};
 use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
 use lelan_model::weights::{
     HostTensor, formula::formula_weights, save_native, save_native_bundle, to_bytes, write_atomic,
@@ -132,6 +132,126 @@ fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
         ),
         Err(InferError::Prompt(_))
     ));
+}
+
+/// Frame `t` of a drive: the test picture panned `7·t` pixels (all frames distinct).
+fn drive_frame(t: u32) -> ImageBuffer<Rgb<u8>, Vec<u8>> {
+    let base = picture();
+    ImageBuffer::from_fn(160, 120, |x, y| *base.get_pixel((x + 7 * t) % 160, y))
+}
+
+#[test]
+fn history_tokens_are_kept_for_the_tick_that_uses_them() {
+    let dir = scratch_dir("runtime-history");
+    let device = device();
+    device.seed(9);
+    let (config, text_config) = (LelanConfig::tiny_col(), ClipTextConfig::tiny());
+    let network = config.init(&device);
+    let tower = text_config.init(&device);
+    let path = dir.join("tiny_col.safetensors");
+    save_native_bundle(&network, &config, &tower, &text_config, &path).expect("save");
+    let prompt = "go to the blue sofa";
+    let text = PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone())
+        .encode(prompt)
+        .expect("encode")
+        .feature;
+    let side = config
+        .history
+        .as_ref()
+        .expect("tiny_col has history")
+        .image_size_px;
+    let as_f32 = |t: Tensor<2>| values(t).iter().map(|v| *v as f32).collect::<Vec<_>>();
+    // Eight ticks of a drive whose history frame is the frame 3 ticks before (the first frame
+    // until then, as the official node's buffer starts full of it).
+    const TICKS: u32 = 8;
+    const LAG: u32 = 3;
+    let frames: Vec<_> = (0..TICKS).map(drive_frame).collect();
+    let past = |t: u32| &frames[t.saturating_sub(LAG) as usize];
+    for prepare in [false, true] {
+        let policy = Policy::load(&path, None, &device).expect("load");
+        let (policy, prepared) = if prepare {
+            let p = network.prepare().expect("prepares");
+            (policy.prepare_for_cpu().expect("prepares"), Some(p))
+        } else {
+            (policy, None)
+        };
+        for t in 0..TICKS {
+            let frame = &frames[t as usize];
+            let action = policy.act_rgb(frame, Some(past(t)), prompt).expect("act");
+            // By hand: the whole stack [past, current] through the network.
+            let stack = Tensor::cat(
+                vec![
+                    normalised_tensor(&resize_square(past(t), side), &device),
+                    normalised_tensor(&resize_square(frame, side), &device),
+                ],
+                1,
+            );
+            let input = PolicyInput {
+                image: normalised_tensor(&resize_square(frame, 96), &device),
+                text: text.clone(),
+                history: Some(stack),
+            };
+            let out = match &prepared {
+                Some(p) => network.forward_prepared(p, input),
+                None => network.forward(input),
+            };
+            // Bit for bit: a kept token is the one the encoder gave the same pixels, and a
+            // frame's token does not depend on the other frames in the encoder's batch.
+            assert_eq!(
+                action.v_mps,
+                as_f32(out.v_mps),
+                "prepared {prepare}, tick {t}"
+            );
+            assert_eq!(
+                action.w_radps,
+                as_f32(out.w_radps),
+                "prepared {prepare}, tick {t}"
+            );
+        }
+        // Tick 0 encodes its one frame once (history = current); every later tick encodes
+        // only its current frame and finds its history frame kept.
+        assert_eq!(
+            policy.history_cache_stats(),
+            HistoryCacheStats {
+                hits: u64::from(TICKS - 1),
+                encoded: u64::from(TICKS)
+            }
+        );
+    }
+    // Without the cache every tick after the first encodes both frames.
+    let uncached = Policy::load(&path, None, &device)
+        .expect("load")
+        .with_history_cache(0);
+    for t in 0..TICKS {
+        uncached
+            .act_rgb(&frames[t as usize], Some(past(t)), prompt)
+            .expect("act");
+    }
+    assert_eq!(
+        uncached.history_cache_stats(),
+        HistoryCacheStats {
+            hits: 0,
+            encoded: u64::from(1 + 2 * (TICKS - 1))
+        }
+    );
+    // A cache of LAG frames is enough for a history LAG ticks back (each frame is dropped
+    // the tick after it served as history); one of LAG − 1 frames drops every frame before
+    // it comes back, and finds only the first frame at ticks 1 and 2.
+    for (frames_kept, hits) in [(LAG, TICKS - 1), (LAG - 1, 2)] {
+        let small = Policy::load(&path, None, &device)
+            .expect("load")
+            .with_history_cache(frames_kept as usize);
+        for t in 0..TICKS {
+            small
+                .act_rgb(&frames[t as usize], Some(past(t)), prompt)
+                .expect("act");
+        }
+        assert_eq!(
+            small.history_cache_stats().hits,
+            u64::from(hits),
+            "{frames_kept} frames kept"
+        );
+    }
 }
 
 #[test]

@@ -135,15 +135,66 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// How many ticks back the official node's history frame is (its 10-entry buffer at 10 Hz).
+const HISTORY_TICKS: usize = 10;
+
+/// A robot's drive for `bench --act`: one distinct 640×480 PNG per call, each decoded when
+/// it is the current frame and kept as RGB for the call that takes it as history
+/// ([`HISTORY_TICKS`] later; the first frame until then, as the official node's buffer starts).
+struct Drive {
+    pngs: Vec<Vec<u8>>,
+    tick: std::cell::Cell<usize>,
+    decoded: std::cell::RefCell<Vec<image::RgbImage>>,
+}
+
+impl Drive {
+    fn new(calls: usize) -> anyhow::Result<Self> {
+        let pngs = (0..calls)
+            .map(|t| {
+                let frame = image::ImageBuffer::from_fn(640, 480, |x, y| {
+                    let x = x as usize + 5 * t;
+                    image::Rgb([
+                        (x % 256) as u8,
+                        (y % 256) as u8,
+                        ((x * y as usize) % 256) as u8,
+                    ])
+                });
+                let mut png = Vec::new();
+                frame.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+                Ok(png)
+            })
+            .collect::<anyhow::Result<_>>()?;
+        Ok(Self {
+            pngs,
+            tick: 0.into(),
+            decoded: Vec::new().into(),
+        })
+    }
+
+    /// Decodes the next frame and calls `act(current, history)` (history unless `blind`).
+    fn step(
+        &self,
+        with_history: bool,
+        act: impl FnOnce(&image::RgbImage, Option<&image::RgbImage>),
+    ) {
+        let t = self.tick.get();
+        self.tick.set(t + 1);
+        let Ok(rgb) = image::load_from_memory(&self.pngs[t % self.pngs.len()]) else {
+            return;
+        };
+        let mut decoded = self.decoded.borrow_mut();
+        decoded.push(rgb.to_rgb8());
+        let current = &decoded[t];
+        let past = &decoded[t.saturating_sub(HISTORY_TICKS)];
+        act(current, with_history.then_some(past));
+    }
+}
+
 fn act(args: &BenchArgs) -> anyhow::Result<()> {
     use lelan_infer::{Controller, ControllerConfig, Policy};
     use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
-    let frame = image::ImageBuffer::from_fn(640, 480, |x, y| {
-        image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x * y) % 256) as u8])
-    });
-    let mut png = Vec::new();
-    frame.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
     let prompt = "go to the white and grey chair";
+    let calls = args.warmup.max(1) + args.runs;
     for backend in &args.backend {
         let device = crate::backend::device(backend)?;
         for name in args.preset.split(',') {
@@ -154,36 +205,85 @@ fn act(args: &BenchArgs) -> anyhow::Result<()> {
             } else {
                 ClipTextConfig::tiny()
             };
-            let text = PromptEncoder::new(
-                ClipTokenizer::openai(),
-                text_config.init(&device),
-                device.clone(),
-            );
-            let policy = Policy::from_parts(config.clone(), config.init(&device), text, &device)?;
-            let policy = if crate::backend::is_cpu(backend) {
-                policy.prepare_for_cpu()?
+            let tower = text_config.init(&device);
+            let text =
+                || PromptEncoder::new(ClipTokenizer::openai(), tower.clone(), device.clone());
+            let network = config.init(&device);
+            let policy = Policy::from_parts(config.clone(), network.clone(), text(), &device)?;
+            let uncached =
+                Policy::from_parts(config.clone(), network, text(), &device)?.with_history_cache(0);
+            let (policy, uncached) = if crate::backend::is_cpu(backend) {
+                (policy.prepare_for_cpu()?, uncached.prepare_for_cpu()?)
             } else {
-                policy
+                (policy, uncached)
             };
-            let history = config.history.is_some().then(|| frame.clone());
-            let mut controller = Controller::new(ControllerConfig::default());
-            let (med, min) = median_ms(args.runs, args.warmup.max(1), &device, || {
-                let rgb = image::load_from_memory(&png).map(|i| i.to_rgb8());
-                if let Ok(rgb) = rgb
-                    && let Ok(action) = policy.act_rgb(&rgb, history.as_ref(), prompt)
-                {
-                    let _ = controller.tick(0.0, Some(&action.prediction(0.0)));
-                }
-            });
-            println!(
-                "act {name:<12} on {backend}: {med:>8.2} ms per call (median of {}; min {min:.2}), 640×480 PNG in, prompt cached{}",
-                args.runs,
-                if policy.is_prepared_for_cpu() {
-                    ", prepared encoders"
-                } else {
-                    ""
-                }
+            let history = config.history.is_some();
+            let prepared = if policy.is_prepared_for_cpu() {
+                ", prepared encoders"
+            } else {
+                ""
+            };
+            let drives = [Drive::new(calls)?, Drive::new(calls)?];
+            let controller = std::cell::RefCell::new(Controller::new(ControllerConfig::default()));
+            let run = |policy: &Policy, drive: &Drive| {
+                drive.step(history, |rgb, past| {
+                    if let Ok(action) = policy.act_rgb(rgb, past, prompt) {
+                        let _ = controller
+                            .borrow_mut()
+                            .tick(0.0, Some(&action.prediction(0.0)));
+                    }
+                });
+            };
+            let per_call = |(med, min): (f64, f64)| {
+                format!(
+                    "{med:>8.2} ms per call (median of {}; min {min:.2})",
+                    args.runs
+                )
+            };
+            if !history {
+                let [kept] = interleaved(args, &device, [&|| run(&policy, &drives[0])]);
+                println!(
+                    "act {name:<12} on {backend}: {}, 640×480 PNG in, prompt cached{prepared}",
+                    per_call(kept)
+                );
+                continue;
+            }
+            let [kept, fresh] = interleaved(
+                args,
+                &device,
+                [&|| run(&policy, &drives[0]), &|| run(&uncached, &drives[1])],
             );
+            let stats = policy.history_cache_stats();
+            println!(
+                "act {name:<12} on {backend}: {}, 640×480 PNG in, prompt cached{prepared}, \
+                 history frame {HISTORY_TICKS} ticks old with its token kept \
+                 ({} of {calls} history frames found kept)",
+                per_call(kept),
+                stats.hits,
+            );
+            println!(
+                "act {name:<12} on {backend}: {}, the same without the token cache \
+                 (both frames encoded every tick): {:.2}× the time",
+                per_call(fresh),
+                fresh.0 / kept.0
+            );
+            // The two paths on the same tick: the kept token against a fresh batch of two.
+            let same = |p: &Policy| {
+                let frames = [
+                    drives[0].decoded.borrow()[calls - 1].clone(),
+                    drives[0].decoded.borrow()[calls - 1 - HISTORY_TICKS.min(calls - 1)].clone(),
+                ];
+                p.act_rgb(&frames[0], Some(&frames[1]), prompt)
+            };
+            let (a, b) = (same(&policy)?, same(&uncached)?);
+            let gap = a
+                .v_mps
+                .iter()
+                .chain(&a.w_radps)
+                .zip(b.v_mps.iter().chain(&b.w_radps))
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            println!("    cached and uncached commands on the same tick differ by at most {gap:e}");
         }
     }
     Ok(())

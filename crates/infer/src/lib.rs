@@ -22,6 +22,7 @@
 
 pub mod controller;
 mod error;
+mod frame_tokens;
 pub mod image;
 mod policy;
 
@@ -29,5 +30,6 @@ pub use controller::{
     Command, Controller, ControllerConfig, Prediction, StopReason, clamp_keep_radius,
 };
 pub use error::InferError;
+pub use frame_tokens::HistoryCacheStats;
 pub use image::{ImageRef, PixelLayout};
 pub use policy::{Action, Observation, Policy};

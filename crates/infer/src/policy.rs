@@ -1,8 +1,9 @@
 //! `Policy`: a weight file in, `act(image, prompt)` out.
 
 use std::path::Path;
+use std::sync::{Mutex, MutexGuard, PoisonError};
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use image::{ImageBuffer, Rgb};
 use lelan_model::text::{
     ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
@@ -14,6 +15,7 @@ use lelan_model::{LelanConfig, LelanPolicy, PolicyInput, PreparedEncoders};
 
 use crate::controller::Prediction;
 use crate::error::InferError;
+use crate::frame_tokens::{DEFAULT_FRAMES, FrameTokens, HistoryCacheStats};
 use crate::image::{ImageRef, normalised_tensor, resize_square};
 
 /// What the robot sees now, and (for `lelan_col`) about one second before.
@@ -73,6 +75,8 @@ pub struct Policy {
     prepared: Option<PreparedEncoders>,
     text: PromptEncoder,
     device: Device,
+    /// History tokens of the frames seen last (`lelan_col`; see [`Policy::with_history_cache`]).
+    frame_tokens: Mutex<FrameTokens>,
 }
 
 impl Policy {
@@ -166,7 +170,40 @@ impl Policy {
             prepared: None,
             text,
             device: device.clone(),
+            frame_tokens: Mutex::new(FrameTokens::new(DEFAULT_FRAMES)),
         })
+    }
+
+    /// Keeps the history-encoder tokens of the last `frames` frames `act` saw (default 16;
+    /// 0 turns it off). With a history encoder (`lelan_col`) every frame of the stack is
+    /// encoded alone, and a robot's history frame is a frame `act` already saw as its current
+    /// one (the official node: 10 ticks before), so its token is reused instead of recomputed:
+    /// one EfficientNet pass per tick instead of two. Frames are matched by their resized
+    /// pixels byte for byte, and the first kept is the first dropped, so `frames` must be at
+    /// least the history's distance in calls. A hit gives the token of the same input, so
+    /// the actions equal the uncached ones up to how the encoder's matrix products round for
+    /// one frame against two (bit for bit on `tiny_col`, tested; `lelan bench --act` prints
+    /// the difference for `official_col`: 0 and 6e-8 in two runs).
+    pub fn with_history_cache(self, frames: usize) -> Self {
+        self.cache().reset(frames);
+        self
+    }
+
+    /// How many frames' history tokens [`Policy::with_history_cache`] keeps.
+    pub fn history_cache_frames(&self) -> usize {
+        self.cache().capacity()
+    }
+
+    /// How the history cache has served the frames of the history stacks so far.
+    pub fn history_cache_stats(&self) -> HistoryCacheStats {
+        self.cache().stats
+    }
+
+    fn cache(&self) -> MutexGuard<'_, FrameTokens> {
+        // A panic while the cache was held leaves it consistent (every entry is complete).
+        self.frame_tokens
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
     }
 
     /// Runs the FiLM network and the history encoder through their prepared CPU paths from
@@ -180,7 +217,9 @@ impl Policy {
             .prepare()
             .map_err(|reason| InferError::Prepare { reason })?;
         self.prepared = Some(prepared);
-        Ok(self)
+        // Tokens of the other path differ in rounding: start afresh.
+        let frames = self.history_cache_frames();
+        Ok(self.with_history_cache(frames))
     }
 
     /// Whether [`Policy::prepare_for_cpu`] is in effect.
@@ -212,28 +251,32 @@ impl Policy {
             &resize_square(current, self.config.image_size_px),
             &self.device,
         );
-        let history = match &self.config.history {
-            None => None,
+        let prepared = self.prepared.as_ref();
+        let out = match &self.config.history {
+            None => {
+                let input = PolicyInput {
+                    image,
+                    text: encoded.feature,
+                    history: None,
+                };
+                match prepared {
+                    Some(prepared) => self.network.forward_prepared(prepared, input),
+                    None => self.network.forward(input),
+                }
+            }
             Some(h) => {
                 let past = history.ok_or_else(|| InferError::NoHistory {
                     config: self.config.name.clone(),
                 })?;
                 // Oldest first; with one history frame the official stack is [t − 1 s, t].
-                let frames: Vec<Tensor<4>> = std::iter::repeat_n(past, h.context_frames)
+                let frames: Vec<_> = std::iter::repeat_n(past, h.context_frames)
                     .chain(std::iter::once(current))
-                    .map(|f| normalised_tensor(&resize_square(f, h.image_size_px), &self.device))
+                    .map(|f| resize_square(f, h.image_size_px))
                     .collect();
-                Some(Tensor::cat(frames, 1))
+                let tokens = self.history_tokens(&frames);
+                let film = self.network.film_features(prepared, image, encoded.feature);
+                self.network.forward_from_tokens(film, Some(tokens))
             }
-        };
-        let input = PolicyInput {
-            image,
-            text: encoded.feature,
-            history,
-        };
-        let out = match &self.prepared {
-            Some(prepared) => self.network.forward_prepared(prepared, input),
-            None => self.network.forward(input),
         };
         let host = |t: Tensor<2>| t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
         Ok(Action {
@@ -243,5 +286,54 @@ impl Policy {
             z_m: host(out.trajectory.z_m),
             dropped_tokens: encoded.dropped_tokens,
         })
+    }
+
+    /// The history tokens `[1, frames, d_model]` of resized frames (oldest first): kept ones
+    /// from the cache, the others encoded in one batch (each distinct frame once) and kept.
+    fn history_tokens(&self, frames: &[ImageBuffer<Rgb<u8>, Vec<u8>>]) -> Tensor<3> {
+        let mut cache = self.cache();
+        let mut tokens: Vec<Option<Vec<f32>>> =
+            frames.iter().map(|f| cache.get(f.as_raw())).collect();
+        cache.stats.hits += tokens.iter().filter(|t| t.is_some()).count() as u64;
+        // The distinct frames not kept (at start-up the history frame is the current one).
+        let mut missing: Vec<usize> = Vec::new();
+        for (i, f) in frames.iter().enumerate() {
+            if tokens[i].is_none() && !missing.iter().any(|&j| frames[j] == *f) {
+                missing.push(i);
+            }
+        }
+        if !missing.is_empty() {
+            let batch = Tensor::cat(
+                missing
+                    .iter()
+                    .map(|&i| normalised_tensor(&frames[i], &self.device))
+                    .collect(),
+                0,
+            );
+            let encoded = self
+                .network
+                .frame_tokens(self.prepared.as_ref(), batch)
+                .expect("a config with history builds a history encoder");
+            cache.stats.encoded += missing.len() as u64;
+            let [_, d_model] = encoded.dims();
+            let values = encoded
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .expect("the history encoder gives float tokens");
+            for (&i, token) in missing.iter().zip(values.chunks(d_model)) {
+                cache.insert(frames[i].as_raw().clone(), token.to_vec());
+                for (j, f) in frames.iter().enumerate() {
+                    if tokens[j].is_none() && *f == frames[i] {
+                        tokens[j] = Some(token.to_vec());
+                    }
+                }
+            }
+        }
+        // Every frame has its token now: kept, or encoded above.
+        let values: Vec<f32> = tokens.into_iter().flatten().flatten().collect();
+        Tensor::from_data(
+            TensorData::new(values, [1, frames.len(), self.config.d_model]),
+            &self.device,
+        )
     }
 }

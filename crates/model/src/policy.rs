@@ -140,11 +140,25 @@ impl HistoryEncoder {
             .reshape([batch, self.frames, 3, h, w])
             .swap_dims(0, 1)
             .reshape([self.frames * batch, 3, h, w]);
-        let tokens = self.projection.forward(encode(stacked));
+        let tokens = self.frame_tokens(stacked, encode);
         let [_, d_model] = tokens.dims();
         tokens
             .reshape([self.frames, batch, d_model])
             .swap_dims(0, 1)
+    }
+}
+
+impl HistoryEncoder {
+    /// The token of each frame on its own: `[n, 3, s, s]` → `[n, d_model]`, with `encode`
+    /// as in [`HistoryEncoder::forward_with`]. Every frame is encoded independently (the
+    /// encoder's GroupNorms normalise each frame alone), so a frame's token can be kept and
+    /// reused when the frame comes back as a history frame.
+    pub fn frame_tokens(
+        &self,
+        frames: Tensor<4>,
+        encode: impl FnOnce(Tensor<4>) -> Tensor<2>,
+    ) -> Tensor<2> {
+        self.projection.forward(encode(frames))
     }
 }
 
@@ -205,10 +219,7 @@ impl LelanPolicy {
         if let Err(e) = self.check_input(&input) {
             panic!("{e}");
         }
-        let film_features = match prepared {
-            Some(p) => p.film.forward(input.image, input.text),
-            None => self.film.forward(input.image, input.text),
-        };
+        let film_features = self.film_features(prepared, input.image, input.text);
         let tokens = match (&self.history, input.history) {
             (Some(encoder), Some(frames)) => {
                 Some(match prepared.and_then(|p| p.history.as_ref()) {
@@ -219,6 +230,39 @@ impl LelanPolicy {
             _ => None,
         };
         self.forward_from_tokens(film_features, tokens)
+    }
+
+    /// The FiLM network's features `[batch, feature_dim]` of `image` `[batch, 3, S, S]` and
+    /// the prompt feature `text` `[batch, text_dim]`, through the prepared path when given.
+    pub fn film_features(
+        &self,
+        prepared: Option<&PreparedEncoders>,
+        image: Tensor<4>,
+        text: Tensor<2>,
+    ) -> Tensor<2> {
+        match prepared {
+            Some(p) => p.film.forward(image, text),
+            None => self.film.forward(image, text),
+        }
+    }
+
+    /// The history encoder's token of each frame, `[n, 3, s, s]` (ImageNet-normalised) →
+    /// `[n, d_model]`, through the prepared path when given; `None` for a policy without a
+    /// history encoder. Stacked `[batch, frames, d_model]`, oldest first, they are the
+    /// history tokens of [`LelanPolicy::forward_from_tokens`], which with
+    /// [`LelanPolicy::film_features`] gives [`LelanPolicy::forward`]'s output. A robot sees
+    /// each frame first as the current one, so its token can be kept for the tick that uses
+    /// it as history (`lelan_infer::Policy` does).
+    pub fn frame_tokens(
+        &self,
+        prepared: Option<&PreparedEncoders>,
+        frames: Tensor<4>,
+    ) -> Option<Tensor<2>> {
+        let encoder = self.history.as_ref()?;
+        Some(match prepared.and_then(|p| p.history.as_ref()) {
+            Some(efficientnet) => encoder.frame_tokens(frames, |x| efficientnet.forward(x)),
+            None => encoder.frame_tokens(frames, |x| encoder.encoder.forward(x)),
+        })
     }
 
     /// [`LelanPolicy::forward`] for training on a CPU device: the FiLM network runs on the
