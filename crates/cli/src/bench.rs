@@ -598,6 +598,46 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 per_frame(alone.1),
                 rate(alone.0),
             );
+            if let (Some(h), Some(frames)) = (&config.history, &x.history) {
+                // A robot's tick: the history frame's token kept from the tick it was current
+                // (`lelan_infer::Policy` does this), so only the current frame is encoded.
+                let past = frames.clone().narrow(1, 0, 3 * h.context_frames);
+                let current = frames.clone().narrow(1, 3 * h.context_frames, 3);
+                let kept = policy
+                    .frame_tokens(
+                        Some(&prepared),
+                        past.reshape([
+                            batch * h.context_frames,
+                            3,
+                            h.image_size_px,
+                            h.image_size_px,
+                        ]),
+                    )
+                    .map(|t| t.reshape([batch, h.context_frames, config.d_model]));
+                let tick = || {
+                    let new = policy
+                        .frame_tokens(Some(&prepared), current.clone())
+                        .map(|t| t.unsqueeze_dim::<3>(1));
+                    let tokens = kept
+                        .clone()
+                        .zip(new)
+                        .map(|(k, n)| Tensor::cat(vec![k, n], 1));
+                    let film =
+                        policy.film_features(Some(&prepared), x.image.clone(), x.text.clone());
+                    finish(policy.forward_from_tokens(film, tokens).v_mps)
+                };
+                let [full, kept_ms] = interleaved(&args, &device, [&prepared_forward, &tick]);
+                println!(
+                    "{:<18} {:<21} {:>7.2} ms/frame (min {:.2}): a robot's tick, the history \
+                     frame's token kept; interleaved with the whole forward's {:.2} ms ({:.2}x)",
+                    "",
+                    "prepared, token kept",
+                    per_frame(kept_ms.0),
+                    per_frame(kept_ms.1),
+                    per_frame(full.0),
+                    full.0 / kept_ms.0,
+                );
+            }
             for (name, (med, min)) in [
                 ("modules, conv routes", routes),
                 ("modules, stock conv2d", stock),
