@@ -51,6 +51,13 @@ pub struct BenchArgs {
     labels: bool,
 }
 
+impl BenchArgs {
+    /// Whether these arguments time training steps (`--train`).
+    pub fn times_training(&self) -> bool {
+        self.train
+    }
+}
+
 fn train(args: &BenchArgs) -> anyhow::Result<()> {
     use burn::optim::{AdamWConfig, GradientsParams};
     use lelan_model::{pose_objective, smooth_objective};

@@ -130,8 +130,53 @@ fn encode(clip: &std::path::Path, prompt: &str, backend: &str) -> anyhow::Result
     Ok(())
 }
 
+/// The mimalloc setting that keeps freed memory instead of returning it to the kernel.
+const KEEP_FREED_MEMORY: (&str, &str) = ("MIMALLOC_PURGE_DELAY", "-1");
+
+/// Training frees and touches again hundreds of megabytes per step; mimalloc returns freed
+/// pages to the kernel after a delay, and the kernel zero-fills them when they come back
+/// (~1.6 ms per MB on the 2-core VMs). With [`KEEP_FREED_MEMORY`] an `official()` step at batch
+/// 16 went from 6.4 and 6.9 to 8.0 and 8.6 samples/s on the host FiLM path (two back-to-back
+/// pairs of `bench --train`). mimalloc reads its options before `main`, and setting them from
+/// here would need `unsafe`, so `train` and `bench --train` run this binary again with the
+/// variable set, unless the user has set it. `None`: go on in this process.
+fn rerun_keeping_freed_memory(command: &Command) -> Option<ExitCode> {
+    let trains = match command {
+        Command::Train(_) => true,
+        Command::Bench(args) => args.times_training(),
+        _ => false,
+    };
+    let (key, value) = KEEP_FREED_MEMORY;
+    if !trains || std::env::var_os(key).is_some() {
+        return None;
+    }
+    let exe = std::env::current_exe().ok()?;
+    eprintln!(
+        "lelan: training with {key}={value} (mimalloc keeps freed memory; set {key} to choose otherwise)"
+    );
+    match std::process::Command::new(exe)
+        .args(std::env::args_os().skip(1))
+        .env(key, value)
+        .status()
+    {
+        Ok(status) => Some(match status.code() {
+            Some(0) => ExitCode::SUCCESS,
+            Some(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),
+            None => ExitCode::FAILURE,
+        }),
+        Err(e) => {
+            eprintln!("lelan: could not run itself again ({e}); training with mimalloc's defaults");
+            None
+        }
+    }
+}
+
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    if let Some(code) = rerun_keeping_freed_memory(&cli.command) {
+        return code;
+    }
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
