@@ -1,5 +1,8 @@
 //! A robot's control loop around lelan-infer: a camera thread delivers frames, the loop runs
-//! the policy on the newest one at 10 Hz and sends the controller's command.
+//! the policy on the newest one at 10 Hz and sends the controller's command. For a policy with
+//! a history encoder (`lelan_col`) it keeps the last frames as the official node does and
+//! passes the one 10 ticks old; the policy keeps that frame's token from the tick it was
+//! current, so each tick encodes one frame.
 //!
 //! ```sh
 //! cargo run --release -p lelan-infer --example control_loop -- POLICY.safetensors "go to the red chair"
@@ -7,6 +10,7 @@
 //! The camera here is simulated (a moving gradient); replace `grab_frame` and `send` with the
 //! robot's own I/O.
 
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -37,6 +41,9 @@ fn grab_frame(t: usize) -> Frame {
     }
 }
 
+/// How many ticks back the history frame is (the official node's 10-entry buffer at 10 Hz).
+const HISTORY_TICKS: usize = 10;
+
 fn send(v_mps: f64, w_radps: f64) {
     println!("cmd_vel: linear.x = {v_mps:+.3} m/s, angular.z = {w_radps:+.3} rad/s");
 }
@@ -66,16 +73,28 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let start = Instant::now();
     let period = Duration::from_secs_f64(controller.period_s());
+    // The frames of the last ticks, oldest first (only kept for a policy with history).
+    let mut past: VecDeque<Frame> = VecDeque::new();
+    let keeps_history = policy.config().history.is_some();
     for _ in 0..30 {
         let tick = Instant::now();
         let frame = latest.lock().ok().and_then(|mut f| f.take());
         let prediction = match &frame {
             Some(f) => {
                 let image = ImageRef::new(&f.bgr, f.width, f.height, PixelLayout::Bgr8)?;
+                // Until 10 ticks have passed, the oldest frame there is (the official node
+                // starts with its buffer full of the first frame).
+                let history = match past.front() {
+                    Some(p) if keeps_history => {
+                        Some(ImageRef::new(&p.bgr, p.width, p.height, PixelLayout::Bgr8)?)
+                    }
+                    _ if keeps_history => Some(image),
+                    _ => None,
+                };
                 let action = policy.act(
                     &Observation {
                         current: image,
-                        history: None,
+                        history,
                     },
                     &prompt,
                 )?;
@@ -83,6 +102,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             None => None,
         };
+        if let Some(f) = frame.filter(|_| keeps_history) {
+            past.push_back(f);
+            if past.len() > HISTORY_TICKS {
+                past.pop_front();
+            }
+        }
         let command = controller.tick(start.elapsed().as_secs_f64(), prediction.as_ref());
         send(command.v_mps, command.w_radps);
         if let Some(reason) = command.stop {
