@@ -178,7 +178,8 @@ impl Drive {
         })
     }
 
-    /// Decodes the next frame and calls `act(current, history)` (history unless `blind`).
+    /// Decodes the next frame and calls `act(current, history)` (history only if
+    /// `with_history`).
     fn step(
         &self,
         with_history: bool,
@@ -191,9 +192,13 @@ impl Drive {
         };
         let mut decoded = self.decoded.borrow_mut();
         decoded.push(rgb.to_rgb8());
-        let current = &decoded[t];
-        let past = &decoded[t.saturating_sub(HISTORY_TICKS)];
-        act(current, with_history.then_some(past));
+        let (current, past) = Self::frames(t);
+        act(&decoded[current], with_history.then_some(&decoded[past]));
+    }
+
+    /// Where the current and the history frame of call `t` are in `decoded`.
+    fn frames(t: usize) -> (usize, usize) {
+        (t, t.saturating_sub(HISTORY_TICKS))
     }
 }
 
@@ -275,13 +280,9 @@ fn act(args: &BenchArgs) -> anyhow::Result<()> {
                 fresh.0 / kept.0
             );
             // The two paths on the same tick: the kept token against a fresh batch of two.
-            let same = |p: &Policy| {
-                let frames = [
-                    drives[0].decoded.borrow()[calls - 1].clone(),
-                    drives[0].decoded.borrow()[calls - 1 - HISTORY_TICKS.min(calls - 1)].clone(),
-                ];
-                p.act_rgb(&frames[0], Some(&frames[1]), prompt)
-            };
+            let decoded = drives[0].decoded.borrow();
+            let (current, past) = Drive::frames(calls - 1);
+            let same = |p: &Policy| p.act_rgb(&decoded[current], Some(&decoded[past]), prompt);
             let (a, b) = (same(&policy)?, same(&uncached)?);
             let gap = a
                 .v_mps

@@ -146,9 +146,7 @@ impl HistoryEncoder {
             .reshape([self.frames, batch, d_model])
             .swap_dims(0, 1)
     }
-}
 
-impl HistoryEncoder {
     /// The token of each frame on its own: `[n, 3, s, s]` → `[n, d_model]`, with `encode`
     /// as in [`HistoryEncoder::forward_with`]. Every frame is encoded independently (the
     /// encoder's GroupNorms normalise each frame alone), so a frame's token can be kept and
@@ -159,6 +157,19 @@ impl HistoryEncoder {
         encode: impl FnOnce(Tensor<4>) -> Tensor<2>,
     ) -> Tensor<2> {
         self.projection.forward(encode(frames))
+    }
+}
+
+/// `encoder`'s EfficientNet on `frames` `[n, 3, s, s]` → `[n, features]`: the prepared one
+/// when `prepared` has it, else the module.
+fn efficientnet(
+    encoder: &HistoryEncoder,
+    prepared: Option<&PreparedEncoders>,
+    frames: Tensor<4>,
+) -> Tensor<2> {
+    match prepared.and_then(|p| p.history.as_ref()) {
+        Some(efficientnet) => efficientnet.forward(frames),
+        None => encoder.encoder.forward(frames),
     }
 }
 
@@ -222,10 +233,7 @@ impl LelanPolicy {
         let film_features = self.film_features(prepared, input.image, input.text);
         let tokens = match (&self.history, input.history) {
             (Some(encoder), Some(frames)) => {
-                Some(match prepared.and_then(|p| p.history.as_ref()) {
-                    Some(efficientnet) => encoder.forward_with(frames, |x| efficientnet.forward(x)),
-                    None => encoder.forward(frames),
-                })
+                Some(encoder.forward_with(frames, |x| efficientnet(encoder, prepared, x)))
             }
             _ => None,
         };
@@ -259,10 +267,7 @@ impl LelanPolicy {
         frames: Tensor<4>,
     ) -> Option<Tensor<2>> {
         let encoder = self.history.as_ref()?;
-        Some(match prepared.and_then(|p| p.history.as_ref()) {
-            Some(efficientnet) => encoder.frame_tokens(frames, |x| efficientnet.forward(x)),
-            None => encoder.frame_tokens(frames, |x| encoder.encoder.forward(x)),
-        })
+        Some(encoder.frame_tokens(frames, |x| efficientnet(encoder, prepared, x)))
     }
 
     /// [`LelanPolicy::forward`] for training on a CPU device: the FiLM network runs on the
