@@ -4,7 +4,9 @@
 use burn::tensor::Tensor;
 use image::{ImageBuffer, Rgb};
 use lelan_infer::image::{normalised_tensor, resize_square};
-use lelan_infer::{HistoryCacheStats, ImageRef, InferError, Observation, PixelLayout, Policy};
+use lelan_infer::{
+    HistoryCacheStats, ImageRef, InferError, Observation, PixelLayout, Policy, PrepareOptions,
+};
 use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
 use lelan_model::weights::{
     HostTensor, formula::formula_weights, save_native, save_native_bundle, to_bytes, write_atomic,
@@ -78,20 +80,26 @@ fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
     // straight can be a hundredth of z (measured over 15 random inits: max |x| 0.03–0.4 m
     // against max |z| ≈ 2 m). Its own norm is then no scale for rounding: its absolute error
     // stayed at 2e-8–4e-7 m, while ‖Δx‖/‖x‖ reached 1.6e-5 once in CI.
-    let prepared = Policy::load(&path, None, &device)
-        .expect("load")
-        .prepare_for_cpu()
-        .expect("prepares");
-    assert!(prepared.is_prepared_for_cpu() && !policy.is_prepared_for_cpu());
-    let fast = prepared.act_rgb(&rgb, None, prompt).expect("act");
-    let points = |a: &lelan_infer::Action| [a.x_m.clone(), a.z_m.clone()].concat();
-    for (name, a, b) in [
-        ("v", fast.v_mps.clone(), action.v_mps.clone()),
-        ("ω", fast.w_radps.clone(), action.w_radps.clone()),
-        ("(x, z)", points(&fast), points(&action)),
-    ] {
-        let e = relative(&a, &b);
-        assert!(e < 1e-5, "prepared path {name}: relative error {e:e}");
+    // The same for the opt-in Winograd residual convolutions.
+    for options in [PrepareOptions::default(), PrepareOptions { winograd: true }] {
+        let prepared = Policy::load(&path, None, &device)
+            .expect("load")
+            .prepare_for_cpu_with(options)
+            .expect("prepares");
+        assert!(prepared.is_prepared_for_cpu() && !policy.is_prepared_for_cpu());
+        let fast = prepared.act_rgb(&rgb, None, prompt).expect("act");
+        let points = |a: &lelan_infer::Action| [a.x_m.clone(), a.z_m.clone()].concat();
+        for (name, a, b) in [
+            ("v", fast.v_mps.clone(), action.v_mps.clone()),
+            ("ω", fast.w_radps.clone(), action.w_radps.clone()),
+            ("(x, z)", points(&fast), points(&action)),
+        ] {
+            let e = relative(&a, &b);
+            assert!(
+                e < 1e-5,
+                "prepared path {options:?} {name}: relative error {e:e}"
+            );
+        }
     }
 
     // The same picture as BGR bytes, declared as BGR: the same action.

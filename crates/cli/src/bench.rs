@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use burn::tensor::{Device, Tensor};
 use lelan_model::flops::forward_flops;
+use lelan_model::vision::PrepareOptions;
 use lelan_model::{LelanConfig, LelanPolicy, PolicyInput};
 
 /// Arguments of `lelan bench`.
@@ -572,6 +573,9 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         let device = crate::backend::device(backend)?;
         let policy = config.init(&device);
         let prepared = policy.prepare().map_err(anyhow::Error::msg)?;
+        let winograd = policy
+            .prepare_with(PrepareOptions { winograd: true })
+            .map_err(anyhow::Error::msg)?;
         for &batch in &args.batch {
             let x = input(&config, batch, &device);
             let prepared_forward = || finish(policy.forward_prepared(&prepared, x.clone()).v_mps);
@@ -606,6 +610,23 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 per_frame(alone.1),
                 rate(alone.0),
             );
+            // The opt-in Winograd residual convolutions (PrepareOptions), alone and against
+            // the default path in the same rounds.
+            let winograd_forward = || finish(policy.forward_prepared(&winograd, x.clone()).v_mps);
+            let fast = median_ms(args.runs, args.warmup, &device, winograd_forward);
+            let [rows, wino] = interleaved(&args, &device, [&prepared_forward, &winograd_forward]);
+            println!(
+                "{:<18} {:<21} {:>7.2} ms/frame (min {:.2}), {:>6.1} GFLOP/s alone; interleaved \
+                 {:.2} against the default's {:.2} ({:.2}x)",
+                "",
+                "prepared + Winograd",
+                per_frame(fast.0),
+                per_frame(fast.1),
+                rate(fast.0),
+                per_frame(wino.0),
+                per_frame(rows.0),
+                rows.0 / wino.0,
+            );
             if let (Some(h), Some(frames)) = (&config.history, &x.history) {
                 // A robot's tick: the history frame's token kept from the tick it was current
                 // (`lelan_infer::Policy` does this), so only the current frame is encoded.
@@ -622,28 +643,36 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                         ]),
                     )
                     .map(|t| t.reshape([batch, h.context_frames, config.d_model]));
-                let tick = || {
+                // Winograd touches only the FiLM network: both share the history encoder.
+                let tick = |encoders: &lelan_model::PreparedEncoders| {
                     let new = policy
-                        .frame_tokens(Some(&prepared), current.clone())
+                        .frame_tokens(Some(encoders), current.clone())
                         .map(|t| t.unsqueeze_dim::<3>(1));
                     let tokens = kept
                         .clone()
                         .zip(new)
                         .map(|(k, n)| Tensor::cat(vec![k, n], 1));
                     let film =
-                        policy.film_features(Some(&prepared), x.image.clone(), x.text.clone());
+                        policy.film_features(Some(encoders), x.image.clone(), x.text.clone());
                     finish(policy.forward_from_tokens(film, tokens).v_mps)
                 };
-                let [full, kept_ms] = interleaved(&args, &device, [&prepared_forward, &tick]);
+                let [full, kept_ms, kept_winograd] = interleaved(
+                    &args,
+                    &device,
+                    [&prepared_forward, &|| tick(&prepared), &|| tick(&winograd)],
+                );
                 println!(
                     "{:<18} {:<21} {:>7.2} ms/frame (min {:.2}): a robot's tick, the history \
-                     frame's token kept; interleaved with the whole forward's {:.2} ms ({:.2}x)",
+                     frame's token kept; interleaved with the whole forward's {:.2} ms ({:.2}x); \
+                     with Winograd {:.2} ms (min {:.2})",
                     "",
                     "prepared, token kept",
                     per_frame(kept_ms.0),
                     per_frame(kept_ms.1),
                     per_frame(full.0),
                     full.0 / kept_ms.0,
+                    per_frame(kept_winograd.0),
+                    per_frame(kept_winograd.1),
                 );
             }
             for (name, (med, min)) in [

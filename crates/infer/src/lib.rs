@@ -32,4 +32,5 @@ pub use controller::{
 pub use error::InferError;
 pub use frame_tokens::HistoryCacheStats;
 pub use image::{ImageRef, PixelLayout};
+pub use lelan_model::vision::PrepareOptions;
 pub use policy::{Action, Observation, Policy};

@@ -8,6 +8,7 @@ use image::{ImageBuffer, Rgb};
 use lelan_model::text::{
     ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
 };
+use lelan_model::vision::PrepareOptions;
 use lelan_model::weights::{
     Naming, apply, is_pth, native_config, native_text, read_file, read_pth,
 };
@@ -211,10 +212,17 @@ impl Policy {
     /// out once, one matrix product per dense convolution, GroupNorm/activations/FiLM fused;
     /// same outputs within 1e-5 relative). For CPU devices (flex, ndarray) only: their
     /// activations live on the host between layers.
-    pub fn prepare_for_cpu(mut self) -> Result<Self, InferError> {
+    pub fn prepare_for_cpu(self) -> Result<Self, InferError> {
+        self.prepare_for_cpu_with(PrepareOptions::default())
+    }
+
+    /// [`Policy::prepare_for_cpu`] with `options`: `PrepareOptions { winograd: true }` runs
+    /// the FiLM residual convolutions by Winograd F(2×2, 3×3), faster but outside the parity
+    /// fixtures' tolerance on one of them ([`PrepareOptions`]).
+    pub fn prepare_for_cpu_with(mut self, options: PrepareOptions) -> Result<Self, InferError> {
         let prepared = self
             .network
-            .prepare()
+            .prepare_with(options)
             .map_err(|reason| InferError::Prepare { reason })?;
         self.prepared = Some(prepared);
         // Tokens of the other path differ in rounding: start afresh.

@@ -10,7 +10,8 @@ use crate::head::{VelocityHead, VelocityHeadConfig};
 use crate::kinematics::{CameraTrajectory, integrate};
 use crate::transformer::{EncoderLayer, EncoderLayerConfig, sinusoidal_positions};
 use crate::vision::{
-    EfficientNet, FilmGradients, FilmNetwork, FilmTape, PreparedEfficientNet, PreparedFilm,
+    EfficientNet, FilmGradients, FilmNetwork, FilmTape, PrepareOptions, PreparedEfficientNet,
+    PreparedFilm,
 };
 
 /// What the policy sees at one instant.
@@ -184,8 +185,13 @@ impl LelanPolicy {
     /// ([`crate::vision::PreparedFilm`], [`crate::vision::PreparedEfficientNet`]); errors name
     /// a layer that cannot be prepared.
     pub fn prepare(&self) -> Result<PreparedEncoders, String> {
+        self.prepare_with(PrepareOptions::default())
+    }
+
+    /// [`LelanPolicy::prepare`] with `options` for the FiLM network (opt-in Winograd).
+    pub fn prepare_with(&self, options: PrepareOptions) -> Result<PreparedEncoders, String> {
         Ok(PreparedEncoders {
-            film: self.film.prepare()?,
+            film: self.film.prepare_with(options)?,
             history: self
                 .history
                 .as_ref()

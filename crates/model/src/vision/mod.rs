@@ -9,6 +9,7 @@ mod group_norm;
 mod lowering;
 mod prepared;
 mod prepared_efficientnet;
+mod winograd;
 
 pub use conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
 pub use efficientnet::{EfficientNet, EfficientNetConfig, MbConv, MbConvConfig, SamePadding};
@@ -20,7 +21,8 @@ pub use lowering::{
     conv2d_taps, force_stock_conv, route,
 };
 pub use prepared::{
-    FilmProfile, PreparedConv, PreparedFilm, PreparedNorm, Scratch, StageTimes, channel_major,
-    channels_last, im2row,
+    FilmProfile, PrepareOptions, PreparedConv, PreparedFilm, PreparedNorm, Scratch, StageTimes,
+    channel_major, channels_last, im2row,
 };
 pub use prepared_efficientnet::PreparedEfficientNet;
+pub use winograd::WinogradConv;

@@ -37,6 +37,7 @@ use std::time::Instant;
 use super::conv_block::ConvReluNorm;
 use super::film::FilmNetwork;
 use super::group_norm::GroupNorm;
+use super::winograd::WinogradConv;
 
 /// A convolution with its OIHW weight held as the `[c_in·k², c_out]` matrix (rows ordered
 /// `(c, i, j)`, PyTorch's) on the device.
@@ -67,13 +68,57 @@ struct PreparedBlock {
     norm: PreparedNorm,
 }
 
+/// How [`FilmNetwork::prepare_with`] computes the convolutions.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PrepareOptions {
+    /// The residual blocks' 3×3 stride-1 convolutions by Winograd F(2×2, 3×3)
+    /// ([`WinogradConv`]): 2.25× fewer multiply-adds, `official()` about 3 ms faster per
+    /// frame (README "Speed"). Off by default: it rounds differently, and on the `lelan`
+    /// parity fixture the FiLM features land 1.8e-4 from the float64 reference, over the
+    /// fixtures' 1e-4 (the row-matrix path: 9.0e-5).
+    pub winograd: bool,
+}
+
+/// The residual block's 3×3 convolution: through the row matrix, or by Winograd when asked
+/// for and the convolution is 3×3 stride 1 with even padding (the official network's).
+#[derive(Debug)]
+enum SpatialConv {
+    Rows(PreparedConv),
+    Winograd(WinogradConv),
+}
+
+impl SpatialConv {
+    fn new(conv: &Conv2d, options: PrepareOptions) -> Result<Self, String> {
+        if options.winograd
+            && let Ok(w) = WinogradConv::new(conv)
+        {
+            return Ok(Self::Winograd(w));
+        }
+        PreparedConv::new(conv).map(Self::Rows)
+    }
+
+    fn bias(&self) -> &[f32] {
+        match self {
+            Self::Rows(r) => r.bias(),
+            Self::Winograd(w) => w.bias(),
+        }
+    }
+
+    fn forward_with(&self, x: &[f32], hw: [usize; 2], pass: &mut Pass) -> (TensorData, [usize; 2]) {
+        match self {
+            Self::Rows(r) => r.forward_with(x, hw, 1, pass),
+            Self::Winograd(w) => w.forward_with(x, hw, pass),
+        }
+    }
+}
+
 #[derive(Debug)]
 struct PreparedResidual {
     /// The 1×1 conv's weight rows for the features only (`[C, C]`).
     conv1: PreparedConv,
     /// Its weights of `coord_x` and `coord_y`, per output channel.
     conv1_coords: [Vec<f32>; 2],
-    conv2: PreparedConv,
+    conv2: SpatialConv,
     norm2: PreparedNorm,
     /// The 1×1 conv's bias plus its coordinate terms `[h·w, C]`, for the last map size.
     bias_map: Mutex<Option<([usize; 2], Vec<f32>)>>,
@@ -192,6 +237,11 @@ impl Pass<'_> {
     }
     pub(super) fn matmul(&mut self) {
         self.times.matmul_s += self.lap();
+    }
+
+    /// The buffers kept between calls.
+    pub(super) fn scratch(&self) -> &Scratch {
+        self.scratch
     }
 
     /// The times so far.
@@ -588,7 +638,10 @@ impl PreparedBlock {
 }
 
 impl PreparedResidual {
-    fn new(block: &super::film::FilmResidualBlock) -> Result<Self, String> {
+    fn new(
+        block: &super::film::FilmResidualBlock,
+        options: PrepareOptions,
+    ) -> Result<Self, String> {
         let [c, c2, _, _] = block.conv1.weight.val().dims();
         if c2 != c + 2 {
             return Err(format!(
@@ -606,7 +659,7 @@ impl PreparedResidual {
         Ok(Self {
             conv1: PreparedConv::from_matrix(features, bias, [c, c, 1, 1], [0, 0], &device),
             conv1_coords: [coords(c), coords(c + 1)],
-            conv2: PreparedConv::new(&block.conv2)?,
+            conv2: SpatialConv::new(&block.conv2, options)?,
             norm2: PreparedNorm::new(&block.norm2)?,
             bias_map: Mutex::new(None),
             device,
@@ -659,11 +712,11 @@ impl PreparedResidual {
         drop(cached);
         let identity = values(&identity);
         pass.fused();
-        let (mut y, _) = self.conv2.forward_with(identity, hw, 1, pass);
+        let (mut y, _) = self.conv2.forward_with(identity, hw, pass);
         let y_values = values_mut(&mut y);
         let (mean, scale) = self
             .norm2
-            .add_bias_and_stats(y_values, &self.conv2.bias, false);
+            .add_bias_and_stats(y_values, self.conv2.bias(), false);
         // relu(((y − μ)·γ/σ + β)·scale + shift) + identity, per channel a·(y − μ) + b.
         let [film_scale, film_shift] = film;
         let a: Vec<f32> = (0..c).map(|o| scale[o] * film_scale[o]).collect();
@@ -689,6 +742,11 @@ impl FilmNetwork {
     /// This network with its weights prepared for fast inference on a CPU device (module
     /// docs); errors name a layer that cannot be prepared.
     pub fn prepare(&self) -> Result<PreparedFilm, String> {
+        self.prepare_with(PrepareOptions::default())
+    }
+
+    /// [`FilmNetwork::prepare`] with `options`.
+    pub fn prepare_with(&self, options: PrepareOptions) -> Result<PreparedFilm, String> {
         let blocks = |bs: &[ConvReluNorm]| -> Result<Vec<PreparedBlock>, String> {
             bs.iter().map(PreparedBlock::new).collect()
         };
@@ -699,7 +757,7 @@ impl FilmNetwork {
             residual: self
                 .residual
                 .iter()
-                .map(PreparedResidual::new)
+                .map(|b| PreparedResidual::new(b, options))
                 .collect::<Result<_, _>>()?,
             deep: blocks(&self.deep)?,
             device: self.generator.weight.val().device(),
@@ -948,6 +1006,23 @@ pub(super) mod tests {
         let ours = ours.into_data().try_into_vec_as::<f32>().expect("f32");
         let e = relative(&ours, &stock);
         assert!(e < 1e-5, "relative error {e:e}");
+        // Winograd residual convolutions (the residual maps are 5×5: odd, with edge tiles).
+        let winograd = network
+            .prepare_with(PrepareOptions { winograd: true })
+            .expect("prepares");
+        assert!(
+            winograd
+                .residual
+                .iter()
+                .all(|b| matches!(b.conv2, SpatialConv::Winograd(_)))
+        );
+        let fast = host(
+            winograd
+                .forward(image.clone(), text.clone())
+                .flatten::<1>(0, 1),
+        );
+        let e = relative(&fast.expect("f32"), &stock);
+        assert!(e < 1e-5, "Winograd: relative error {e:e}");
         // Kept buffers: a second call gives the same bits, another image size its own result.
         let again = prepared.forward(image.clone(), text.clone());
         assert_eq!(
