@@ -36,6 +36,11 @@ pub struct ActArgs {
     /// Backend to run on.
     #[arg(long, default_value = "flex")]
     pub backend: String,
+    /// On a CPU backend, run the FiLM residual convolutions by Winograd F(2×2, 3×3): ~1.08×
+    /// faster for `official()`, rounding differently (one parity fixture lands at 1.8e-4
+    /// instead of 9e-5; README "Speed").
+    #[arg(long)]
+    pub winograd: bool,
 }
 
 /// Projects a floor point `(x right, z forward)` metres into a pinhole image.
@@ -59,7 +64,11 @@ pub fn project_floor(
 
 /// Runs the command.
 pub fn run(args: ActArgs) -> anyhow::Result<()> {
-    let policy = crate::backend::load_policy(&args.weights, args.clip.as_deref(), &args.backend)?;
+    let options = lelan_infer::PrepareOptions {
+        winograd: args.winograd,
+    };
+    let policy =
+        crate::backend::load_policy(&args.weights, args.clip.as_deref(), &args.backend, options)?;
     let current = read_image(&args.image)?;
     let history = args.history.as_deref().map(read_image).transpose()?;
     let action = policy.act_rgb(&current, history.as_ref(), &args.prompt)?;

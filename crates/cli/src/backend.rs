@@ -39,19 +39,20 @@ pub fn is_cpu(name: &str) -> bool {
 }
 
 /// Loads a policy file for a backend by name: on a CPU backend with its FiLM network and
-/// history encoder prepared for the host (same outputs within 1e-5, 1.5–1.9× faster; README
-/// "Speed").
+/// history encoder prepared for the host with `options` (same outputs within 1e-5, 1.5–1.9×
+/// faster; README "Speed").
 pub fn load_policy(
     weights: &std::path::Path,
     clip: Option<&std::path::Path>,
     backend: &str,
+    options: lelan_infer::PrepareOptions,
 ) -> anyhow::Result<lelan_infer::Policy> {
     use anyhow::Context;
     let device = device(backend)?;
     let policy = lelan_infer::Policy::load(weights, clip, &device)
         .with_context(|| format!("loading {}", weights.display()))?;
     Ok(if is_cpu(backend) {
-        policy.prepare_for_cpu()?
+        policy.prepare_for_cpu_with(options)?
     } else {
         policy
     })

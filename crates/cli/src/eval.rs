@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use image::RgbImage;
-use lelan_infer::{Controller as RateController, ControllerConfig, Policy};
+use lelan_infer::{Controller as RateController, ControllerConfig, Policy, PrepareOptions};
 use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead};
 use lelan_sim::episode::{
     Controller, EpisodeKind, EpisodeResult, EpisodeSpec, Observation, run_episode,
@@ -35,7 +35,17 @@ pub struct PolicyDriver {
 impl PolicyDriver {
     /// Loads `weights` (native bundle, or official with `clip`).
     pub fn load(weights: &Path, clip: Option<&Path>, backend: &str) -> anyhow::Result<Self> {
-        let policy = crate::backend::load_policy(weights, clip, backend)?;
+        Self::load_with(weights, clip, backend, PrepareOptions::default())
+    }
+
+    /// [`PolicyDriver::load`], prepared for a CPU backend with `options`.
+    pub fn load_with(
+        weights: &Path,
+        clip: Option<&Path>,
+        backend: &str,
+        options: PrepareOptions,
+    ) -> anyhow::Result<Self> {
+        let policy = crate::backend::load_policy(weights, clip, backend, options)?;
         Ok(Self {
             policy,
             control: RateController::new(ControllerConfig::default()),
@@ -125,6 +135,10 @@ pub struct EvalArgs {
     /// Backend for the policies.
     #[arg(long, default_value = "flex")]
     pub backend: String,
+    /// On a CPU backend, run the FiLM residual convolutions by Winograd F(2×2, 3×3) (faster,
+    /// rounding differently; README "Speed").
+    #[arg(long)]
+    pub winograd: bool,
 }
 
 /// One method's results in the paper's layout.
@@ -258,7 +272,14 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     for w in &a.weights {
         drivers.push((
             w.display().to_string(),
-            PolicyDriver::load(w, a.clip.as_deref(), &a.backend)?,
+            PolicyDriver::load_with(
+                w,
+                a.clip.as_deref(),
+                &a.backend,
+                PrepareOptions {
+                    winograd: a.winograd,
+                },
+            )?,
         ));
     }
     let size = a
