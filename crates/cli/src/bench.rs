@@ -831,10 +831,45 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
                 rate(gemm),
                 gemm / prep,
             );
+            if let Ok(winograd) = lelan_model::vision::WinogradConv::new(&conv) {
+                let (wino, _) = median_ms(args.runs, args.warmup, &device, || {
+                    let _ = winograd.forward(&hwc, [*side, *side], &buffers);
+                });
+                // Its own products: 16 of [tiles, C_in] × [C_in, C_out] in one batched call.
+                let tiles = so.div_ceil(2).pow(2);
+                let random3 = |shape: [usize; 3]| {
+                    Tensor::<3>::random(
+                        shape,
+                        burn::tensor::Distribution::Normal(0.0, 1.0),
+                        &device,
+                    )
+                };
+                let (v, u) = (random3([16, tiles, *ci]), random3([16, *ci, *co]));
+                let (batched, _) = median_ms(args.runs, args.warmup, &device, || {
+                    finish(v.clone().matmul(u.clone()))
+                });
+                let products = (16 * tiles * ci * co) as f64;
+                println!(
+                    "{:<30} {:>7.1} {:>7} {:>9} {:>9} {:>6} {wino:>9.3} {:>6.2} {batched:>8.3} {:>7.1} {:>7.1} {:>6.2}",
+                    "  the same by Winograd (opt-in)",
+                    products / 1e6,
+                    "F(2,3)",
+                    "",
+                    "",
+                    "",
+                    stock / wino,
+                    rate(wino),
+                    2.0 * products / (batched * 1e6),
+                    batched / wino,
+                );
+            }
         }
     }
     println!(
         "routes: the modules' conv routes (conv2d_lowered); prep: PreparedConv (channels-last rows × weight, no bias); ratio = stock / that (above 1: faster than stock); share = gemm / prep (1 = the layer runs at the gemm's own rate on its W × cols shape)"
+    );
+    println!(
+        "Winograd rows: MMAC = its products' multiply-adds, prep GF = the direct convolution's FLOPs over its time (the rate it stands for), gemm = its 16 batched products [tiles, C_in] × [C_in, C_out] alone, at their own GFLOP/s; share = their time / the layer's"
     );
     Ok(())
 }

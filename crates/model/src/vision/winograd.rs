@@ -29,7 +29,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::prepared::{Pass, host, padding, values, values_mut};
+use super::prepared::{Pass, Scratch, host, padding, values, values_mut};
 
 /// Elements of a transformed tile.
 const TILE: usize = 16;
@@ -101,8 +101,18 @@ impl WinogradConv {
         self.weight.device()
     }
 
-    /// `x`: `[h·w, c_in]` (channels last) → `[h_o·w_o, c_out]` without the bias, with
-    /// `(h_o, w_o)`; the transformed input buffer is kept in `pass`'s scratch.
+    /// `x`: `[h·w, c_in]` (channels last) → `[h_o·w_o, c_out]` without the bias (host data),
+    /// with `(h_o, w_o)`; `buffers` keeps the transformed input for the next call.
+    pub fn forward(
+        &self,
+        x: &[f32],
+        hw: [usize; 2],
+        buffers: &Scratch,
+    ) -> (TensorData, [usize; 2]) {
+        self.forward_with(x, hw, &mut Pass::new(buffers))
+    }
+
+    /// [`WinogradConv::forward`] within a forward pass.
     pub(super) fn forward_with(
         &self,
         x: &[f32],
@@ -321,7 +331,7 @@ fn transform_output(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vision::prepared::{Pass, Scratch, channel_major, channels_last};
+    use crate::vision::prepared::{channel_major, channels_last};
     use burn::nn::PaddingConfig2d;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::Distribution;
@@ -347,8 +357,7 @@ mod tests {
             let reference = direct_f64(&chw, &g, [c_in, c_out, h, w], p);
             let wino = WinogradConv::new(&conv).expect("3×3 stride 1");
             let scratch = Scratch::default();
-            let mut pass = Pass::new(&scratch);
-            let (y, [ho, wo]) = wino.forward_with(&channels_last(&chw, c_in), [h, w], &mut pass);
+            let (y, [ho, wo]) = wino.forward(&channels_last(&chw, c_in), [h, w], &scratch);
             assert_eq!([ho, wo], [h + 2 * p - 2, w + 2 * p - 2]);
             let ours = channel_major(values(&y), c_out);
             let e = relative(&ours, &reference);
@@ -357,7 +366,7 @@ mod tests {
                 "{c_in}→{c_out} p{p} {h}×{w}: relative error {e:e}"
             );
             // A second call reuses the kept buffer and gives the same bits.
-            let (again, _) = wino.forward_with(&channels_last(&chw, c_in), [h, w], &mut pass);
+            let (again, _) = wino.forward(&channels_last(&chw, c_in), [h, w], &scratch);
             assert_eq!(values(&again), values(&y));
         }
     }
