@@ -286,6 +286,25 @@ pub(super) fn values_mut(data: &mut TensorData) -> &mut [f32] {
 /// same order on every run whatever the threads do.
 pub(super) const ROWS_PER_TASK: usize = 64;
 
+/// `Ok` for a dense (one group), undilated convolution, else an error naming what it is.
+pub(super) fn dense_undilated(conv: &Conv2d) -> Result<(), String> {
+    if conv.dilation != [1, 1] || conv.groups != 1 {
+        return Err(format!(
+            "dilation {:?}, groups {}: only dense undilated convolutions",
+            conv.dilation, conv.groups
+        ));
+    }
+    Ok(())
+}
+
+/// A convolution's bias on the host, zeros when it has none.
+pub(super) fn bias_or_zeros(conv: &Conv2d) -> Result<Vec<f32>, String> {
+    match &conv.bias {
+        Some(b) => host(b.val()),
+        None => Ok(vec![0.0; conv.weight.val().dims()[0]]),
+    }
+}
+
 /// A convolution's zero padding `[before, after]`, equal on both axes.
 pub(super) fn padding(conv: &Conv2d) -> Result<[usize; 2], String> {
     match conv.padding {
@@ -320,16 +339,8 @@ impl PreparedConv {
                 conv.stride
             ));
         }
-        if conv.dilation != [1, 1] || conv.groups != 1 {
-            return Err(format!(
-                "dilation {:?}, groups {}: only dense undilated convolutions",
-                conv.dilation, conv.groups
-            ));
-        }
-        let bias = match &conv.bias {
-            Some(b) => host(b.val())?,
-            None => vec![0.0; c_out],
-        };
+        dense_undilated(conv)?;
+        let bias = bias_or_zeros(conv)?;
         // OIHW → (c, i, j) × O, materialised once. The reduction keeps PyTorch's order over
         // (c, i, j): with taps first, (i, j, c), the official fixture's features drift 2.5e-4
         // from the float64 reference instead of 9e-5 (its 3×3 sums cancel ~35×).

@@ -29,7 +29,9 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::prepared::{Pass, Scratch, host, padding, values, values_mut};
+use super::prepared::{
+    Pass, Scratch, bias_or_zeros, dense_undilated, host, padding, values, values_mut,
+};
 
 /// Elements of a transformed tile.
 const TILE: usize = 16;
@@ -57,12 +59,7 @@ impl WinogradConv {
                 conv.stride
             ));
         }
-        if conv.dilation != [1, 1] || conv.groups != 1 {
-            return Err(format!(
-                "dilation {:?}, groups {}: only dense undilated convolutions",
-                conv.dilation, conv.groups
-            ));
-        }
+        dense_undilated(conv)?;
         let [before, after] = padding(conv)?;
         if before != after {
             return Err(format!(
@@ -70,10 +67,7 @@ impl WinogradConv {
             ));
         }
         let g = host(conv.weight.val())?;
-        let bias = match &conv.bias {
-            Some(b) => host(b.val())?,
-            None => vec![0.0; c_out],
-        };
+        let bias = bias_or_zeros(conv)?;
         Ok(Self {
             weight: Tensor::<3>::from_data(
                 TensorData::new(transform_weights(&g, c_in, c_out), [TILE, c_in, c_out]),
