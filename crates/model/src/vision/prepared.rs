@@ -33,6 +33,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 use std::sync::Mutex;
 use std::time::Instant;
+use wide::f32x4;
 
 use super::conv_block::ConvReluNorm;
 use super::film::FilmNetwork;
@@ -609,10 +610,37 @@ pub(super) fn im2row_into(
     );
 }
 
-/// `taps` `[KK, c]` → `row` `[c, KK]`, with the tap count known to the compiler.
+/// `taps` `[KK, c]` → `row` `[c, KK]`, with the tap count known to the compiler: four
+/// channels at a time as 4×4 register transposes (`wide`, SSE on x86-64; 292 → 212 ns per
+/// position for 128 channels and 9 taps), the channels and taps left over one by one. Only
+/// moves values, so the rows are bit for bit those of a plain loop.
 fn transpose_taps<const KK: usize>(taps: &[f32], row: &mut [f32], c: usize) {
-    for (ch, out) in row.chunks_exact_mut(KK).enumerate() {
-        let out: &mut [f32; KK] = out.try_into().expect("chunks of KK");
+    let blocks = c / 4;
+    let (head, tail) = row.split_at_mut(blocks * 4 * KK);
+    for (b, out) in head.chunks_exact_mut(4 * KK).enumerate() {
+        let ch = 4 * b;
+        let lanes =
+            |t: usize| -> [f32; 4] { taps[t * c + ch..][..4].try_into().expect("four channels") };
+        let full = KK / 4 * 4;
+        for t0 in (0..full).step_by(4) {
+            let columns = f32x4::transpose([
+                f32x4::from(lanes(t0)),
+                f32x4::from(lanes(t0 + 1)),
+                f32x4::from(lanes(t0 + 2)),
+                f32x4::from(lanes(t0 + 3)),
+            ]);
+            for (q, column) in columns.iter().enumerate() {
+                out[q * KK + t0..][..4].copy_from_slice(&column.to_array());
+            }
+        }
+        for t in full..KK {
+            for (q, v) in lanes(t).into_iter().enumerate() {
+                out[q * KK + t] = v;
+            }
+        }
+    }
+    for (i, out) in tail.chunks_exact_mut(KK).enumerate() {
+        let ch = blocks * 4 + i;
         for (t, o) in out.iter_mut().enumerate() {
             *o = taps[t * c + ch];
         }
@@ -921,6 +949,9 @@ pub(super) mod tests {
             ([3, 8, 11], 3, 2, 0),
             ([5, 6, 6], 1, 1, 0),
             ([2, 5, 4], 3, 3, 1),
+            // Four-channel blocks and a left-over channel, with 9 and 25 taps.
+            ([9, 7, 6], 3, 1, 1),
+            ([13, 9, 8], 5, 2, 2),
         ] {
             let x = Tensor::<4>::random([1, c, h, w], Distribution::Normal(0.0, 1.0), &device);
             let host_x = x.clone().into_data().try_into_vec_as::<f32>().expect("f32");
