@@ -32,8 +32,8 @@ use super::conv_block::ConvReluNorm;
 use super::film::{FilmNetwork, FilmResidualBlock, coordinate_maps};
 use super::group_norm::GroupNorm;
 use super::prepared::{
-    ROWS_PER_TASK, Scratch, add_bias_and_group_sums, add_group_squared_deviations, channels_last,
-    host, im2row_into, padding,
+    ROWS_PER_TASK, Scratch, add_bias_and_group_sums, add_group_squared_deviations, bias_or_zeros,
+    channels_last, host, im2row_into, padding,
 };
 
 /// f32 values on the host held in a `TensorData`, so they move to and from flex tensors without
@@ -252,13 +252,6 @@ fn column_sums(v: &[f32], c: usize) -> Vec<f32> {
         })
         .collect();
     task_totals(&partial)
-}
-
-fn bias_of(conv: &Conv2d) -> Result<Vec<f32>, String> {
-    match &conv.bias {
-        Some(b) => host(b.val().inner()),
-        None => Ok(vec![0.0; conv.weight.val().dims()[0]]),
-    }
 }
 
 fn matrix(data: impl Into<Buf>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
@@ -591,7 +584,7 @@ fn block_forward(
 ) -> Result<(Maps, BlockTape), String> {
     let (mut y, conv) = conv_forward(&block.conv, x, device)?;
     let g = conv.geometry;
-    let bias = bias_of(&block.conv)?;
+    let bias = bias_or_zeros(&block.conv)?;
     let norm = bias_and_group_stats(&mut y, &bias, true, x.batch, &block.norm);
     let gamma = host(block.norm.gamma.val().inner())?;
     let beta = host(block.norm.beta.val().inner())?;
@@ -660,7 +653,7 @@ fn residual_forward(
     }
     let w1 = block.conv1.weight.val().inner().reshape([c, c + 2]);
     let w1_host = host(w1.clone())?;
-    let b1 = bias_of(&block.conv1)?;
+    let b1 = bias_or_zeros(&block.conv1)?;
     let x_t = matrix(x.data, x.batch * hw, c, device);
     let mut identity = Buf::of(x_t.clone().matmul(w1.slice([0..c, 0..c]).transpose()))?;
     identity
@@ -682,7 +675,7 @@ fn residual_forward(
         c,
     };
     let (mut y2, conv2) = conv_forward(&block.conv2, &ids, device)?;
-    let b2 = bias_of(&block.conv2)?;
+    let b2 = bias_or_zeros(&block.conv2)?;
     let norm = bias_and_group_stats(&mut y2, &b2, false, x.batch, &block.norm2);
     let gamma = host(block.norm2.gamma.val().inner())?;
     let beta = host(block.norm2.beta.val().inner())?;

@@ -12,8 +12,8 @@ use rayon::prelude::*;
 
 use super::efficientnet::{ConvNorm, EfficientNet, MbConv};
 use super::prepared::{
-    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, channels_last, host,
-    padding, values, values_mut,
+    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, bias_or_zeros,
+    channels_last, host, padding, values, values_mut,
 };
 
 /// What follows a GroupNorm.
@@ -270,10 +270,7 @@ impl Dense {
             weight: (0..c_in * c_out)
                 .map(|i| w[(i % c_out) * c_in + i / c_out])
                 .collect(),
-            bias: match &conv.bias {
-                Some(b) => host(b.val())?,
-                None => vec![0.0; c_out],
-            },
+            bias: bias_or_zeros(conv)?,
             c_out,
         })
     }
