@@ -9,6 +9,7 @@ mod group_norm;
 mod lowering;
 mod prepared;
 mod prepared_efficientnet;
+mod thin_product;
 mod winograd;
 
 pub use conv_block::{ConvReluNorm, ConvReluNormConfig, group_norm_groups};
@@ -25,4 +26,5 @@ pub use prepared::{
     channel_major, channels_last, im2row,
 };
 pub use prepared_efficientnet::PreparedEfficientNet;
+pub use thin_product::ThinProduct;
 pub use winograd::WinogradConv;

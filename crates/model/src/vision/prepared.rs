@@ -38,6 +38,7 @@ use wide::f32x4;
 use super::conv_block::ConvReluNorm;
 use super::film::FilmNetwork;
 use super::group_norm::GroupNorm;
+use super::thin_product::ThinProduct;
 use super::winograd::WinogradConv;
 
 /// A convolution with its OIHW weight held as the `[c_in·k², c_out]` matrix (rows ordered
@@ -45,6 +46,10 @@ use super::winograd::WinogradConv;
 #[derive(Debug, Clone)]
 pub struct PreparedConv {
     weight: Tensor<2>,
+    /// The same matrix tiled for [`ThinProduct`], for weights of at least
+    /// [`PreparedConv::THIN_MIN_WEIGHTS`] values: used when a call has at most
+    /// [`PreparedConv::THIN_MAX_ROWS`] output positions.
+    thin: Option<ThinProduct>,
     bias: Vec<f32>,
     c_in: usize,
     c_out: usize,
@@ -52,6 +57,15 @@ pub struct PreparedConv {
     stride: usize,
     /// Zero padding before and after, both axes (EfficientNet's "same" padding is asymmetric).
     padding: [usize; 2],
+}
+
+/// How a convolution's input is laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    /// `[h·w, c]`, between the layers here.
+    ChannelsLast,
+    /// `[c, h, w]`, PyTorch's, as images arrive.
+    ChannelMajor,
 }
 
 /// A GroupNorm's per-channel affine map and grouping, on the host.
@@ -328,6 +342,17 @@ pub fn channel_major(hwc: &[f32], c: usize) -> Vec<f32> {
 }
 
 impl PreparedConv {
+    /// Weights from which a convolution also keeps its matrix for [`ThinProduct`] (4 MiB):
+    /// in `official()` the last three stride-2 convs (1.2 M, 4.7 M and 9.4 M values, 61 MB
+    /// kept twice), in `tiny()` none.
+    pub const THIN_MIN_WEIGHTS: usize = 1 << 20;
+
+    /// Output positions up to which such a convolution takes [`ThinProduct`] instead of the
+    /// general product: at 224×224 `official()`'s last three convs have 49, 16 and 4. In the
+    /// whole forward the four deep convs took 6.7–7.3 ms with the general product, 5.1–5.4
+    /// with the last two thin, 4.8–4.9 with the last three (README "Speed").
+    pub const THIN_MAX_ROWS: usize = 64;
+
     /// Prepares `conv`: square kernel, equal strides, explicit padding equal on both axes
     /// (before may differ from after), no dilation or groups (every dense convolution of the
     /// FiLM network and of EfficientNet), else an error naming what differs.
@@ -363,12 +388,14 @@ impl PreparedConv {
         padding: [usize; 2],
         device: &Device,
     ) -> Self {
-        let weight = Tensor::<2>::from_data(
-            TensorData::new(matrix, [kernel * kernel * c_in, c_out]),
-            device,
-        );
+        let k = kernel * kernel * c_in;
+        let thin = (matrix.len() >= Self::THIN_MIN_WEIGHTS)
+            .then(|| ThinProduct::new(&matrix, [k, c_out]).ok())
+            .flatten();
+        let weight = Tensor::<2>::from_data(TensorData::new(matrix, [k, c_out]), device);
         Self {
             weight,
+            thin,
             bias,
             c_in,
             c_out,
@@ -408,14 +435,38 @@ impl PreparedConv {
     pub(super) fn forward_with(
         &self,
         x: &[f32],
+        hw: [usize; 2],
+        frames: usize,
+        pass: &mut Pass,
+    ) -> (TensorData, [usize; 2]) {
+        self.forward_from(x, hw, frames, Layout::ChannelsLast, pass)
+    }
+
+    /// [`PreparedConv::forward_with`] for `frames` channel-major images `[frames, c_in, h,
+    /// w]` (PyTorch's layout, as images arrive): the same rows, built without first moving
+    /// the image channels last.
+    pub(super) fn forward_channel_major(
+        &self,
+        x: &[f32],
+        hw: [usize; 2],
+        frames: usize,
+        pass: &mut Pass,
+    ) -> (TensorData, [usize; 2]) {
+        self.forward_from(x, hw, frames, Layout::ChannelMajor, pass)
+    }
+
+    fn forward_from(
+        &self,
+        x: &[f32],
         [h, w]: [usize; 2],
         frames: usize,
+        layout: Layout,
         pass: &mut Pass,
     ) -> (TensorData, [usize; 2]) {
         let (k, s, [p, q]) = (self.kernel, self.stride, self.padding);
         let (ho, wo) = (self.output_side(h), self.output_side(w));
         let n = frames * ho * wo;
-        if k == 1 && s == 1 && p == 0 && q == 0 {
+        if k == 1 && s == 1 && p == 0 && q == 0 && layout == Layout::ChannelsLast {
             // The input is its own row matrix.
             let (y, _) = self.multiply(TensorData::new(x.to_vec(), [x.len()]), n);
             pass.matmul();
@@ -430,7 +481,12 @@ impl PreparedConv {
         let frame_rows = values_mut(&mut rows).chunks_mut(len / frames);
         for (f, out) in frame_rows.enumerate() {
             let x = &x[f * h * w * self.c_in..][..h * w * self.c_in];
-            im2row_into(x, [h, w, self.c_in], k, s, [p, q], out);
+            match layout {
+                Layout::ChannelsLast => im2row_into(x, [h, w, self.c_in], k, s, [p, q], out),
+                Layout::ChannelMajor => {
+                    im2row_channel_major_into(x, [self.c_in, h, w], k, s, [p, q], out)
+                }
+            }
         }
         pass.rows();
         let (y, rows) = self.multiply(rows, n);
@@ -442,6 +498,10 @@ impl PreparedConv {
     /// `rows × weight` for `rows` `[n, c_in·k²]` (any shape of that length): the product
     /// `[n, c_out]`, and `rows` back for reuse.
     pub(super) fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
+        if let Some(thin) = self.thin.as_ref().filter(|_| n <= Self::THIN_MAX_ROWS) {
+            let y = thin.multiply(&values(&rows)[..n * thin.dims()[0]], n);
+            return (TensorData::new(y, [n, self.c_out]), rows);
+        }
         let (bytes, _, dtype) = rows.into_parts();
         let rows = TensorData::from_bytes(bytes, [n, self.kernel.pow(2) * self.c_in], dtype);
         let rows = Tensor::<2>::from_data(rows, &self.weight.device());
@@ -647,6 +707,55 @@ fn transpose_taps<const KK: usize>(taps: &[f32], row: &mut [f32], c: usize) {
     }
 }
 
+/// [`im2row_into`] from a channel-major input `x` `[c, h, w]`: the same rows. For one channel
+/// and kernel row the taps `j` are adjacent in `x`, so each row is `c·k` copies of `k` values
+/// (`official()`'s 5×5 stem conv over the image: 15 copies per position instead of 25 gathers
+/// of 3 values and a transpose).
+pub(super) fn im2row_channel_major_into(
+    x: &[f32],
+    [c, h, w]: [usize; 3],
+    k: usize,
+    s: usize,
+    [p, q]: [usize; 2],
+    rows: &mut [f32],
+) {
+    assert_eq!(x.len(), c * h * w, "input is not [{c}, {h}, {w}]");
+    let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
+    let width = k * k * c;
+    assert_eq!(rows.len(), ho * wo * width, "row matrix of the wrong size");
+    rows.par_chunks_mut(wo * width)
+        .enumerate()
+        .for_each(|(oy, out_rows)| {
+            for (ox, row) in out_rows.chunks_mut(width).enumerate() {
+                // Input columns x0 .. x0 + k, shifted by the padding; those outside are zero.
+                let x0 = ox * s;
+                let inside = x0 >= p && x0 + k <= w + p;
+                for (ch, taps) in row.chunks_exact_mut(k * k).enumerate() {
+                    for (i, out) in taps.chunks_exact_mut(k).enumerate() {
+                        let y = oy * s + i;
+                        if y < p || y - p >= h {
+                            out.fill(0.0);
+                            continue;
+                        }
+                        let line = &x[(ch * h + y - p) * w..][..w];
+                        if inside {
+                            out.copy_from_slice(&line[x0 - p..][..k]);
+                        } else {
+                            for (j, o) in out.iter_mut().enumerate() {
+                                let xx = x0 + j;
+                                *o = if xx < p || xx - p >= w {
+                                    0.0
+                                } else {
+                                    line[xx - p]
+                                };
+                            }
+                        }
+                    }
+                }
+            }
+        });
+}
+
 /// In place on `[n, C]`: `+ bias`, ReLU, GroupNorm.
 fn bias_relu_group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm) {
     let c = bias.len();
@@ -669,10 +778,25 @@ impl PreparedBlock {
     }
 
     fn forward(&self, x: &[f32], hw: [usize; 2], pass: &mut Pass) -> (TensorData, [usize; 2]) {
-        let (mut y, hw) = self.conv.forward_with(x, hw, 1, pass);
+        let (y, hw) = self.conv.forward_with(x, hw, 1, pass);
+        (self.norm(y, pass), hw)
+    }
+
+    /// [`PreparedBlock::forward`] on a channel-major image `[c_in, h, w]`.
+    fn forward_channel_major(
+        &self,
+        x: &[f32],
+        hw: [usize; 2],
+        pass: &mut Pass,
+    ) -> (TensorData, [usize; 2]) {
+        let (y, hw) = self.conv.forward_channel_major(x, hw, 1, pass);
+        (self.norm(y, pass), hw)
+    }
+
+    fn norm(&self, mut y: TensorData, pass: &mut Pass) -> TensorData {
         bias_relu_group_norm(values_mut(&mut y), &self.conv.bias, &self.norm);
         pass.fused();
-        (y, hw)
+        y
     }
 }
 
@@ -786,6 +910,9 @@ impl FilmNetwork {
 
     /// [`FilmNetwork::prepare`] with `options`.
     pub fn prepare_with(&self, options: PrepareOptions) -> Result<PreparedFilm, String> {
+        if self.stem.is_empty() {
+            return Err("a FiLM network without stem convs: nothing takes the image".into());
+        }
         let blocks = |bs: &[ConvReluNorm]| -> Result<Vec<PreparedBlock>, String> {
             bs.iter().map(PreparedBlock::new).collect()
         };
@@ -862,12 +989,12 @@ impl PreparedFilm {
             stage.matmul_s += t.matmul_s;
             stage.fused_s += t.fused_s;
         };
-        let (mut x, mut hw) = (
-            TensorData::new(channels_last(image, 3), [h * w * 3]),
-            [h, w],
-        );
-        pass.rows();
-        for block in &self.stem {
+        let (first, rest) = self
+            .stem
+            .split_first()
+            .expect("prepare_with refuses an empty stem");
+        let (mut x, mut hw) = first.forward_channel_major(image, [h, w], pass);
+        for block in rest {
             (x, hw) = block.forward(values(&x), hw, pass);
         }
         add(&mut profile.stem, pass);
@@ -980,6 +1107,33 @@ pub(super) mod tests {
                     }
                 }
             }
+            // From the channel-major input directly: the same rows.
+            let mut from_chw = vec![f32::NAN; ours.len()];
+            im2row_channel_major_into(&host_x, [c, h, w], k, s, [p, p], &mut from_chw);
+            assert_eq!(
+                from_chw, ours,
+                "[{c}, {h}, {w}] k{k} s{s} p{p} channel-major"
+            );
+        }
+    }
+
+    /// With padding that differs before and after (EfficientNet's "same"), the rows from a
+    /// channel-major input are those from the same input channels last.
+    #[test]
+    fn channel_major_rows_equal_channels_last_rows_with_uneven_padding() {
+        for ([c, h, w], k, s, pq) in [
+            ([3, 9, 7], 3, 2, [0, 1]),
+            ([2, 10, 13], 5, 2, [1, 2]),
+            ([3, 4, 5], 3, 1, [2, 0]),
+        ] {
+            let x: Vec<f32> = (0..c * h * w).map(|i| i as f32 + 1.0).collect();
+            let [p, q] = pq;
+            let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
+            let mut last = vec![0.0; ho * wo * c * k * k];
+            im2row_into(&channels_last(&x, c), [h, w, c], k, s, pq, &mut last);
+            let mut major = vec![f32::NAN; last.len()];
+            im2row_channel_major_into(&x, [c, h, w], k, s, pq, &mut major);
+            assert_eq!(major, last, "[{c}, {h}, {w}] k{k} s{s} {pq:?}");
         }
     }
 
@@ -993,6 +1147,10 @@ pub(super) mod tests {
             ((6, 5, 3, 1, [1, 1]), [7, 9]),
             ((4, 7, 1, 1, [0, 0]), [5, 6]),
             ((3, 6, 3, 2, [0, 1]), [10, 9]),
+            // A weight large enough to be kept for ThinProduct: 12 positions take it, 81 the
+            // general product.
+            ((512, 1024, 3, 2, [1, 1]), [7, 5]),
+            ((512, 1024, 3, 1, [1, 1]), [9, 9]),
         ] {
             let conv = Conv2dConfig::new([c_in, c_out], [k, k])
                 .with_stride([st, st])
@@ -1002,6 +1160,12 @@ pub(super) mod tests {
             let stock = host(conv.forward(x.clone()).flatten::<1>(0, 3)).expect("f32");
             let chw = host(x.flatten::<1>(0, 3)).expect("f32");
             let prepared = PreparedConv::new(&conv).expect("prepares");
+            let thin = c_in * k * k * c_out >= PreparedConv::THIN_MIN_WEIGHTS;
+            assert_eq!(
+                prepared.thin.is_some(),
+                thin,
+                "{c_in}→{c_out} k{k}: kept thin"
+            );
             let (y, [ho, wo]) =
                 prepared.forward(&channels_last(&chw, c_in), [h, w], &Scratch::default());
             let n = ho * wo;

@@ -12,8 +12,8 @@ use rayon::prelude::*;
 
 use super::efficientnet::{ConvNorm, EfficientNet, MbConv};
 use super::prepared::{
-    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, bias_or_zeros,
-    channels_last, host, padding, values, values_mut,
+    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, bias_or_zeros, host,
+    padding, values, values_mut,
 };
 
 /// What follows a GroupNorm.
@@ -108,8 +108,9 @@ impl PreparedConvNorm {
         })
     }
 
-    /// `frames` maps `[frames·h·w, c_in]` → conv → GroupNorm per frame → activation.
-    fn forward(
+    /// `frames` channel-major images `[frames, c_in, h, w]` → conv → GroupNorm per frame →
+    /// activation, channels last.
+    fn forward_channel_major(
         &self,
         x: &[f32],
         hw: [usize; 2],
@@ -117,7 +118,7 @@ impl PreparedConvNorm {
         act: Activation,
         pass: &mut Pass,
     ) -> (TensorData, [usize; 2]) {
-        let (y, hw) = self.conv.forward_with(x, hw, frames, pass);
+        let (y, hw) = self.conv.forward_channel_major(x, hw, frames, pass);
         (self.norm_frames(y, frames, act, pass), hw)
     }
 
@@ -418,14 +419,13 @@ impl PreparedEfficientNet {
         let pixels = values(&pixels);
         rayon::scope(|_| {
             let mut pass = Pass::new(&self.scratch);
-            // Each frame channels last.
-            let hwc: Vec<f32> = pixels
-                .chunks(3 * h * w)
-                .flat_map(|frame| channels_last(frame, 3))
-                .collect();
-            let stem = self
-                .stem
-                .forward(&hwc, [h, w], frames, Activation::Swish, &mut pass);
+            let stem = self.stem.forward_channel_major(
+                pixels,
+                [h, w],
+                frames,
+                Activation::Swish,
+                &mut pass,
+            );
             let (x, _) = self.blocks.iter().fold(stem, |(x, hw), block| {
                 block.forward(x, hw, frames, &mut pass)
             });

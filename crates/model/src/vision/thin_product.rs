@@ -1,0 +1,224 @@
+//! Matrix products with few rows and a large weight: `x[m, k] × W[k, n]` for the deep
+//! stride-2 convolutions of the FiLM network, whose outputs at 224×224 hold 16 and 4
+//! positions (`m`) while their weights hold 4.7 M and 9.4 M values (19 and 38 MB).
+//!
+//! At such `m` the work is streaming the weight once, and the general product (gemm through
+//! burn) runs them at 55–100 GFLOP/s, below the rate at which these two cores read memory
+//! (`lelan bench --layers`). Here the weight is laid out once, at load, in column tiles of
+//! four SIMD vectors (`[n / tile, k, tile]`), so each tile is one contiguous stream, and the
+//! product runs one task per tile: per block of [`ThinProduct::BLOCK_K`] values of `k`, an
+//! `m`-by-tile register block accumulates in f32 by fused multiply-adds, and each block's sums
+//! are added in f64. That is more accurate than the general product's f32 sums over whole
+//! cache blocks (a few hundred values of `k`, then f32 between blocks), not the same bits; the
+//! tests bound it against a float64 product. Every task sums in the same order, so the result
+//! does not depend on the threads.
+//!
+//! SIMD through `pulp` (AVX-512 or AVX2 + FMA, chosen at run time; scalar elsewhere): safe
+//! code, as the workspace forbids `unsafe`.
+
+use pulp::{Arch, Simd, WithSimd};
+use rayon::prelude::*;
+
+/// `W[k, n]` laid out for [`ThinProduct::multiply`].
+#[derive(Debug, Clone)]
+pub struct ThinProduct {
+    /// `[n / tile, k, tile]`.
+    packed: Vec<f32>,
+    k: usize,
+    n: usize,
+    tile: usize,
+}
+
+/// Vectors per register block row (the tile width is this many SIMD vectors).
+const VECTORS: usize = 4;
+/// Rows per register block.
+const ROWS: usize = 4;
+
+/// The SIMD width `pulp` picks on this machine, in f32 lanes.
+fn lanes() -> usize {
+    struct Lanes;
+    impl WithSimd for Lanes {
+        type Output = usize;
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, _: S) -> usize {
+            S::F32_LANES
+        }
+    }
+    Arch::new().dispatch(Lanes)
+}
+
+impl ThinProduct {
+    /// Values of `k` summed in f32 before their sum is added in f64.
+    pub const BLOCK_K: usize = 64;
+
+    /// `w`: `[k, n]` row-major. An error when `n` is not a multiple of the tile width (64 with
+    /// AVX-512, 32 with AVX2) or the sizes disagree.
+    pub fn new(w: &[f32], [k, n]: [usize; 2]) -> Result<Self, String> {
+        let tile = VECTORS * lanes();
+        if w.len() != k * n {
+            return Err(format!("weight holds {} values, not {k}·{n}", w.len()));
+        }
+        if k == 0 || n == 0 || n % tile != 0 {
+            return Err(format!(
+                "[{k}, {n}]: the columns must be a non-zero multiple of {tile}"
+            ));
+        }
+        let mut packed = Vec::with_capacity(k * n);
+        for t in 0..n / tile {
+            for row in w.chunks_exact(n) {
+                packed.extend_from_slice(&row[t * tile..][..tile]);
+            }
+        }
+        Ok(Self { packed, k, n, tile })
+    }
+
+    /// `[k, n]`.
+    pub fn dims(&self) -> [usize; 2] {
+        [self.k, self.n]
+    }
+
+    /// `x` `[m, k]` row-major → `x × W` `[m, n]`.
+    pub fn multiply(&self, x: &[f32], m: usize) -> Vec<f32> {
+        assert_eq!(x.len(), m * self.k, "rows are not [{m}, {}]", self.k);
+        let (k, tile) = (self.k, self.tile);
+        let tiles: Vec<Vec<f32>> = self
+            .packed
+            .par_chunks_exact(k * tile)
+            .map(|w| Arch::new().dispatch(Tile { x, m, k, w, tile }))
+            .collect();
+        let mut y = vec![0.0f32; m * self.n];
+        for (t, out) in tiles.iter().enumerate() {
+            for (row, src) in y.chunks_exact_mut(self.n).zip(out.chunks_exact(tile)) {
+                row[t * tile..][..tile].copy_from_slice(src);
+            }
+        }
+        y
+    }
+}
+
+/// One column tile: `x` `[m, k]` × `w` `[k, tile]` → `[m, tile]`.
+struct Tile<'a> {
+    x: &'a [f32],
+    m: usize,
+    k: usize,
+    w: &'a [f32],
+    tile: usize,
+}
+
+impl WithSimd for Tile<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, simd: S) -> Vec<f32> {
+        let Self { x, m, k, w, tile } = self;
+        debug_assert_eq!(tile, VECTORS * S::F32_LANES);
+        let mut sums = vec![0.0f64; m * tile];
+        let mut block = vec![0.0f32; ROWS * tile];
+        for k0 in (0..k).step_by(ThinProduct::BLOCK_K) {
+            let k1 = (k0 + ThinProduct::BLOCK_K).min(k);
+            let w = &w[k0 * tile..k1 * tile];
+            for m0 in (0..m).step_by(ROWS) {
+                let rows = (m - m0).min(ROWS);
+                let x = &x[m0 * k..(m0 + rows) * k];
+                match rows {
+                    4 => register_block::<S, 4>(simd, x, k, k0..k1, w, &mut block),
+                    3 => register_block::<S, 3>(simd, x, k, k0..k1, w, &mut block),
+                    2 => register_block::<S, 2>(simd, x, k, k0..k1, w, &mut block),
+                    _ => register_block::<S, 1>(simd, x, k, k0..k1, w, &mut block),
+                }
+                let sums = &mut sums[m0 * tile..(m0 + rows) * tile];
+                for (s, b) in sums.iter_mut().zip(&block) {
+                    *s += f64::from(*b);
+                }
+            }
+        }
+        sums.into_iter().map(|s| s as f32).collect()
+    }
+}
+
+/// `R` rows of `x` (`[R, k]`) over `ks` × `w` (`[ks.len(), tile]`) → `out` `[R, tile]`, each
+/// sum in f32 from zero by fused multiply-adds in order of `k`.
+#[inline(always)]
+fn register_block<S: Simd, const R: usize>(
+    simd: S,
+    x: &[f32],
+    k: usize,
+    ks: std::ops::Range<usize>,
+    w: &[f32],
+    out: &mut [f32],
+) {
+    let tile = VECTORS * S::F32_LANES;
+    let mut acc = [[simd.splat_f32s(0.0); VECTORS]; R];
+    let x_rows: [&[f32]; R] = std::array::from_fn(|r| &x[r * k + ks.start..r * k + ks.end]);
+    for (i, w_row) in w.chunks_exact(tile).enumerate() {
+        let (v, _) = S::as_simd_f32s(w_row);
+        for (acc_r, x_r) in acc.iter_mut().zip(&x_rows) {
+            let a = simd.splat_f32s(x_r[i]);
+            for (acc_v, v) in acc_r.iter_mut().zip(v) {
+                *acc_v = simd.mul_add_f32s(a, *v, *acc_v);
+            }
+        }
+    }
+    for (acc_r, out_r) in acc.iter().zip(out.chunks_exact_mut(tile)) {
+        let (dst, _) = S::as_mut_simd_f32s(out_r);
+        dst.copy_from_slice(acc_r);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(len: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..len)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect()
+    }
+
+    /// Against a float64 product: within a few f32 roundings of each output's scale
+    /// (`Σ |x||w|`), for `m` from 1 to 17 (whole and partial register blocks) and `k` not a
+    /// multiple of the block.
+    #[test]
+    fn thin_product_is_the_float64_product() {
+        let tile = VECTORS * lanes();
+        for &(m, k, n) in &[
+            (4, 9 * 1024, 2 * tile),
+            (17, 300, tile),
+            (1, 5, 3 * tile),
+            (6, 64, tile),
+        ] {
+            let x = values(m * k, m as u64);
+            let w = values(k * n, k as u64);
+            let p = ThinProduct::new(&w, [k, n]).expect("a tile multiple");
+            let y = p.multiply(&x, m);
+            for i in 0..m {
+                for j in 0..n {
+                    let (exact, scale) = (0..k).fold((0.0f64, 0.0f64), |(s, a), kk| {
+                        let t = f64::from(x[i * k + kk]) * f64::from(w[kk * n + j]);
+                        (s + t, a + t.abs())
+                    });
+                    let err = (f64::from(y[i * n + j]) - exact).abs();
+                    // One f32 rounding per block sum (at most 64 terms) plus the final one.
+                    let bound = scale * f64::from(f32::EPSILON) * 70.0;
+                    assert!(err <= bound, "({m},{k},{n}) [{i},{j}]: {err:e} > {bound:e}");
+                }
+            }
+            assert_eq!(y, p.multiply(&x, m), "a second call gives the same bits");
+        }
+    }
+
+    #[test]
+    fn refuses_a_weight_it_cannot_tile() {
+        let tile = VECTORS * lanes();
+        let e = ThinProduct::new(&[0.0; 30], [3, 10]).expect_err("10 columns");
+        assert!(e.contains(&tile.to_string()), "{e}");
+        let e = ThinProduct::new(&[0.0; 5], [2, tile]).expect_err("too short");
+        assert!(e.contains("holds 5 values"), "{e}");
+    }
+}
