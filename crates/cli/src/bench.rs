@@ -60,7 +60,7 @@ impl BenchArgs {
 }
 
 fn train(args: &BenchArgs) -> anyhow::Result<()> {
-    use burn::optim::{AdamWConfig, GradientsParams};
+    use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
     use lelan_model::{pose_objective, smooth_objective};
     for backend in &args.backend {
         let device = crate::backend::device(backend)?.autodiff();
@@ -69,10 +69,13 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                 .ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
             for &batch in &args.batch {
                 let mut policy = config.init(&device);
-                let mut optim = AdamWConfig::new()
-                    .with_epsilon(1e-8)
-                    .with_weight_decay(0.01)
-                    .init();
+                let mut optims = [
+                    AdamWConfig::new()
+                        .with_epsilon(1e-8)
+                        .with_weight_decay(0.01)
+                        .init(),
+                    ModuleOptimizer::from(lelan_train::FusedAdamW::new(1e-8, 0.01)),
+                ];
                 let x = input(&config, batch, &device);
                 let target = Tensor::<2>::random(
                     [batch, 2],
@@ -107,7 +110,9 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                                 .map_err(|e| anyhow::anyhow!(e))?;
                             (lelan_train::gradients_params(grads, &policy), t1)
                         };
-                        policy = optim.step(1e-4, policy, grads);
+                        // Each path with the optimiser `lelan train` gives it: burn's AdamW
+                        // with the modules, the fused host AdamW with the host FiLM path.
+                        policy = optims[path].step(1e-4, policy, grads);
                         finish(policy.head.layers[0].weight.val());
                         let t2 = Instant::now();
                         if run >= args.warmup {

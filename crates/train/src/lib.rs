@@ -5,11 +5,13 @@
 //! its warm-up starts at lr 0 for a whole epoch and it steps the scheduler twice per epoch
 //! (reference §12).
 
+mod adamw;
 mod checkpoint;
 mod multi_device;
 mod schedule;
 mod trainer;
 
+pub use adamw::FusedAdamW;
 pub use checkpoint::CheckpointError;
 pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device};
 pub use schedule::learning_rate;

@@ -146,11 +146,18 @@ impl std::fmt::Debug for Trainer {
 }
 
 pub(crate) fn optimizer(config: &TrainerConfig) -> ModuleOptimizer {
-    // PyTorch's AdamW: betas (0.9, 0.999), eps 1e-8 (burn's default is 1e-5).
-    AdamWConfig::new()
-        .with_epsilon(1e-8)
-        .with_weight_decay(config.weight_decay as f32)
-        .init()
+    // PyTorch's AdamW: betas (0.9, 0.999), eps 1e-8 (burn's default is 1e-5). With the host
+    // FiLM path (a CPU device) fused on the host: the same bits and state, one pass per
+    // parameter (adamw.rs).
+    let (epsilon, decay) = (1e-8, config.weight_decay as f32);
+    if config.host_film {
+        ModuleOptimizer::from(crate::FusedAdamW::new(epsilon, decay))
+    } else {
+        AdamWConfig::new()
+            .with_epsilon(epsilon)
+            .with_weight_decay(decay)
+            .init()
+    }
 }
 
 impl Trainer {
