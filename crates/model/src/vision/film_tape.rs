@@ -501,9 +501,10 @@ fn flush(total: &mut [f64], partial: &mut [f32]) {
 /// GroupNorm's backward: from `d_out` and its input `x` (`[batch·hw, c]`), the input gradient
 /// `dx = (1/σ)·(g − mean(g) − x̂·mean(g·x̂))` per group, with `g = d_out·γ`, and the
 /// per-channel gradients of γ and β. With `relu_input`, `x` is a ReLU's output and the
-/// gradient goes on through that ReLU (0 where `x` is 0).
+/// gradient goes on through that ReLU (0 where `x` is 0). The input gradient is written over
+/// `d_out`, in place (each value is read before it is overwritten).
 fn group_norm_backward(
-    d_out: &[f32],
+    mut d_out: Buf,
     x: &[f32],
     batch: usize,
     c: usize,
@@ -515,12 +516,11 @@ fn group_norm_backward(
     let groups = tape.groups;
     let per_group = c / groups;
     let m = (per_sample / c * per_group) as f64;
-    let mut d_x = vec![0.0f32; x.len()];
-    let partial: Vec<(Vec<f64>, Vec<f64>)> = d_x
+    let partial: Vec<(Vec<f64>, Vec<f64>)> = d_out
         .par_chunks_mut(per_sample)
-        .zip(d_out.par_chunks(per_sample).zip(x.par_chunks(per_sample)))
+        .zip(x.par_chunks(per_sample))
         .enumerate()
-        .map(|(n, (d_x, (d_out, x)))| {
+        .map(|(n, (d_out, x))| {
             let (mean, rstd) = tape.per_channel(n, c);
             // Per channel: Σ d·x̂ and Σ d (γ's and β's gradients), in f32 over blocks of rows.
             let (mut d_gamma, mut d_beta) = (vec![0.0f64; c], vec![0.0f64; c]);
@@ -553,16 +553,16 @@ fn group_norm_backward(
             }
             let mg: Vec<f32> = (0..c).map(|ch| mean_g[ch / per_group] as f32).collect();
             let mgx: Vec<f32> = (0..c).map(|ch| mean_gx[ch / per_group] as f32).collect();
-            for ((o, d), x) in d_x.chunks_mut(c).zip(d_out.chunks(c)).zip(x.chunks(c)) {
-                for ((((((o, d), x), (m, r)), g), a), b) in o
+            for (o, x) in d_out.chunks_mut(c).zip(x.chunks(c)) {
+                for (((((o, x), (m, r)), g), a), b) in o
                     .iter_mut()
-                    .zip(d)
                     .zip(x)
                     .zip(mean.iter().zip(&rstd))
                     .zip(gamma)
                     .zip(&mg)
                     .zip(&mgx)
                 {
+                    let d = *o;
                     *o = if relu_input && *x <= 0.0 {
                         0.0
                     } else {
@@ -574,7 +574,7 @@ fn group_norm_backward(
         })
         .collect();
     let (d_gamma, d_beta): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
-    (d_x.into(), task_totals(&d_gamma), task_totals(&d_beta))
+    (d_out, task_totals(&d_gamma), task_totals(&d_beta))
 }
 
 fn block_forward(
@@ -616,7 +616,7 @@ fn block_backward(
     let c = tape.conv.geometry.c_out;
     let gamma = host(block.norm.gamma.val().inner())?;
     let (d_y, d_gamma, d_beta) = group_norm_backward(
-        &d_out,
+        d_out,
         &tape.relu,
         tape.conv.batch,
         c,
@@ -810,8 +810,7 @@ fn residual_backward(
             .collect(),
     ];
     let (d_y2, d_gamma, d_beta) =
-        group_norm_backward(&d_gn, &tape.y2, batch, c, &tape.norm, &gamma, false);
-    drop(d_gn);
+        group_norm_backward(d_gn.into(), &tape.y2, batch, c, &tape.norm, &gamma, false);
     grads.vector(&block.norm2.gamma, d_gamma, device);
     grads.vector(&block.norm2.beta, d_beta, device);
     let mut d_identity = conv_backward(&block.conv2, tape.conv2, d_y2, true, grads, device)?
