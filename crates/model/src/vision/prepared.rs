@@ -614,6 +614,21 @@ pub fn im2row(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize) ->
     rows
 }
 
+/// `[h_o, w_o, row width]` of a row matrix over an `h × w × c` input; panics when `rows_len`
+/// is not that matrix's size.
+fn row_geometry(
+    [h, w, c]: [usize; 3],
+    k: usize,
+    s: usize,
+    [p, q]: [usize; 2],
+    rows_len: usize,
+) -> [usize; 3] {
+    let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
+    let width = k * k * c;
+    assert_eq!(rows_len, ho * wo * width, "row matrix of the wrong size");
+    [ho, wo, width]
+}
+
 /// [`im2row`] into `rows`, writing only the taps inside the input: those outside must
 /// already hold zeros.
 /// `[p, q]`: zero padding before and after.
@@ -626,9 +641,7 @@ pub(super) fn im2row_into(
     rows: &mut [f32],
 ) {
     assert_eq!(x.len(), h * w * c, "input is not [{h}·{w}, {c}]");
-    let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
-    let width = k * k * c;
-    assert_eq!(rows.len(), ho * wo * width, "row matrix of the wrong size");
+    let [_, wo, width] = row_geometry([h, w, c], k, s, [p, q], rows.len());
     if k == 1 && s == 1 && p == 0 && q == 0 {
         rows.copy_from_slice(x);
         return;
@@ -720,9 +733,7 @@ pub(super) fn im2row_channel_major_into(
     rows: &mut [f32],
 ) {
     assert_eq!(x.len(), c * h * w, "input is not [{c}, {h}, {w}]");
-    let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
-    let width = k * k * c;
-    assert_eq!(rows.len(), ho * wo * width, "row matrix of the wrong size");
+    let [_, wo, width] = row_geometry([h, w, c], k, s, [p, q], rows.len());
     rows.par_chunks_mut(wo * width)
         .enumerate()
         .for_each(|(oy, out_rows)| {
