@@ -349,8 +349,8 @@ impl PreparedConv {
 
     /// Output positions up to which such a convolution takes [`ThinProduct`] instead of the
     /// general product: at 224×224 `official()`'s last three convs have 49, 16 and 4. In the
-    /// whole forward the four deep convs took 6.7–7.3 ms with the general product, 5.1–5.4
-    /// with the last two thin, 4.8–4.9 with the last three (README "Speed").
+    /// whole forward the four deep convs took 7.1–7.4 ms with the general product, 5.1–5.4
+    /// with the last two thin, 4.8–5.3 with the last three (README "Speed").
     pub const THIN_MAX_ROWS: usize = 64;
 
     /// Prepares `conv`: square kernel, equal strides, explicit padding equal on both axes

@@ -1,6 +1,6 @@
-//! Matrix products with few rows and a large weight: `x[m, k] × W[k, n]` for the deep
-//! stride-2 convolutions of the FiLM network, whose outputs at 224×224 hold 16 and 4
-//! positions (`m`) while their weights hold 4.7 M and 9.4 M values (19 and 38 MB).
+//! Matrix products with few rows and a large weight: `x[m, k] × W[k, n]` for the last three
+//! stride-2 convolutions of the official FiLM network, whose outputs at 224×224 hold 49, 16
+//! and 4 positions (`m`) while their weights hold 1.2 M, 4.7 M and 9.4 M values (61 MB).
 //!
 //! At such `m` the work is streaming the weight once, and the general product (gemm through
 //! burn) runs them at 55–100 GFLOP/s, below the rate at which these two cores read memory
