@@ -871,7 +871,7 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
         }
     }
     println!(
-        "routes: the modules' conv routes (conv2d_lowered); prep: PreparedConv (channels-last rows × weight, no bias); ratio = stock / that (above 1: faster than stock); share = gemm / prep (1 = the layer runs at the gemm's own rate on its W × cols shape)"
+        "routes: the modules' conv routes (conv2d_lowered); prep: PreparedConv (channels-last rows × weight, no bias; ThinProduct for weights of >= 2^20 values at <= 64 positions, the last three deep convs of official()); ratio = stock / that (above 1: faster than stock); share = gemm / prep (1 = the layer runs at the gemm's own rate on its W × cols shape)"
     );
     println!(
         "Winograd rows: MMAC = its products' multiply-adds, prep GF = the direct convolution's FLOPs over its time (the rate it stands for), gemm = its 16 batched products [tiles, C_in] × [C_in, C_out] alone, at their own GFLOP/s; share = their time / the layer's"
