@@ -47,7 +47,8 @@ use super::winograd::WinogradConv;
 pub struct PreparedConv {
     weight: Tensor<2>,
     /// The same matrix tiled for [`ThinProduct`], for weights of at least
-    /// [`PreparedConv::THIN_MIN_WEIGHTS`] values: used when a call has at most
+    /// [`PreparedConv::THIN_MIN_WEIGHTS`] values whose output channels fill its column tiles
+    /// (else `None`, and the general product runs): used when a call has at most
     /// [`PreparedConv::THIN_MAX_ROWS`] output positions.
     thin: Option<ThinProduct>,
     bias: Vec<f32>,
@@ -825,10 +826,7 @@ impl PreparedResidual {
         let w = host(block.conv1.weight.val().reshape([c, c + 2]))?;
         let coords = |k: usize| (0..c).map(|o| w[o * (c + 2) + k]).collect();
         let features = (0..c * c).map(|i| w[(i % c) * (c + 2) + i / c]).collect();
-        let bias = match &block.conv1.bias {
-            Some(b) => host(b.val())?,
-            None => vec![0.0; c],
-        };
+        let bias = bias_or_zeros(&block.conv1)?;
         let device = block.conv1.weight.val().device();
         Ok(Self {
             conv1: PreparedConv::from_matrix(features, bias, [c, c, 1, 1], [0, 0], &device),
