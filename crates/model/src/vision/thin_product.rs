@@ -213,6 +213,37 @@ mod tests {
         }
     }
 
+    /// The order the module docs state, reproduced one output at a time: each block of
+    /// `BLOCK_K` values of `k` by fused multiply-adds in f32 from zero, the blocks added in
+    /// f64. The same bits, so a product that summed otherwise (one f32 chain, the blocks in
+    /// f32, another block length) would fail here even where it meets the float64 bound.
+    #[test]
+    fn thin_product_sums_in_the_documented_order() {
+        let tile = VECTORS * lanes();
+        for &(m, k, n) in &[(5, 150, 2 * tile), (16, 4608, tile), (1, 64, tile)] {
+            let x = values(m * k, 7 + m as u64);
+            let w = values(k * n, 11 + k as u64);
+            let y = ThinProduct::new(&w, [k, n])
+                .expect("a tile multiple")
+                .multiply(&x, m);
+            for i in 0..m {
+                for j in 0..n {
+                    let mut total = 0.0f64;
+                    for k0 in (0..k).step_by(ThinProduct::BLOCK_K) {
+                        let block = (k0..(k0 + ThinProduct::BLOCK_K).min(k))
+                            .fold(0.0f32, |acc, kk| x[i * k + kk].mul_add(w[kk * n + j], acc));
+                        total += f64::from(block);
+                    }
+                    assert_eq!(
+                        y[i * n + j].to_bits(),
+                        (total as f32).to_bits(),
+                        "({m},{k},{n}) [{i},{j}]"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn refuses_a_weight_it_cannot_tile() {
         let tile = VECTORS * lanes();
