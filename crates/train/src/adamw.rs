@@ -107,11 +107,8 @@ impl Optimizer for FusedAdamW {
         let correction_1 = 1f32 - self.beta_1.powi(t);
         let correction_2 = 1f32 - self.beta_2.powi(t);
         let decay_rate = lr * f64::from(self.weight_decay);
-        let keep = if decay_rate == 0.0 {
-            1.0
-        } else {
-            (1.0 - decay_rate) as f32
-        };
+        // burn skips the decay when its rate is 0; the factor is then exactly 1 and `p·1 = p`.
+        let keep = (1.0 - decay_rate) as f32;
         let lr = lr as f32;
         let (beta_1, beta_2, epsilon) = (self.beta_1, self.beta_2, self.epsilon);
 
@@ -141,8 +138,7 @@ impl Optimizer for FusedAdamW {
                         (*m, *v) = (*m * beta_1 + gm, *v * beta_2 + gv);
                     }
                     let delta = (*m / correction_1) / ((*v / correction_2).sqrt() + epsilon);
-                    let decayed = if keep == 1.0 { *p } else { *p * keep };
-                    *p = decayed - delta * lr;
+                    *p = *p * keep - delta * lr;
                 }
             });
         let tensor = |data: TensorData| Tensor::<D>::from_data(data, &device);
