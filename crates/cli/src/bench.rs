@@ -92,7 +92,9 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                 // The machine's own rate in the same rounds: one product of the shape that
                 // carries most of a step, the residual 3×3 convs' rows × weight at this batch.
                 let plain = crate::backend::device(backend)?;
-                let [m, k, n] = residual_product_shape(&config, batch);
+                let side = lelan_model::flops::residual_side(&config);
+                let c = config.film.channels;
+                let [m, k, n] = [batch * side * side, c * 9, c];
                 let random = |shape: [usize; 2]| {
                     Tensor::<2>::random(shape, burn::tensor::Distribution::Normal(0.0, 1.0), &plain)
                 };
@@ -156,7 +158,7 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                     "train {name:<12} {backend} batch {batch:>3}: host FiLM {:.2}× the modules (same run, interleaved)",
                     totals[0] / totals[1]
                 );
-                let step = step_flops(&config) * batch as f64;
+                let step = lelan_model::flops::training_step_flops(&config) * batch as f64;
                 let gemm = 2.0 * (m * k * n) as f64 / median(&mut gemm_s);
                 println!(
                     "train {name:<12} {backend} batch {batch:>3}: a step is {:.1} GFLOP; modules {:.1}, host FiLM {:.1} GFLOP/s; the gemm alone on [{m} × {k}]·[{k} × {n}] {:.1} GFLOP/s in the same rounds, so the host FiLM step runs at {:.2} of it",
@@ -501,37 +503,6 @@ fn input(config: &LelanConfig, batch: usize, device: &Device) -> PolicyInput {
             )
         }),
     }
-}
-
-/// FLOPs of one training step per sample: each layer's forward, its weight gradient (the
-/// same products) and its input gradient (the same again), less the input gradients of the
-/// convolutions that read images, which nothing needs. Normalisations, activations and the
-/// optimiser are not counted.
-fn step_flops(config: &LelanConfig) -> f64 {
-    let f = &config.film;
-    let k = f.stem_kernels.first().copied().unwrap_or(1);
-    let side = (config.image_size_px + 2 * (k / 2) - k) / 2 + 1;
-    let mut first = 2.0 * (f.channels * 3 * k * k * side * side) as f64;
-    if let Some(h) = &config.history {
-        // EfficientNet's 3×3 stride-2 stem, once per frame.
-        let side = h.image_size_px.div_ceil(2);
-        let frames = h.context_frames + 1;
-        first += (frames * 2 * h.encoder.stem_channels * 3 * 9 * side * side) as f64;
-    }
-    3.0 * forward_flops(config).total() - first
-}
-
-/// `[m, k, n]` of a residual 3×3 convolution's forward product at `batch`: rows
-/// `[batch·side², channels·9]` times the weight `[channels·9, channels]`.
-fn residual_product_shape(config: &LelanConfig, batch: usize) -> [usize; 3] {
-    let f = &config.film;
-    let side = f
-        .stem_kernels
-        .iter()
-        .fold(config.image_size_px, |side, &k| {
-            (side + 2 * (k / 2) - k) / 2 + 1
-        });
-    [batch * side * side, f.channels * 9, f.channels]
 }
 
 /// A named stage, its FLOPs per sample, and a closure that runs it once.
@@ -932,26 +903,4 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
         "Winograd rows: MMAC = its products' multiply-adds, prep GF = the direct convolution's FLOPs over its time (the rate it stands for), gemm = its 16 batched products [tiles, C_in] × [C_in, C_out] alone, at their own GFLOP/s; share = their time / the layer's"
     );
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_training_step_is_three_forwards_less_the_image_convs_input_gradients() {
-        // official(): the 5×5 stride-2 stem conv 3 → 128 at 112², 2·128·75·112² FLOPs.
-        let official = LelanConfig::official();
-        let first = 2.0 * (128 * 75 * 112 * 112) as f64;
-        assert_eq!(first, 240_844_800.0);
-        let forward = forward_flops(&official).total();
-        assert_eq!(step_flops(&official), 3.0 * forward - first);
-        // official_col(): also EfficientNet-B0's 3×3 stride-2 stem 3 → 32 at 48², two frames.
-        let col = LelanConfig::official_col();
-        let stems = first + 2.0 * 2.0 * (32 * 27 * 48 * 48) as f64;
-        let forward = forward_flops(&col).total();
-        assert_eq!(step_flops(&col), 3.0 * forward - stems);
-        // The residual 3×3 product at batch 16: 28² positions per sample, 128·9 taps.
-        assert_eq!(residual_product_shape(&official, 16), [12544, 1152, 128]);
-    }
 }

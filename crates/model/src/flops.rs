@@ -44,6 +44,37 @@ fn linear(i: usize, o: usize) -> f64 {
     2.0 * (i * o) as f64
 }
 
+/// Output side of a stride-2 stem conv of kernel `k` ("same" padding `k / 2`) over `side`.
+fn stem_side(side: usize, k: usize) -> usize {
+    (side + 2 * (k / 2) - k) / 2 + 1
+}
+
+/// Side of the FiLM network's maps after its stride-2 stem, where the residual blocks run.
+pub fn residual_side(config: &LelanConfig) -> usize {
+    config
+        .film
+        .stem_kernels
+        .iter()
+        .fold(config.image_size_px, |side, &k| stem_side(side, k))
+}
+
+/// FLOPs per sample of one training step: each layer's forward, its weight gradient (the same
+/// products) and its input gradient (the same again), less the input gradients of the
+/// convolutions that read images, which nothing needs. Normalisations, activations and the
+/// optimiser are not counted.
+pub fn training_step_flops(config: &LelanConfig) -> f64 {
+    let f = &config.film;
+    let mut images = f.stem_kernels.first().map_or(0.0, |&k| {
+        conv(3, f.channels, k, 1, stem_side(config.image_size_px, k))
+    });
+    if let Some(h) = &config.history {
+        // EfficientNet's 3×3 stride-2 stem, once per frame.
+        let side = h.image_size_px.div_ceil(2);
+        images += (h.context_frames + 1) as f64 * conv(3, h.encoder.stem_channels, 3, 1, side);
+    }
+    3.0 * forward_flops(config).total() - images
+}
+
 /// FLOPs per sample of `config`'s forward pass.
 pub fn forward_flops(config: &LelanConfig) -> StageFlops {
     let f = &config.film;
@@ -55,7 +86,7 @@ pub fn forward_flops(config: &LelanConfig) -> StageFlops {
     let mut side = config.image_size_px;
     let mut c_in = 3;
     for &k in &f.stem_kernels {
-        side = (side + 2 * (k / 2) - k) / 2 + 1;
+        side = stem_side(side, k);
         s.film_stem += conv(c_in, c, k, 1, side);
         c_in = c;
     }
@@ -112,5 +143,23 @@ mod tests {
         assert!((s.film_stem / 1e9 - 1.397).abs() < 0.001);
         assert!((s.film_residual / 1e9 - 2.058).abs() < 0.001);
         assert!((s.film_deep / 1e9 - 0.460).abs() < 0.001);
+    }
+
+    #[test]
+    fn a_training_step_is_three_forwards_less_the_image_convs_input_gradients() {
+        // official(): the 5×5 stride-2 stem conv 3 → 128 at 112², 2·128·75·112² FLOPs.
+        let official = LelanConfig::official();
+        let first = 2.0 * (128 * 75 * 112 * 112) as f64;
+        assert_eq!(first, 240_844_800.0);
+        let forward = forward_flops(&official).total();
+        assert_eq!(training_step_flops(&official), 3.0 * forward - first);
+        // official_col(): also EfficientNet-B0's 3×3 stride-2 stem 3 → 32 at 48², two frames.
+        let col = LelanConfig::official_col();
+        let stems = first + 2.0 * 2.0 * (32 * 27 * 48 * 48) as f64;
+        let forward = forward_flops(&col).total();
+        assert_eq!(training_step_flops(&col), 3.0 * forward - stems);
+        // The residual blocks of official() run at 28² (224 → 112 → 56 → 28), tiny()'s at 12².
+        assert_eq!(residual_side(&official), 28);
+        assert_eq!(residual_side(&LelanConfig::tiny()), 12);
     }
 }
