@@ -139,6 +139,27 @@ pub struct EvalArgs {
     /// rounding differently; README "Speed").
     #[arg(long)]
     pub winograd: bool,
+    /// Also run every policy with each episode's prompt swapped for another episode's (same
+    /// targets and success rule; [`shuffled_prompts`]): a policy that listens loses successes,
+    /// one that steers by the image alone scores the same.
+    #[arg(long)]
+    pub shuffled_prompts: bool,
+}
+
+/// The language control of `lelan eval --shuffled-prompts`: the same episodes, each with the
+/// words of the episode half the list further on (a rotation by `n/2`, so for `n ≥ 2` no
+/// episode keeps its own prompt), while target, start and success rule stay the episode's.
+pub fn shuffled_prompts(specs: &[EpisodeSpec]) -> Vec<EpisodeSpec> {
+    let n = specs.len();
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let mut s = s.clone();
+            s.prompt.text = specs[(i + n / 2) % n].prompt.text.clone();
+            s
+        })
+        .collect()
 }
 
 /// One method's results in the paper's layout.
@@ -297,12 +318,21 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut methods = Vec::new();
+    let shuffled = shuffled_prompts(&specs);
     for (name, driver) in &mut drivers {
         let results = run_all(name, &specs, &rig, &robot, driver, &a.out, a.pictures)?;
         methods.push(MethodScores {
             method: name.clone(),
             columns: paper_columns(&results),
         });
+        if a.shuffled_prompts {
+            let control = format!("{name}, prompts shuffled across episodes");
+            let results = run_all(&control, &shuffled, &rig, &robot, driver, &a.out, 0)?;
+            methods.push(MethodScores {
+                method: control,
+                columns: paper_columns(&results),
+            });
+        }
     }
     for b in a.baselines.iter().filter(|b| b.as_str() != "none") {
         let (mut baseline, method): (Box<dyn Controller>, String) = match b.as_str() {
@@ -451,4 +481,52 @@ pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shuffled_prompts_move_every_prompt_half_the_list_on_and_keep_the_episodes() {
+        let robot = RobotConfig::default();
+        let rig = eval_rig(32);
+        let specs = crate::sim::eval_episodes(1, &rig, &robot);
+        let n = specs.len();
+        assert!(n >= 2, "{n} episodes");
+        let shuffled = shuffled_prompts(&specs);
+        assert_eq!(shuffled.len(), n);
+        for (i, (s, t)) in specs.iter().zip(&shuffled).enumerate() {
+            assert_eq!(
+                t.prompt.text,
+                specs[(i + n / 2) % n].prompt.text,
+                "episode {i}"
+            );
+            assert_eq!(
+                (
+                    t.prompt.target,
+                    t.prompt.kind,
+                    t.kind,
+                    t.start,
+                    t.scene_seed,
+                    t.scene
+                ),
+                (
+                    s.prompt.target,
+                    s.prompt.kind,
+                    s.kind,
+                    s.start,
+                    s.scene_seed,
+                    s.scene
+                ),
+                "episode {i} keeps its target, start and world"
+            );
+        }
+        let words = |v: &[EpisodeSpec]| {
+            let mut w: Vec<String> = v.iter().map(|s| s.prompt.text.clone()).collect();
+            w.sort();
+            w
+        };
+        assert_eq!(words(&shuffled), words(&specs), "the same prompts, moved");
+    }
 }
