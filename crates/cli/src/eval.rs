@@ -318,16 +318,16 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut methods = Vec::new();
-    let shuffled = shuffled_prompts(&specs);
+    let shuffled = a.shuffled_prompts.then(|| shuffled_prompts(&specs));
     for (name, driver) in &mut drivers {
         let results = run_all(name, &specs, &rig, &robot, driver, &a.out, a.pictures)?;
         methods.push(MethodScores {
             method: name.clone(),
             columns: paper_columns(&results),
         });
-        if a.shuffled_prompts {
+        if let Some(shuffled) = &shuffled {
             let control = format!("{name}, prompts shuffled across episodes");
-            let results = run_all(&control, &shuffled, &rig, &robot, driver, &a.out, 0)?;
+            let results = run_all(&control, shuffled, &rig, &robot, driver, &a.out, 0)?;
             methods.push(MethodScores {
                 method: control,
                 columns: paper_columns(&results),
@@ -497,10 +497,20 @@ mod tests {
         let shuffled = shuffled_prompts(&specs);
         assert_eq!(shuffled.len(), n);
         for (i, (s, t)) in specs.iter().zip(&shuffled).enumerate() {
-            assert_eq!(
-                t.prompt.text,
-                specs[(i + n / 2) % n].prompt.text,
-                "episode {i}"
+            // The words a policy hears are another episode's: on these 45 episodes no two
+            // episodes n/2 apart share their text, so every episode hears something else.
+            assert_ne!(t.prompt.text, s.prompt.text, "episode {i} keeps its words");
+            let source = &specs[(i + n / 2) % n];
+            assert_eq!(t.prompt.text, source.prompt.text, "episode {i}");
+            assert_ne!(
+                (
+                    source.scene_seed,
+                    source.scene,
+                    source.kind,
+                    source.prompt.target
+                ),
+                (s.scene_seed, s.scene, s.kind, s.prompt.target),
+                "episode {i} takes its words from another episode"
             );
             assert_eq!(
                 (
