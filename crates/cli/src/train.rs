@@ -11,7 +11,7 @@ use lelan_data::format::official::{Frame, scan};
 use lelan_data::format::official_split::{OfficialDataset, Split, split_frames};
 use lelan_model::LelanConfig;
 use lelan_model::text::ClipTextConfig;
-use lelan_train::{Trainer, TrainerConfig};
+use lelan_train::{GroundingConfig, Trainer, TrainerConfig};
 
 /// Arguments of `lelan train`.
 #[derive(clap::Args, Debug)]
@@ -63,6 +63,9 @@ fn default_every() -> usize {
 fn default_val_batches() -> usize {
     4
 }
+fn default_grounding_frames() -> usize {
+    64
+}
 
 /// The run file.
 #[derive(Debug, serde::Deserialize)]
@@ -82,6 +85,12 @@ pub struct RunFile {
     /// Validation batches per validation (default 4).
     #[serde(default = "default_val_batches")]
     pub validation_batches: usize,
+    /// Held-out frames of the grounding metric at each validation (default 64; 0 = off):
+    /// frames with two or more objects the prompt tells apart, each object asked for by its
+    /// first prompt; the share of prompts whose end point lies nearest the named object,
+    /// beside the most a prompt-blind policy reaches (`lelan_train::GroundingStats`).
+    #[serde(default = "default_grounding_frames")]
+    pub grounding_frames: usize,
     /// Start from the weights of this checkpoint (fine-tuning, e.g. with
     /// `collision_weight = 10`); the optimiser and schedule start afresh.
     pub init_from: Option<PathBuf>,
@@ -330,7 +339,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if trainer.step == 0 {
         writeln!(
             csv,
-            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m"
+            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance"
         )?;
     }
     let (mut curve, mut val_curve) = (Vec::new(), Vec::new());
@@ -351,8 +360,23 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 .validate(&val, run.validation_batches, 0xda7a)
                 .map_err(|e| anyhow::anyhow!("validation: {e}"))?;
             val_curve.push((s.step, v.pose));
+            let grounding = if run.grounding_frames > 0 {
+                let config = GroundingConfig {
+                    max_frames: run.grounding_frames,
+                    ..GroundingConfig::default()
+                };
+                let g = trainer
+                    .grounding(&val, &config)
+                    .map_err(|e| anyhow::anyhow!("grounding: {e}"))?;
+                (g.frames > 0).then_some(g)
+            } else {
+                None
+            };
+            let (g_rate, g_chance) = grounding.map_or((String::new(), String::new()), |g| {
+                (g.rate().to_string(), g.chance().to_string())
+            });
             row += &format!(
-                ",{},{},{},{},{}",
+                ",{},{},{},{},{},{g_rate},{g_chance}",
                 v.pose, v.smooth, v.collision, v.final_error_m, v.straight_final_error_m
             );
             trainer.save(&checkpoint)?;
@@ -376,7 +400,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             let rate = (done - first) as f64 / start.elapsed().as_secs_f64();
             let eta = (trainer.config.total_steps - done) as f64 / rate.max(1e-9);
             println!(
-                "step {done}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m) | {rate:.2} steps/s, ETA {:.0} s",
+                "step {done}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m){} | {rate:.2} steps/s, ETA {:.0} s",
                 trainer.config.total_steps,
                 s.learning_rate,
                 s.pose,
@@ -386,11 +410,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 v.collision,
                 v.final_error_m,
                 v.straight_final_error_m,
+                grounding.map_or(String::new(), |g| format!(
+                    ", prompts followed {:.2} of {} (prompt-blind at most {:.2})",
+                    g.rate(),
+                    g.prompts,
+                    g.chance()
+                )),
                 eta
             );
             plot(&run.out_dir.join("loss.png"), &curve, &val_curve)?;
         } else {
-            row += ",,,,,";
+            row += ",,,,,,,";
         }
         writeln!(csv, "{row}")?;
     }
@@ -499,8 +529,13 @@ mod tests {
             .expect("minimal run file");
         assert_eq!(run.trainer, TrainerConfig::default());
         assert_eq!(
-            (run.every, run.validation_batches, run.out_dir),
-            (100, 4, PathBuf::from("runs/lelan"))
+            (
+                run.every,
+                run.validation_batches,
+                run.grounding_frames,
+                run.out_dir
+            ),
+            (100, 4, 64, PathBuf::from("runs/lelan"))
         );
         assert_eq!(run.trainer.batch_size, 256);
         assert!(

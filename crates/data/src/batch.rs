@@ -255,6 +255,24 @@ impl<'a> Sampler<'a> {
             max_distance_m: c.max_distance_m,
         })
     }
+
+    /// The draw of object `object` of frame `frame` with `prompt`, without augmentation (no
+    /// crop, no flip): what an evaluation on fixed samples feeds [`Sampler::assemble`].
+    /// `None` when either index is out of range.
+    pub fn fixed_draw(&self, frame: usize, object: usize, prompt: &str) -> Option<Draw> {
+        let obj = self.frames.get(frame)?.objects.get(object)?;
+        let [x, _, z] = obj.pose_median;
+        Some(Draw {
+            frame,
+            previous: self.previous[frame],
+            object,
+            prompt: prompt.to_owned(),
+            bbox_px: obj.bbox.map(clamp_bbox),
+            target_m: (x, z),
+            crop_px: (0, 0),
+            flip: false,
+        })
+    }
 }
 
 /// The augmentation of one image: take the front view (the first `front_px` columns of the

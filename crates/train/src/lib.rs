@@ -7,12 +7,16 @@
 
 mod adamw;
 mod checkpoint;
+mod grounding;
 mod multi_device;
 mod schedule;
 mod trainer;
 
 pub use adamw::FusedAdamW;
 pub use checkpoint::CheckpointError;
+pub use grounding::{
+    GroundingConfig, GroundingFrame, GroundingStats, grounding_frames, grounding_score,
+};
 pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device};
 pub use schedule::learning_rate;
 pub use trainer::{

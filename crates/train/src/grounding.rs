@@ -1,0 +1,334 @@
+//! Whether a policy follows its prompt: held-out frames where the prompt decides the goal.
+//!
+//! J_pose and the end error reward two skills at once: steering toward what is in view, and
+//! choosing the object the words name. A policy can lower both with the first alone; the
+//! default policy of 2026-12-17 did (weights/README.md). This metric measures the second. On
+//! frames with two or more objects the sampler would use (detected, in the front view, with a
+//! string prompt), all within `max_distance_m`, pairwise at least `min_bearing_gap_rad` apart
+//! in bearing and named by different first prompts, the policy is asked for each object in
+//! turn, with that object's first prompt and the image as stored (no crop, no flip). A prompt
+//! counts as *followed* when the predicted end point lies strictly nearer (in `(x, z)`) the
+//! named object than every other candidate of the frame.
+//!
+//! A policy that ignores its prompt predicts one end point per frame, which is strictly
+//! nearest to at most one candidate: it follows at most one prompt per frame, so its rate is
+//! at most frames / prompts, the *chance* level reported beside the rate
+//! ([`GroundingStats::chance`]).
+
+use lelan_data::batch::Sampler;
+use lelan_data::format::official::Frame;
+
+use crate::Trainer;
+
+/// Which frames the metric uses; defaults are ours.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundingConfig {
+    /// At most this many frames, spread evenly over the qualifying ones (64).
+    pub max_frames: usize,
+    /// Candidates farther than this are left out, metres (5: a little beyond the 4 m that
+    /// `tiny()`'s 24 steps of 0.333 s at 0.5 m/s can reach).
+    pub max_distance_m: f64,
+    /// Smallest bearing difference between two candidates of one frame, radians (0.15,
+    /// about 9°); a frame with a closer pair is left out.
+    pub min_bearing_gap_rad: f64,
+}
+
+impl Default for GroundingConfig {
+    fn default() -> Self {
+        Self {
+            max_frames: 64,
+            max_distance_m: 5.0,
+            min_bearing_gap_rad: 0.15,
+        }
+    }
+}
+
+/// One frame of the metric: its candidates, each with the prompt it is asked with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundingFrame {
+    /// Index in the frame list the selection ran on.
+    pub frame: usize,
+    /// Object indices in the frame.
+    pub objects: Vec<usize>,
+    /// Each object's first prompt.
+    pub prompts: Vec<String>,
+    /// Each object's `(x right, z forward)`, metres.
+    pub targets_m: Vec<(f64, f64)>,
+}
+
+/// Prompts followed on the metric's frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct GroundingStats {
+    /// Frames used.
+    pub frames: usize,
+    /// Prompts asked (the candidates of all frames).
+    pub prompts: usize,
+    /// Prompts whose predicted end point was strictly nearest the named object.
+    pub followed: usize,
+}
+
+impl GroundingStats {
+    /// Share of prompts followed (NaN without frames).
+    pub fn rate(&self) -> f64 {
+        self.followed as f64 / self.prompts as f64
+    }
+
+    /// The most a prompt-blind policy can reach: frames / prompts (NaN without frames).
+    pub fn chance(&self) -> f64 {
+        self.frames as f64 / self.prompts as f64
+    }
+}
+
+/// The frames of `frames` that qualify (module docs), at most `config.max_frames` of them spread
+/// evenly, in order. `image_px` is the stored side whose columns are the front view.
+pub fn grounding_frames(
+    frames: &[&Frame],
+    image_px: usize,
+    config: &GroundingConfig,
+) -> Vec<GroundingFrame> {
+    let qualifying: Vec<GroundingFrame> = frames
+        .iter()
+        .enumerate()
+        .filter_map(|(fi, f)| qualify(fi, f, image_px, config))
+        .collect();
+    let n = qualifying.len();
+    let keep = config.max_frames.min(n);
+    (0..keep)
+        .map(|i| qualifying[i * n / keep].clone())
+        .collect()
+}
+
+fn qualify(
+    frame: usize,
+    f: &Frame,
+    image_px: usize,
+    config: &GroundingConfig,
+) -> Option<GroundingFrame> {
+    let mut g = GroundingFrame {
+        frame,
+        objects: Vec::new(),
+        prompts: Vec::new(),
+        targets_m: Vec::new(),
+    };
+    for (oi, o) in f.objects.iter().enumerate() {
+        let [x, _, z] = o.pose_median;
+        let prompt = o.prompt.iter().flatten().next();
+        let Some(prompt) = prompt else { continue };
+        if !o.obj_detect || o.bbox[3] > image_px as f64 || x.hypot(z) >= config.max_distance_m {
+            continue;
+        }
+        g.objects.push(oi);
+        g.prompts.push(prompt.clone());
+        g.targets_m.push((x, z));
+    }
+    let n = g.objects.len();
+    if n < 2 {
+        return None;
+    }
+    for i in 0..n {
+        for j in 0..i {
+            let (a, b) = (g.targets_m[i], g.targets_m[j]);
+            let gap = (a.0.atan2(a.1) - b.0.atan2(b.1)).abs();
+            if gap < config.min_bearing_gap_rad || g.prompts[i] == g.prompts[j] {
+                return None;
+            }
+        }
+    }
+    Some(g)
+}
+
+/// Scores predicted end points: `end_points_m[f][k]` is the end point for frame `f`'s prompt
+/// `k`. A frame whose count of end points differs from its candidates' is an error.
+pub fn grounding_score(
+    frames: &[GroundingFrame],
+    end_points_m: &[Vec<(f64, f64)>],
+) -> Result<GroundingStats, String> {
+    if frames.len() != end_points_m.len() {
+        return Err(format!(
+            "{} frames but end points for {}",
+            frames.len(),
+            end_points_m.len()
+        ));
+    }
+    let mut stats = GroundingStats::default();
+    for (f, ends) in frames.iter().zip(end_points_m) {
+        if ends.len() != f.targets_m.len() {
+            return Err(format!(
+                "frame {}: {} candidates but {} end points",
+                f.frame,
+                f.targets_m.len(),
+                ends.len()
+            ));
+        }
+        stats.frames += 1;
+        stats.prompts += ends.len();
+        for (k, e) in ends.iter().enumerate() {
+            let d = |t: (f64, f64)| (t.0 - e.0).hypot(t.1 - e.1);
+            let named = d(f.targets_m[k]);
+            let strictly_nearest = f
+                .targets_m
+                .iter()
+                .enumerate()
+                .all(|(j, &t)| j == k || d(t) > named);
+            stats.followed += strictly_nearest as usize;
+        }
+    }
+    Ok(stats)
+}
+
+impl Trainer {
+    /// The grounding metric (module docs) of the policy being trained on `sampler`'s frames,
+    /// in batches of the trainer's batch size, without touching the weights. No qualifying
+    /// frame gives zero counts (rate and chance NaN).
+    pub fn grounding(
+        &self,
+        sampler: &Sampler<'_>,
+        config: &GroundingConfig,
+    ) -> Result<GroundingStats, Box<dyn std::error::Error + Send + Sync>> {
+        let frames = grounding_frames(sampler.frames(), sampler.config.image_px, config);
+        let mut draws = Vec::new();
+        for f in &frames {
+            for (&o, p) in f.objects.iter().zip(&f.prompts) {
+                draws.push(sampler.fixed_draw(f.frame, o, p).ok_or("frame index")?);
+            }
+        }
+        let history_px = self
+            .policy_config
+            .history
+            .as_ref()
+            .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
+        let mut ends = Vec::with_capacity(draws.len());
+        for chunk in draws.chunks(self.config.batch_size.max(1)) {
+            let batch = sampler.assemble(chunk, history_px, &self.device)?;
+            let text = self.text_features(&batch.prompts)?;
+            let out = self.model.policy.forward(lelan_model::PolicyInput {
+                image: batch.image,
+                text,
+                history: batch.history,
+            });
+            let end = out.trajectory.final_position().into_data().convert::<f64>();
+            let end = end.as_slice::<f64>().map_err(|e| format!("{e:?}"))?;
+            ends.extend(end.chunks_exact(2).map(|p| (p[0], p[1])));
+        }
+        let mut it = ends.into_iter();
+        let per_frame: Vec<Vec<(f64, f64)>> = frames
+            .iter()
+            .map(|f| it.by_ref().take(f.objects.len()).collect())
+            .collect();
+        Ok(grounding_score(&frames, &per_frame)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lelan_data::format::official::OfficialObject;
+
+    fn object(x: f64, z: f64, prompt: &str) -> OfficialObject {
+        OfficialObject {
+            bbox: [10.0, 50.0, 10.0, 60.0],
+            obj_detect: true,
+            pose_median: [x, 0.2, z],
+            prompt: vec![None, Some(prompt.into())],
+            teacher: None,
+        }
+    }
+
+    fn frame(objects: Vec<OfficialObject>) -> Frame {
+        Frame {
+            sequence: "s".into(),
+            index: 0,
+            image: "unused.jpg".into(),
+            objects,
+        }
+    }
+
+    #[test]
+    fn frames_qualify_only_when_the_prompt_decides() {
+        let c = GroundingConfig::default();
+        let two = frame(vec![
+            object(-1.0, 3.0, "go to a"),
+            object(1.0, 3.0, "go to b"),
+        ]);
+        let one = frame(vec![object(-1.0, 3.0, "go to a")]);
+        // atan(0.1/3) − atan(−0.1/3) = 0.0666 rad < 0.15.
+        let close = frame(vec![
+            object(-0.1, 3.0, "go to a"),
+            object(0.1, 3.0, "go to b"),
+        ]);
+        let same = frame(vec![
+            object(-1.0, 3.0, "go to a"),
+            object(1.0, 3.0, "go to a"),
+        ]);
+        let mut far = two.clone();
+        far.objects[1].pose_median = [4.0, 0.2, 3.0]; // 5 m away: dropped, one left
+        let mut behind_edge = two.clone();
+        behind_edge.objects[0].bbox[3] = 300.0; // outside the 224-px front view
+        let mut three = two.clone();
+        three.objects.push(object(0.0, 4.0, "go to c"));
+        three.objects[2].obj_detect = false; // not detected: not a candidate, frame still in
+        let all = [&one, &close, &same, &far, &behind_edge, &two, &three];
+        let got = grounding_frames(&all, 224, &c);
+        assert_eq!(got.iter().map(|g| g.frame).collect::<Vec<_>>(), vec![5, 6]);
+        assert_eq!(got[0].objects, vec![0, 1]);
+        assert_eq!(got[0].prompts, vec!["go to a", "go to b"]);
+        assert_eq!(got[0].targets_m, vec![(-1.0, 3.0), (1.0, 3.0)]);
+        assert_eq!(got[1].objects, vec![0, 1]);
+        // At most max_frames, spread evenly: 10 qualifying, 4 kept → 0, 2, 5, 7.
+        let ten: Vec<&Frame> = std::iter::repeat_n(&two, 10).collect();
+        let c4 = GroundingConfig { max_frames: 4, ..c };
+        let kept: Vec<usize> = grounding_frames(&ten, 224, &c4)
+            .iter()
+            .map(|g| g.frame)
+            .collect();
+        assert_eq!(kept, vec![0, 2, 5, 7]);
+    }
+
+    #[test]
+    fn an_oracle_follows_every_prompt_and_a_prompt_blind_policy_at_most_one_per_frame() {
+        let f = |targets: Vec<(f64, f64)>| GroundingFrame {
+            frame: 0,
+            objects: (0..targets.len()).collect(),
+            prompts: (0..targets.len()).map(|k| format!("p{k}")).collect(),
+            targets_m: targets,
+        };
+        let frames = vec![
+            f(vec![(-1.0, 3.0), (1.0, 3.0)]),
+            f(vec![(-2.0, 2.0), (0.0, 4.0), (2.0, 2.0)]),
+        ];
+        let oracle: Vec<Vec<(f64, f64)>> = frames.iter().map(|f| f.targets_m.clone()).collect();
+        let s = grounding_score(&frames, &oracle).expect("fits");
+        assert_eq!((s.frames, s.prompts, s.followed), (2, 5, 5));
+        assert_eq!(s.rate(), 1.0);
+        assert_eq!(s.chance(), 0.4);
+        // One end point per frame, whatever the prompt: frame 0's (−0.5, 3) is nearest
+        // candidate 0; frame 1's (0, 0) is 2.83 m from both side candidates and 4 m from the
+        // middle one, a tie: no prompt followed there.
+        let blind = vec![vec![(-0.5, 3.0); 2], vec![(0.0, 0.0); 3]];
+        let s = grounding_score(&frames, &blind).expect("fits");
+        assert_eq!(s.followed, 1);
+        // Each prompt's end point nearer its own object than the others, though short of it.
+        let half = vec![
+            vec![(-0.2, 3.0), (0.2, 3.0)],
+            vec![(-1.5, 2.2), (0.0, 3.5), (1.5, 2.2)],
+        ];
+        assert_eq!(grounding_score(&frames, &half).expect("fits").followed, 5);
+        // Each prompt sent to another candidate: none followed.
+        let swapped = vec![
+            vec![(1.0, 3.0), (-1.0, 3.0)],
+            vec![(2.0, 2.0), (-2.0, 2.0), (-2.0, 2.0)],
+        ];
+        assert_eq!(
+            grounding_score(&frames, &swapped).expect("fits").followed,
+            0
+        );
+        let err = grounding_score(&frames, &oracle[..1]).expect_err("count");
+        assert!(err.contains("2 frames but end points for 1"), "{err}");
+        let err =
+            grounding_score(&frames, &[vec![(0.0, 0.0)], oracle[1].clone()]).expect_err("count");
+        assert!(
+            err.contains("frame 0: 2 candidates but 1 end points"),
+            "{err}"
+        );
+    }
+}
