@@ -192,20 +192,10 @@ impl Trainer {
                 draws.push(sampler.fixed_draw(f.frame, o, p).ok_or("frame index")?);
             }
         }
-        let history_px = self
-            .policy_config
-            .history
-            .as_ref()
-            .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
         let mut ends = Vec::with_capacity(draws.len());
         for chunk in draws.chunks(self.config.batch_size.max(1)) {
-            let batch = sampler.assemble(chunk, history_px, &self.device)?;
-            let text = self.text_features(&batch.prompts)?;
-            let out = self.model.policy.forward(lelan_model::PolicyInput {
-                image: batch.image,
-                text,
-                history: batch.history,
-            });
+            let (input, _) = self.input_of(sampler, chunk)?;
+            let out = self.model.policy.forward(input);
             let end = out.trajectory.final_position().into_data().convert::<f64>();
             let end = end.as_slice::<f64>().map_err(|e| format!("{e:?}"))?;
             ends.extend(end.chunks_exact(2).map(|p| (p[0], p[1])));

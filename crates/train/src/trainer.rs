@@ -257,12 +257,23 @@ impl Trainer {
         let draws = (0..self.config.batch_size)
             .map(|_| sampler.draw(rng))
             .collect::<Result<Vec<_>, _>>()?;
+        self.input_of(sampler, &draws)
+    }
+
+    /// Decodes `draws` (history frames at the run's side, when the policy has a history
+    /// encoder) and runs the text tower on their prompts: the policy's input and the batch.
+    pub(crate) fn input_of(
+        &self,
+        sampler: &Sampler<'_>,
+        draws: &[lelan_data::batch::Draw],
+    ) -> Result<(PolicyInput, lelan_data::batch::Batch), Box<dyn std::error::Error + Send + Sync>>
+    {
         let history_px = self
             .policy_config
             .history
             .as_ref()
             .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
-        let batch = sampler.assemble(&draws, history_px, &self.device)?;
+        let batch = sampler.assemble(draws, history_px, &self.device)?;
         let text = self.text_features(&batch.prompts)?;
         let input = PolicyInput {
             image: batch.image.clone(),
