@@ -16,7 +16,7 @@ use lelan_sim::geometry::V2;
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::{Command, RobotConfig};
-use lelan_sim::scores::{ScoreRow, score};
+use lelan_sim::scores::{ScoreRow, endings_markdown, score};
 use lelan_sim::world::SceneKind;
 use serde::Serialize;
 
@@ -206,7 +206,8 @@ pub fn paper_columns(results: &[EpisodeResult]) -> Vec<ScoreRow> {
 }
 
 /// The comparison table: one row per method, success with its 95 % interval and episode count
-/// per column; then collision, wrong object and SPL for the totals.
+/// per column; then collision, wrong object and SPL for the totals; then how the episodes
+/// ended, in total, without and with an obstacle.
 pub fn paper_markdown(methods: &[MethodScores]) -> String {
     let Some(first) = methods.first() else {
         return String::new();
@@ -239,6 +240,17 @@ pub fn paper_markdown(methods: &[MethodScores]) -> String {
             t.spl,
             t.time_to_goal_s.map_or("–".into(), |v| format!("{v:.1}"))
         );
+    }
+    for group in ["total", "without obstacle", "with obstacle"] {
+        let rows: Vec<(&str, &ScoreRow)> = methods
+            .iter()
+            .filter_map(|m| {
+                let c = m.columns.iter().find(|c| c.group == group)?;
+                Some((m.method.as_str(), c))
+            })
+            .collect();
+        s += &format!("\nHow the episodes ended, {group}:\n\n");
+        s += &endings_markdown(&rows);
     }
     s
 }

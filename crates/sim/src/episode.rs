@@ -408,6 +408,59 @@ pub fn sample_episode(
     None
 }
 
+/// How an episode ended: exactly one of these for every episode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Ending {
+    /// The body came within [`SUCCESS_RADIUS_M`] of the target: success.
+    Arrived,
+    /// The body touched an obstacle (the one an obstacle episode adds, or clutter).
+    HitObstacle,
+    /// The body touched an object that is not an obstacle (another object of the scene).
+    HitObject,
+    /// The body touched a wall, pillar, hedge or the area's edge.
+    HitStructure,
+    /// It ended, untouched, with the body within [`WRONG_OBJECT_RADIUS_M`] of an object
+    /// other than the target (the `wrong_object` flag; it wins over `ShortOfTarget` when
+    /// both hold).
+    WrongObject,
+    /// It ended, untouched, with the body within [`WRONG_OBJECT_RADIUS_M`] of the target but
+    /// not within [`SUCCESS_RADIUS_M`]: it stopped or dawdled short of the goal.
+    ShortOfTarget,
+    /// It stood still for 3 s anywhere else (the controller gave up or thought it had arrived).
+    Stopped,
+    /// The time limit ran out anywhere else.
+    TimeLimit,
+}
+
+impl Ending {
+    /// Every ending, in table order.
+    pub const ALL: [Ending; 8] = [
+        Ending::Arrived,
+        Ending::HitObstacle,
+        Ending::HitObject,
+        Ending::HitStructure,
+        Ending::WrongObject,
+        Ending::ShortOfTarget,
+        Ending::Stopped,
+        Ending::TimeLimit,
+    ];
+
+    /// Name in tables and JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Ending::Arrived => "arrived",
+            Ending::HitObstacle => "hit_obstacle",
+            Ending::HitObject => "hit_object",
+            Ending::HitStructure => "hit_structure",
+            Ending::WrongObject => "wrong_object",
+            Ending::ShortOfTarget => "short_of_target",
+            Ending::Stopped => "stopped",
+            Ending::TimeLimit => "time_limit",
+        }
+    }
+}
+
 /// How an episode went.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct EpisodeResult {
@@ -419,6 +472,8 @@ pub struct EpisodeResult {
     pub collision: Option<Contact>,
     /// Failed near another object.
     pub wrong_object: bool,
+    /// How it ended (a finer split of `success`, `collision` and `wrong_object`).
+    pub ending: Ending,
     /// When the target was reached, seconds.
     pub time_to_goal_s: Option<f32>,
     /// How long the episode ran, seconds.
@@ -571,13 +626,31 @@ pub fn run_episode_in(
         }
     }
     let success = time_to_goal_s.is_some();
+    let body_gap =
+        |o: &Object| distance_to_polygon(pose.position(), &o.footprint()) - robot.radius_m;
     let wrong_object = !success
         && collision.is_none()
-        && world.objects.iter().any(|o| {
-            o.instance != target
-                && distance_to_polygon(pose.position(), &o.footprint()) - robot.radius_m
-                    <= WRONG_OBJECT_RADIUS_M
-        });
+        && world
+            .objects
+            .iter()
+            .any(|o| o.instance != target && body_gap(o) <= WRONG_OBJECT_RADIUS_M);
+    let ending = match collision {
+        _ if success => Ending::Arrived,
+        Some(Contact::Structure) => Ending::HitStructure,
+        Some(Contact::Object(i)) if world.object(i).is_some_and(|o| o.is_obstacle) => {
+            Ending::HitObstacle
+        }
+        Some(Contact::Object(_)) => Ending::HitObject,
+        None if wrong_object => Ending::WrongObject,
+        None if world
+            .object(target)
+            .is_some_and(|o| body_gap(o) <= WRONG_OBJECT_RADIUS_M) =>
+        {
+            Ending::ShortOfTarget
+        }
+        None if idle_ticks as f32 * dt >= 3.0 => Ending::Stopped,
+        None => Ending::TimeLimit,
+    };
     let spl = if success && shortest_path_m.is_finite() {
         shortest_path_m / path_length_m.max(shortest_path_m).max(1e-6)
     } else {
@@ -588,6 +661,7 @@ pub fn run_episode_in(
         success,
         collision,
         wrong_object,
+        ending,
         time_to_goal_s,
         duration_s: tick as f32 * dt,
         path_length_m,

@@ -1,9 +1,12 @@
 //! Scores over episodes, grouped as the paper's tables: success (with a 95 % Wilson
-//! interval), collision rate, wrong-object rate, SPL and time to goal; JSON and Markdown.
+//! interval), collision rate, wrong-object rate, SPL, time to goal and how the episodes
+//! ended; JSON and Markdown.
+
+use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::episode::EpisodeResult;
+use crate::episode::{Ending, EpisodeResult};
 
 /// One row of a score table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -24,6 +27,8 @@ pub struct ScoreRow {
     pub spl: f64,
     /// Mean time to goal over successes, seconds.
     pub time_to_goal_s: Option<f64>,
+    /// Episodes per [`Ending`] (every ending listed, zeros included; they sum to `episodes`).
+    pub endings: BTreeMap<Ending, usize>,
 }
 
 /// The 95 % Wilson score interval of `k` successes in `n` trials.
@@ -66,7 +71,37 @@ pub fn score(group: &str, results: &[&EpisodeResult]) -> ScoreRow {
             results.iter().map(|r| r.spl as f64).sum::<f64>() / n as f64
         },
         time_to_goal_s: (!times.is_empty()).then(|| times.iter().sum::<f64>() / times.len() as f64),
+        endings: Ending::ALL
+            .into_iter()
+            .map(|e| (e, results.iter().filter(|r| r.ending == e).count()))
+            .collect(),
     }
+}
+
+/// A Markdown table of how the episodes of each `(label, row)` ended: one column per
+/// [`Ending`], the share with the count beside it.
+pub fn endings_markdown(rows: &[(&str, &ScoreRow)]) -> String {
+    let mut s = String::from("| method | episodes |");
+    for e in Ending::ALL {
+        s += &format!(" {} |", e.name().replace('_', " "));
+    }
+    s += "\n|---|---:|";
+    s += &"---:|".repeat(Ending::ALL.len());
+    s.push('\n');
+    for (label, r) in rows {
+        s += &format!("| {label} | {} |", r.episodes);
+        for e in Ending::ALL {
+            let k = r.endings.get(&e).copied().unwrap_or(0);
+            let share = if r.episodes == 0 {
+                0.0
+            } else {
+                k as f64 / r.episodes as f64
+            };
+            s += &format!(" {share:.2} ({k}) |");
+        }
+        s.push('\n');
+    }
+    s
 }
 
 /// Rows for the total, each episode kind, each prompt kind, each episode × prompt kind

@@ -4,7 +4,7 @@ use lelan_data::batch::SampleRng;
 use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead};
 use lelan_sim::catalog::{Category, Colour, Finish};
 use lelan_sim::episode::{
-    Controller, EpisodeKind, EpisodeSpec, Observation, run_episode, run_episode_in,
+    Controller, Ending, EpisodeKind, EpisodeSpec, Observation, run_episode, run_episode_in,
 };
 use lelan_sim::geometry::{Pose2, V2};
 use lelan_sim::prompt::{Prompt, PromptKind};
@@ -516,4 +516,155 @@ fn approaches_walk_at_the_object_behind_an_obstacle_and_stop_short() {
     assert!(
         film_approaches(&world, &rig, Carrier::Robot, &[], 5, 0.3, &mut SampleRng(5)).is_empty()
     );
+}
+
+/// Drives at 0.3 m/s for `drive_ticks` ticks, then turns in place at `turn_radps` (0: stands).
+struct DriveThen {
+    tick: usize,
+    drive_ticks: usize,
+    turn_radps: f32,
+}
+impl Controller for DriveThen {
+    fn reset(&mut self, _: &str) {
+        self.tick = 0;
+    }
+    fn act(&mut self, _: &Observation) -> Command {
+        self.tick += 1;
+        if self.tick <= self.drive_ticks {
+            Command {
+                v_mps: 0.3,
+                w_radps: 0.0,
+            }
+        } else {
+            Command {
+                v_mps: 0.0,
+                w_radps: self.turn_radps,
+            }
+        }
+    }
+}
+
+#[test]
+fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() {
+    let robot = RobotConfig::default();
+    let rig = CameraRig::pinhole(32, 32, 90.0, 0.5, 0.0);
+    // From (0, 0) heading +x at 0.3 m/s; a 0.5 m cube centred at x = 2 has its near face at
+    // 1.75 m. After 40 ticks (4 s) the body's centre is at 1.2 m, its edge 1.75 − 1.2 − 0.18
+    // = 0.37 m from the face: outside the 0.2 m success radius, inside the 0.5 m one.
+    let run = |world: World, target: u16, drive_ticks: usize, turn: f32, limit_s: f32| {
+        let mut c = DriveThen {
+            tick: 0,
+            drive_ticks,
+            turn_radps: turn,
+        };
+        run_episode_in(
+            world,
+            &spec(target, Pose2::new(0.0, 0.0, 0.0), limit_s),
+            &rig,
+            &robot,
+            &mut c,
+            None,
+        )
+    };
+    let mut all = Vec::new();
+    let ahead = V2::new(2.0, 0.0);
+    let far = V2::new(-3.0, 3.0);
+
+    // The target ahead, stopped 0.37 m short: then 3 s still → short of the target, at 7 s.
+    let mut world = room();
+    let target = cube(&mut world, ahead, 0.5);
+    let r = run(world, target, 40, 0.0, 40.0);
+    assert_eq!(r.ending, Ending::ShortOfTarget, "{:?}", r.collision);
+    all.push(r.clone());
+    assert!(!r.success && !r.wrong_object && r.collision.is_none());
+    assert!(
+        (r.duration_s - 7.0).abs() < 1e-4,
+        "ended at {} s",
+        r.duration_s
+    );
+
+    // Driving on past 4.567 s reaches it (see the straight-ahead test).
+    let mut world = room();
+    let target = cube(&mut world, ahead, 0.5);
+    let r = run(world, target, 400, 0.0, 40.0);
+    assert_eq!(r.ending, Ending::Arrived);
+    all.push(r.clone());
+    assert!(r.success);
+
+    // Another object ahead, the target far away: stopping 0.37 m from it is the wrong object.
+    let mut world = room();
+    let target = cube(&mut world, far, 0.5);
+    cube(&mut world, ahead, 0.5);
+    let r = run(world.clone(), target, 40, 0.0, 40.0);
+    assert_eq!(r.ending, Ending::WrongObject);
+    all.push(r.clone());
+    assert!(r.wrong_object);
+    // Driving on into it: a collision with an object, at 5.3 s (1.57 m / 0.3 m/s = 5.233 s).
+    let r = run(world, target, 400, 0.0, 40.0);
+    assert_eq!(r.ending, Ending::HitObject);
+    all.push(r.clone());
+    assert!(
+        (r.duration_s - 5.3).abs() < 1e-4,
+        "ended at {} s",
+        r.duration_s
+    );
+
+    // The same cube marked as an obstacle: the collision is with the obstacle.
+    let mut world = room();
+    let target = cube(&mut world, far, 0.5);
+    let obstacle = cube(&mut world, ahead, 0.5);
+    world
+        .objects
+        .iter_mut()
+        .filter(|o| o.instance == obstacle)
+        .for_each(|o| o.is_obstacle = true);
+    let r = run(world, target, 400, 0.0, 40.0);
+    assert_eq!(r.collision, Some(Contact::Object(obstacle)));
+    assert_eq!(r.ending, Ending::HitObstacle);
+    all.push(r.clone());
+
+    // Nothing ahead: into the east wall (x = 5) at (5 − 0.18) / 0.3 = 16.07 s.
+    let mut world = room();
+    let target = cube(&mut world, far, 0.5);
+    let r = run(world.clone(), target, 400, 0.0, 40.0);
+    assert_eq!(r.ending, Ending::HitStructure);
+    all.push(r.clone());
+    assert!(
+        (r.duration_s - 16.1).abs() < 1e-4,
+        "ended at {} s",
+        r.duration_s
+    );
+    // Stopped in the open after 10 ticks (0.3 m): 3 s still, so it ends at 1 + 3 = 4 s.
+    let r = run(world.clone(), target, 10, 0.0, 40.0);
+    assert_eq!(r.ending, Ending::Stopped);
+    all.push(r.clone());
+    assert!(
+        (r.duration_s - 4.0).abs() < 1e-4,
+        "ended at {} s",
+        r.duration_s
+    );
+    // Turning in place there until the 6 s limit: out of time.
+    let r = run(world, target, 10, 0.5, 6.0);
+    assert_eq!(r.ending, Ending::TimeLimit);
+    all.push(r.clone());
+    assert!(
+        (r.duration_s - 6.0).abs() < 1e-4,
+        "ended at {} s",
+        r.duration_s
+    );
+
+    // The score row counts each once: one episode per ending.
+    let row = lelan_sim::scores::score("all", &all.iter().collect::<Vec<_>>());
+    assert_eq!(row.episodes, 8);
+    assert!(row.endings.values().all(|&k| k == 1), "{:?}", row.endings);
+    assert_eq!(row.endings.len(), Ending::ALL.len());
+    assert!(
+        (row.collision - 3.0 / 8.0).abs() < 1e-12 && (row.wrong_object - 1.0 / 8.0).abs() < 1e-12
+    );
+
+    // Every ending has a name of its own.
+    let mut names: Vec<&str> = Ending::ALL.iter().map(|e| e.name()).collect();
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), Ending::ALL.len());
 }
