@@ -22,6 +22,10 @@ fn config() -> TrainerConfig {
     }
 }
 
+/// Held by every test here that builds a trainer: trainers seed and draw from the device's one
+/// generator (weights, dropout), so two at once would change each other's numbers.
+static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn policy_config() -> LelanConfig {
     // The tiny graph at the fixture's 224-pixel frames.
     LelanConfig {
@@ -32,6 +36,7 @@ fn policy_config() -> LelanConfig {
 
 #[test]
 fn resumed_run_equals_uninterrupted_run() {
+    let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
     let report = scan(&root, true).expect("scan");
     let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
@@ -221,4 +226,65 @@ mod mixing_and_teachers {
             assert_eq!((t[32 + 2 * k], t[32 + 2 * k + 1]), (0.0, 0.0));
         }
     }
+}
+
+#[test]
+fn fine_tuning_from_a_policy_bundle_starts_from_its_weights() {
+    let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let device = Device::flex().autodiff();
+    let trained = Trainer::new(
+        config(),
+        policy_config(),
+        ClipTextConfig::tiny(),
+        device.clone(),
+    );
+    let dir = scratch_dir("bundle-fine-tune");
+    let bundle = dir.join("policy.safetensors");
+    lelan_model::weights::save_native_bundle(
+        &trained.model.policy,
+        &trained.policy_config,
+        trained.model.text.as_ref().expect("text tower"),
+        &trained.text_config,
+        &bundle,
+    )
+    .expect("save bundle");
+    // Another seed: a fresh trainer with it starts elsewhere, the fine-tuned one from the bundle.
+    let other = TrainerConfig {
+        seed: 9,
+        ..config()
+    };
+    let fresh = Trainer::new(
+        other.clone(),
+        policy_config(),
+        ClipTextConfig::tiny(),
+        device.clone(),
+    );
+    let key = "policy.head.layers.0.weight";
+    assert_ne!(
+        native_tensors(&fresh.model)[key].data,
+        native_tensors(&trained.model)[key].data,
+        "seeds 3 and 9 draw different weights"
+    );
+    let tuned = Trainer::fine_tune(&bundle, other.clone(), device.clone()).expect("fine-tune");
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&trained.model),
+        &native_tensors(&tuned.model),
+        "fine-tuned from the bundle",
+    );
+    assert_eq!(tuned.step, 0);
+    assert_eq!(tuned.config, other);
+    assert_eq!(tuned.policy_config, policy_config());
+
+    // A policy file without a text tower has nothing to train the prompts with.
+    let bare = dir.join("bare.safetensors");
+    lelan_model::weights::save_native(&trained.model.policy, &trained.policy_config, &bare)
+        .expect("save");
+    let err = Trainer::fine_tune(&bare, other, device)
+        .err()
+        .expect("no text tower")
+        .to_string();
+    assert!(
+        err.contains("text_config") && err.contains("bare.safetensors"),
+        "{err}"
+    );
 }

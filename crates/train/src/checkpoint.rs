@@ -6,9 +6,11 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Bytes, Device};
 use lelan_data::batch::SampleRng;
+use lelan_model::LelanConfig;
+use lelan_model::text::ClipTextConfig;
 use lelan_model::weights::{
-    HostTensor, WeightError, assign_with_ids, native_tensors, parameter_ids, read_bytes,
-    to_bytes_with_blobs, write_atomic,
+    HostTensor, TEXT_CONFIG_KEY, TensorFile, WeightError, assign_with_ids, native_config,
+    native_tensors, parameter_ids, read_bytes, to_bytes_with_blobs, write_atomic,
 };
 
 use crate::trainer::{TrainModel, Trainer, TrainerConfig, optimizer};
@@ -61,18 +63,78 @@ impl Trainer {
     }
 
     /// A new run (fresh optimiser and schedule, step 0, `config`'s seed for the draws) that
-    /// starts from the weights of the checkpoint at `path`: fine-tuning a pre-trained policy.
+    /// starts from the weights at `path`: fine-tuning a pre-trained policy. `path` is a
+    /// training checkpoint, or a native policy bundle with its text tower (such as the shipped
+    /// `weights/tiny.safetensors`), whose own policy and text configs then replace the preset.
     pub fn fine_tune(
         path: &Path,
         config: TrainerConfig,
         device: Device,
     ) -> Result<Self, CheckpointError> {
+        let bytes = std::fs::read(path).map_err(|e| WeightError::Io {
+            path: path.to_owned(),
+            error: e,
+        })?;
+        let file = read_bytes(&bytes, path)?;
+        if let Some(policy_config) = native_config(&file, path)? {
+            return Self::from_bundle(&file, policy_config, path, config, device);
+        }
         let mut t = Self::resume(path, device)?;
         t.optimizer = crate::trainer::optimizer(&config);
         t.rng = SampleRng(config.seed ^ 0x5eed);
         t.config = config;
         t.step = 0;
         Ok(t)
+    }
+
+    /// A fresh run whose policy and text tower are those of the native bundle `file`.
+    fn from_bundle(
+        file: &TensorFile,
+        policy_config: LelanConfig,
+        path: &Path,
+        config: TrainerConfig,
+        device: Device,
+    ) -> Result<Self, CheckpointError> {
+        let bad = |reason: String| CheckpointError::Bad {
+            path: path.to_owned(),
+            reason,
+        };
+        if config.frozen_clip.is_some() {
+            return Err(bad(
+                "a policy bundle brings its own text tower; drop `frozen_clip` to fine-tune it"
+                    .into(),
+            ));
+        }
+        let text_config: ClipTextConfig = file
+            .metadata
+            .get(TEXT_CONFIG_KEY)
+            .ok_or_else(|| {
+                bad(format!(
+                    "a policy bundle without `{TEXT_CONFIG_KEY}` metadata (no text tower to train)"
+                ))
+            })
+            .and_then(|j| {
+                serde_json::from_str(j).map_err(|e| bad(format!("`{TEXT_CONFIG_KEY}`: {e}")))
+            })?;
+        let mut trainer = Trainer::new(config, policy_config, text_config, device);
+        // The trainer names the policy's tensors `policy.…`; a bundle names them bare.
+        let mut values = BTreeMap::new();
+        for (key, t) in native_tensors(&trainer.model) {
+            let stored_key = key.strip_prefix("policy.").unwrap_or(&key);
+            let stored = file
+                .tensors
+                .get(stored_key)
+                .ok_or_else(|| bad(format!("missing tensor `{stored_key}`")))?;
+            if stored.shape != t.shape {
+                return Err(bad(format!(
+                    "tensor `{stored_key}` has shape {:?}, the model {:?}",
+                    stored.shape, t.shape
+                )));
+            }
+            values.insert(key, stored.clone());
+        }
+        trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
+        Ok(trainer)
     }
 
     /// Resumes a run from a checkpoint on `device` (an autodiff device).

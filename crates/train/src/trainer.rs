@@ -161,7 +161,9 @@ pub(crate) fn optimizer(config: &TrainerConfig) -> ModuleOptimizer {
 }
 
 impl Trainer {
-    /// A fresh run; `device` must be an autodiff device.
+    /// A fresh run; `device` must be an autodiff device. It seeds the device's generator with
+    /// `config.seed`, which the weights and every step's dropout then draw from: a second
+    /// trainer working on the same device at the same time (another thread) moves both.
     pub fn new(
         config: TrainerConfig,
         policy_config: LelanConfig,
