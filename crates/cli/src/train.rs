@@ -91,9 +91,18 @@ pub struct RunFile {
     /// beside the most a prompt-blind policy reaches (`lelan_train::GroundingStats`).
     #[serde(default = "default_grounding_frames")]
     pub grounding_frames: usize,
-    /// Start from the weights of this checkpoint (fine-tuning, e.g. with
-    /// `collision_weight = 10`); the optimiser and schedule start afresh.
+    /// Start from the weights of this checkpoint or native policy bundle (fine-tuning, e.g.
+    /// with `collision_weight = 10`); the optimiser and schedule start afresh. A bundle brings
+    /// its own policy and text configs.
     pub init_from: Option<PathBuf>,
+    /// Objects farther than this are not drawn as targets, metres (default 10, the official
+    /// loader's limit; the 24 commands reach about 4 m).
+    #[serde(default = "default_max_target_distance_m")]
+    pub max_target_distance_m: f64,
+}
+
+fn default_max_target_distance_m() -> f64 {
+    SamplerConfig::default().max_distance_m
 }
 
 /// Frames of one dataset in one split.
@@ -264,8 +273,15 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         image_size_px: run.trainer.image_px.unwrap_or(policy_config.image_size_px),
         ..policy_config
     };
+    anyhow::ensure!(
+        run.max_target_distance_m.is_finite() && run.max_target_distance_m > 0.0,
+        "{}: max_target_distance_m = {} must be a positive number of metres",
+        args.config.display(),
+        run.max_target_distance_m
+    );
     let sampler_config = SamplerConfig {
         output_px: Some(policy_config.image_size_px),
+        max_distance_m: run.max_target_distance_m,
         ..SamplerConfig::default()
     };
     let text_config = if policy_config.text_dim == 512 {
@@ -312,6 +328,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         sampler_config,
     );
     let checkpoint = run.out_dir.join("checkpoint.safetensors");
+    let input_px = policy_config.image_size_px;
     let device = burn::tensor::Device::flex().autodiff();
     let mut trainer = if args.resume {
         let t = Trainer::resume(&checkpoint, device)?;
@@ -330,6 +347,13 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     } else {
         Trainer::new(run.trainer.clone(), policy_config, text_config, device)
     };
+    anyhow::ensure!(
+        trainer.policy_config.image_size_px == input_px,
+        "the weights take {0}×{0} images, the run file's preset `{1}` {2}×{2}: set `preset` (or `image_px`) to match",
+        trainer.policy_config.image_size_px,
+        run.trainer.preset,
+        input_px
+    );
     let csv_path = run.out_dir.join("metrics.csv");
     let mut csv = std::fs::OpenOptions::new()
         .create(true)
@@ -538,6 +562,13 @@ mod tests {
             (100, 4, 64, PathBuf::from("runs/lelan"))
         );
         assert_eq!(run.trainer.batch_size, 256);
+        // The official loader's 10 m target limit unless the run file says otherwise.
+        assert_eq!(run.max_target_distance_m, 10.0);
+        let near: RunFile = toml::from_str(
+            "max_target_distance_m = 4.0\n[[dataset]]\nkind = \"ours\"\npath = \"x\"\n",
+        )
+        .expect("run file with a target limit");
+        assert_eq!(near.max_target_distance_m, 4.0);
         assert!(
             (run.trainer.learning_rate - 1e-4).abs() < 1e-20
                 && (run.trainer.weight_decay - 0.01).abs() < 1e-20
