@@ -279,10 +279,10 @@ fn fine_tuning_from_a_policy_bundle_starts_from_its_weights() {
     let bare = dir.join("bare.safetensors");
     lelan_model::weights::save_native(&trained.model.policy, &trained.policy_config, &bare)
         .expect("save");
-    let err = Trainer::fine_tune(&bare, other, device)
-        .err()
-        .expect("no text tower")
-        .to_string();
+    let Err(err) = Trainer::fine_tune(&bare, other, device) else {
+        panic!("fine-tuned from a policy file without a text tower");
+    };
+    let err = err.to_string();
     assert!(
         err.contains("text_config") && err.contains("bare.safetensors"),
         "{err}"
