@@ -474,6 +474,10 @@ pub struct EpisodeResult {
     pub wrong_object: bool,
     /// How it ended (a finer split of `success`, `collision` and `wrong_object`).
     pub ending: Ending,
+    /// The least gap between the body and the target's footprint over the episode (at every
+    /// substep, the target where it stood then), metres: a failure with a small one passed
+    /// its target by.
+    pub closest_to_target_m: f32,
     /// When the target was reached, seconds.
     pub time_to_goal_s: Option<f32>,
     /// How long the episode ran, seconds.
@@ -532,6 +536,12 @@ pub fn run_episode_in(
         0.05,
     );
     let shortest_path_m = field.at(spec.start.position());
+    let target_gap = |world: &World, p: V2| {
+        world.object(target).map_or(f32::INFINITY, |o| {
+            distance_to_polygon(p, &o.footprint()) - robot.radius_m
+        })
+    };
+    let mut closest_to_target_m = target_gap(&world, spec.start.position());
     controller.reset(&spec.prompt.text);
     let mut pose = spec.start;
     let (mut trajectory, mut commands, mut predicted) = (vec![pose], Vec::new(), Vec::new());
@@ -539,11 +549,7 @@ pub fn run_episode_in(
     let mut idle_ticks = 0usize;
     let ticks = (spec.time_limit_s * robot.control_hz).round() as usize;
     let mut tick = 0;
-    let reached = |world: &World, p: V2| {
-        world.object(target).is_some_and(|o| {
-            distance_to_polygon(p, &o.footprint()) - robot.radius_m <= SUCCESS_RADIUS_M
-        })
-    };
+    let reached = |world: &World, p: V2| target_gap(world, p) <= SUCCESS_RADIUS_M;
     while tick < ticks {
         let time_s = tick as f32 * dt;
         if let Some(m) = &spec.motion
@@ -609,6 +615,7 @@ pub fn run_episode_in(
             let next = integrate(&pose, command, dt / substeps as f32);
             path_length_m += (next.position() - pose.position()).norm();
             pose = next;
+            closest_to_target_m = closest_to_target_m.min(target_gap(&world, pose.position()));
             if reached(&world, pose.position()) {
                 time_to_goal_s = Some(time_s + dt);
                 break;
@@ -662,6 +669,7 @@ pub fn run_episode_in(
         collision,
         wrong_object,
         ending,
+        closest_to_target_m,
         time_to_goal_s,
         duration_s: tick as f32 * dt,
         path_length_m,

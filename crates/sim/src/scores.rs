@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::episode::{Ending, EpisodeResult};
+use crate::episode::{Ending, EpisodeResult, WRONG_OBJECT_RADIUS_M};
 
 /// One row of a score table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -29,6 +29,9 @@ pub struct ScoreRow {
     pub time_to_goal_s: Option<f64>,
     /// Episodes per [`Ending`] (every ending listed, zeros included; they sum to `episodes`).
     pub endings: BTreeMap<Ending, usize>,
+    /// Failed episodes whose body came within [`WRONG_OBJECT_RADIUS_M`] of the target on the
+    /// way: it passed its target by.
+    pub near_misses: usize,
 }
 
 /// The 95 % Wilson score interval of `k` successes in `n` trials.
@@ -75,30 +78,37 @@ pub fn score(group: &str, results: &[&EpisodeResult]) -> ScoreRow {
             .into_iter()
             .map(|e| (e, results.iter().filter(|r| r.ending == e).count()))
             .collect(),
+        near_misses: results
+            .iter()
+            .filter(|r| !r.success && r.closest_to_target_m <= WRONG_OBJECT_RADIUS_M)
+            .count(),
     }
 }
 
 /// A Markdown table of how the episodes of each `(label, row)` ended: one column per
-/// [`Ending`], the share with the count beside it.
+/// [`Ending`], the share with the count beside it; then the near misses among the failures.
 pub fn endings_markdown(rows: &[(&str, &ScoreRow)]) -> String {
     let mut s = String::from("| method | episodes |");
     for e in Ending::ALL {
         s += &format!(" {} |", e.name().replace('_', " "));
     }
-    s += "\n|---|---:|";
-    s += &"---:|".repeat(Ending::ALL.len());
+    s += &format!(" failed after passing within {WRONG_OBJECT_RADIUS_M} m |\n|---|---:|");
+    s += &"---:|".repeat(Ending::ALL.len() + 1);
     s.push('\n');
     for (label, r) in rows {
-        s += &format!("| {label} | {} |", r.episodes);
-        for e in Ending::ALL {
-            let k = r.endings.get(&e).copied().unwrap_or(0);
+        let cell = |k: usize| {
             let share = if r.episodes == 0 {
                 0.0
             } else {
                 k as f64 / r.episodes as f64
             };
-            s += &format!(" {share:.2} ({k}) |");
+            format!(" {share:.2} ({k}) |")
+        };
+        s += &format!("| {label} | {} |", r.episodes);
+        for e in Ending::ALL {
+            s += &cell(r.endings.get(&e).copied().unwrap_or(0));
         }
+        s += &cell(r.near_misses);
         s.push('\n');
     }
     s

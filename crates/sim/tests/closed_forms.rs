@@ -577,6 +577,12 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
     assert_eq!(r.ending, Ending::ShortOfTarget, "{:?}", r.collision);
     all.push(r.clone());
     assert!(!r.success && !r.wrong_object && r.collision.is_none());
+    // Closest at the stop: the 2 mm tape strip over the lid puts the face at 1.749 m here.
+    assert!(
+        (r.closest_to_target_m - (1.749 - 1.2 - 0.18)).abs() < 1e-4,
+        "closest {} m",
+        r.closest_to_target_m
+    );
     assert!(
         (r.duration_s - 7.0).abs() < 1e-4,
         "ended at {} s",
@@ -634,6 +640,13 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
         "ended at {} s",
         r.duration_s
     );
+    // Driving east from the origin only moves away from the cube at (−3, 3): its nearest
+    // corner (−2.75, 2.75) is closest at the start, 2.75·√2 − 0.18 = 3.709 m.
+    assert!(
+        (r.closest_to_target_m - (2.75 * 2f32.sqrt() - 0.18)).abs() < 1e-4,
+        "closest {} m",
+        r.closest_to_target_m
+    );
     // Stopped in the open after 10 ticks (0.3 m): 3 s still, so it ends at 1 + 3 = 4 s.
     let r = run(world.clone(), target, 10, 0.0, 40.0);
     assert_eq!(r.ending, Ending::Stopped);
@@ -657,6 +670,8 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
     let row = lelan_sim::scores::score("all", &all.iter().collect::<Vec<_>>());
     assert_eq!(row.episodes, 8);
     assert!(row.endings.values().all(|&k| k == 1), "{:?}", row.endings);
+    // Failures within 0.5 m of the target on the way: only the one stopped 0.37 m short.
+    assert_eq!(row.near_misses, 1);
     assert_eq!(row.endings.len(), Ending::ALL.len());
     assert!(
         (row.collision - 3.0 / 8.0).abs() < 1e-12 && (row.wrong_object - 1.0 / 8.0).abs() < 1e-12
