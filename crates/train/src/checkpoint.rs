@@ -118,21 +118,9 @@ impl Trainer {
             })?;
         let mut trainer = Trainer::new(config, policy_config, text_config, device);
         // The trainer names the policy's tensors `policy.…`; a bundle names them bare.
-        let mut values = BTreeMap::new();
-        for (key, t) in native_tensors(&trainer.model) {
-            let stored_key = key.strip_prefix("policy.").unwrap_or(&key);
-            let stored = file
-                .tensors
-                .get(stored_key)
-                .ok_or_else(|| bad(format!("missing tensor `{stored_key}`")))?;
-            if stored.shape != t.shape {
-                return Err(bad(format!(
-                    "tensor `{stored_key}` has shape {:?}, the model {:?}",
-                    stored.shape, t.shape
-                )));
-            }
-            values.insert(key, stored.clone());
-        }
+        let values = stored_values(&trainer.model, file, path, |k| {
+            k.strip_prefix("policy.").unwrap_or(k)
+        })?;
         trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
         Ok(trainer)
     }
@@ -175,21 +163,7 @@ impl Trainer {
         } else {
             Trainer::new(config, policy_config, text_config, device)
         };
-        let fresh = native_tensors(&trainer.model);
-        let mut values: BTreeMap<String, HostTensor> = BTreeMap::new();
-        for (key, t) in &fresh {
-            let stored = file
-                .tensors
-                .get(key)
-                .ok_or_else(|| bad(format!("missing tensor `{key}`")))?;
-            if stored.shape != t.shape {
-                return Err(bad(format!(
-                    "tensor `{key}` has shape {:?}, the model {:?}",
-                    stored.shape, t.shape
-                )));
-            }
-            values.insert(key.clone(), stored.clone());
-        }
+        let values = stored_values(&trainer.model, &file, path, |k| k)?;
         let model: TrainModel = assign_with_ids(trainer.model, values, Some(&ids), &trainer.device);
         trainer.model = model;
         // The optimiser state: the raw U8 tensor (read_bytes turned it into f32 values 0–255).
@@ -204,6 +178,36 @@ impl Trainer {
         trainer.rng = SampleRng(rng);
         Ok(trainer)
     }
+}
+
+/// The tensor `file` stores for every parameter of `model` (native path → `stored_key(path)`),
+/// each checked against the parameter's shape.
+fn stored_values(
+    model: &TrainModel,
+    file: &TensorFile,
+    path: &Path,
+    stored_key: fn(&str) -> &str,
+) -> Result<BTreeMap<String, HostTensor>, CheckpointError> {
+    let bad = |reason: String| CheckpointError::Bad {
+        path: path.to_owned(),
+        reason,
+    };
+    let mut values = BTreeMap::new();
+    for (key, t) in native_tensors(model) {
+        let name = stored_key(&key);
+        let stored = file
+            .tensors
+            .get(name)
+            .ok_or_else(|| bad(format!("missing tensor `{name}`")))?;
+        if stored.shape != t.shape {
+            return Err(bad(format!(
+                "tensor `{name}` has shape {:?}, the model {:?}",
+                stored.shape, t.shape
+            )));
+        }
+        values.insert(key, stored.clone());
+    }
+    Ok(values)
 }
 
 mod erased {
