@@ -544,6 +544,15 @@ impl Controller for DriveThen {
     }
 }
 
+/// The episode ran for `t_s` seconds (to the tick).
+fn assert_ended_at(r: &lelan_sim::episode::EpisodeResult, t_s: f32) {
+    assert!(
+        (r.duration_s - t_s).abs() < 1e-4,
+        "ended at {} s, not {t_s} s",
+        r.duration_s
+    );
+}
+
 #[test]
 fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() {
     let robot = RobotConfig::default();
@@ -583,11 +592,7 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
         "closest {} m",
         r.closest_to_target_m
     );
-    assert!(
-        (r.duration_s - 7.0).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 7.0);
 
     // Driving on past 4.567 s reaches it (see the straight-ahead test).
     let mut world = room();
@@ -609,11 +614,7 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
     let r = run(world, target, 400, 0.0, 40.0);
     assert_eq!(r.ending, Ending::HitObject);
     all.push(r.clone());
-    assert!(
-        (r.duration_s - 5.3).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 5.3);
 
     // The same cube marked as an obstacle: the collision is with the obstacle.
     let mut world = room();
@@ -635,11 +636,7 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
     let r = run(world.clone(), target, 400, 0.0, 40.0);
     assert_eq!(r.ending, Ending::HitStructure);
     all.push(r.clone());
-    assert!(
-        (r.duration_s - 16.1).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 16.1);
     // Driving east from the origin only moves away from the cube at (−3, 3): its nearest
     // corner (−2.75, 2.75) is closest at the start, 2.75·√2 − 0.18 = 3.709 m.
     assert!(
@@ -651,20 +648,12 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
     let r = run(world.clone(), target, 10, 0.0, 40.0);
     assert_eq!(r.ending, Ending::Stopped);
     all.push(r.clone());
-    assert!(
-        (r.duration_s - 4.0).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 4.0);
     // Turning in place there until the 6 s limit: out of time.
     let r = run(world, target, 10, 0.5, 6.0);
     assert_eq!(r.ending, Ending::TimeLimit);
     all.push(r.clone());
-    assert!(
-        (r.duration_s - 6.0).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 6.0);
 
     // The score row counts each once: one episode per ending.
     let row = lelan_sim::scores::score("all", &all.iter().collect::<Vec<_>>());
