@@ -246,11 +246,7 @@ fn driving_into_a_wall_is_a_collision_at_the_right_time() {
     );
     assert_eq!(r.collision, Some(Contact::Structure));
     assert!(!r.success);
-    assert!(
-        (r.duration_s - 2.8).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 2.8);
     let end = r.trajectory.last().map(|p| p.x_m).unwrap_or(0.0);
     assert!(
         end > 5.0 - 0.18 - 0.3 * 0.025 - 1e-4 && end <= 5.0 - 0.18 + 0.3 * 0.025,
@@ -272,11 +268,7 @@ fn driving_into_a_wall_is_a_collision_at_the_right_time() {
         None,
     );
     assert_eq!(r.collision, Some(Contact::Object(other)));
-    assert!(
-        (r.duration_s - 5.3).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 5.3);
 }
 
 #[test]
@@ -309,11 +301,7 @@ fn straight_ahead_wins_only_the_target_in_its_lane() {
     let r = drive_to_cube_at(V2::new(2.0, 0.8));
     assert!(!r.success);
     assert_eq!(r.collision, Some(Contact::Structure));
-    assert!(
-        (r.duration_s - 16.1).abs() < 1e-4,
-        "ended at {} s",
-        r.duration_s
-    );
+    assert_ended_at(&r, 16.1);
 }
 
 #[test]
