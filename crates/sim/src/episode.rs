@@ -15,6 +15,9 @@ use crate::world::{Object, SceneKind, Split, World, polygon_gap};
 pub const SUCCESS_RADIUS_M: f32 = 0.2;
 /// An episode that fails with the body this close to another object went to the wrong one.
 pub const WRONG_OBJECT_RADIUS_M: f32 = 0.5;
+/// An episode ends once the robot has stood still this long, seconds (the controller gave up
+/// or thinks it has arrived).
+pub const STILL_LIMIT_S: f32 = 3.0;
 
 /// An object a perfect closed-vocabulary detector reports in the current frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -427,7 +430,7 @@ pub enum Ending {
     /// It ended, untouched, with the body within [`WRONG_OBJECT_RADIUS_M`] of the target but
     /// not within [`SUCCESS_RADIUS_M`]: it stopped or dawdled short of the goal.
     ShortOfTarget,
-    /// It stood still for 3 s anywhere else (the controller gave up or thought it had arrived).
+    /// It stood still for [`STILL_LIMIT_S`] anywhere else.
     Stopped,
     /// The time limit ran out anywhere else.
     TimeLimit,
@@ -627,8 +630,11 @@ pub fn run_episode_in(
         }
         trajectory.push(pose);
         tick += 1;
-        // Stopped for 3 s: the controller has given up or thinks it has arrived.
-        if time_to_goal_s.is_some() || collision.is_some() || idle_ticks as f32 * dt >= 3.0 {
+        // Stood still long enough: the controller has given up or thinks it has arrived.
+        if time_to_goal_s.is_some()
+            || collision.is_some()
+            || idle_ticks as f32 * dt >= STILL_LIMIT_S
+        {
             break;
         }
     }
@@ -655,7 +661,7 @@ pub fn run_episode_in(
         {
             Ending::ShortOfTarget
         }
-        None if idle_ticks as f32 * dt >= 3.0 => Ending::Stopped,
+        None if idle_ticks as f32 * dt >= STILL_LIMIT_S => Ending::Stopped,
         None => Ending::TimeLimit,
     };
     let spl = if success && shortest_path_m.is_finite() {

@@ -71,15 +71,11 @@ impl Trainer {
         config: TrainerConfig,
         device: Device,
     ) -> Result<Self, CheckpointError> {
-        let bytes = std::fs::read(path).map_err(|e| WeightError::Io {
-            path: path.to_owned(),
-            error: e,
-        })?;
-        let file = read_bytes(&bytes, path)?;
+        let (bytes, file) = read_checkpoint(path)?;
         if let Some(policy_config) = native_config(&file, path)? {
             return Self::from_bundle(&file, policy_config, path, config, device);
         }
-        let mut t = Self::resume(path, device)?;
+        let mut t = Self::resume_read(&bytes, &file, path, device)?;
         t.optimizer = crate::trainer::optimizer(&config);
         t.rng = SampleRng(config.seed ^ 0x5eed);
         t.config = config;
@@ -127,15 +123,21 @@ impl Trainer {
 
     /// Resumes a run from a checkpoint on `device` (an autodiff device).
     pub fn resume(path: &Path, device: Device) -> Result<Self, CheckpointError> {
+        let (bytes, file) = read_checkpoint(path)?;
+        Self::resume_read(&bytes, &file, path, device)
+    }
+
+    /// [`Trainer::resume`] from the checkpoint at `path`, already read into `bytes` and `file`.
+    fn resume_read(
+        bytes: &[u8],
+        file: &TensorFile,
+        path: &Path,
+        device: Device,
+    ) -> Result<Self, CheckpointError> {
         let bad = |reason: String| CheckpointError::Bad {
             path: path.to_owned(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| WeightError::Io {
-            path: path.to_owned(),
-            error: e,
-        })?;
-        let file = read_bytes(&bytes, path)?;
         let meta = |k: &str| {
             file.metadata
                 .get(k)
@@ -163,11 +165,11 @@ impl Trainer {
         } else {
             Trainer::new(config, policy_config, text_config, device)
         };
-        let values = stored_values(&trainer.model, &file, path, |k| k)?;
+        let values = stored_values(&trainer.model, file, path, |k| k)?;
         let model: TrainModel = assign_with_ids(trainer.model, values, Some(&ids), &trainer.device);
         trainer.model = model;
         // The optimiser state: the raw U8 tensor (read_bytes turned it into f32 values 0–255).
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
         let raw = st
             .tensor(OPTIMIZER_KEY)
             .map_err(|e| bad(format!("optimizer state: {e}")))?;
@@ -178,6 +180,16 @@ impl Trainer {
         trainer.rng = SampleRng(rng);
         Ok(trainer)
     }
+}
+
+/// The bytes of the file at `path` and its tensors and metadata.
+fn read_checkpoint(path: &Path) -> Result<(Vec<u8>, TensorFile), CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|e| WeightError::Io {
+        path: path.to_owned(),
+        error: e,
+    })?;
+    let file = read_bytes(&bytes, path)?;
+    Ok((bytes, file))
 }
 
 /// The tensor `file` stores for every parameter of `model` (native path → `stored_key(path)`),
