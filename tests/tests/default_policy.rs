@@ -31,7 +31,7 @@ fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
     let (mut driver, robot, rig) = shipped_policy();
     // Seed 0 of the held-out worlds, static last-mile episodes (12 of them: 4 scene kinds × 3
     // prompt kinds).
-    let specs: Vec<_> = eval_episodes(1, &rig, &robot)
+    let specs: Vec<_> = eval_episodes(0..1, &rig, &robot)
         .into_iter()
         .filter(|s| s.kind == EpisodeKind::LastMile)
         .collect();

@@ -16,7 +16,7 @@ use lelan_sim::geometry::V2;
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::{Command, RobotConfig};
-use lelan_sim::scores::{ScoreRow, endings_markdown, score};
+use lelan_sim::scores::{Paired, PairingError, ScoreRow, endings_markdown, paired, score};
 use lelan_sim::world::SceneKind;
 use serde::Serialize;
 
@@ -123,6 +123,11 @@ pub struct EvalArgs {
     /// Held-out world seeds per scene kind.
     #[arg(long, default_value_t = 4)]
     pub seeds: u64,
+    /// First world seed: `--first-seed 100 --seeds 4` runs seeds 100–103, a second episode
+    /// set drawn the same way (183 episodes against 180), for checking a choice made on the
+    /// first.
+    #[arg(long, default_value_t = 0)]
+    pub first_seed: u64,
     /// Camera image side, pixels (default: the first policy's input size, else 96).
     #[arg(long)]
     pub size: Option<usize>,
@@ -169,41 +174,84 @@ pub struct MethodScores {
     pub method: String,
     /// Columns, each a score row (`group` names the column).
     pub columns: Vec<ScoreRow>,
+    /// Paired against the first method on the same episodes, per column (empty for the
+    /// first method itself).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub against_first: Vec<PairedColumn>,
 }
 
-/// The paper's columns: Total; simple / noisy / multiple objects (static last-mile episodes);
-/// dynamic; without obstacle (last-mile) / with obstacle; long distance; per scene kind.
-pub fn paper_columns(results: &[EpisodeResult]) -> Vec<ScoreRow> {
-    let pick =
-        |f: &dyn Fn(&EpisodeResult) -> bool| results.iter().filter(|r| f(r)).collect::<Vec<_>>();
-    let mut cols = vec![score("total", &pick(&|_| true))];
+/// A column of [`MethodScores::against_first`].
+#[derive(Debug, Clone, Serialize)]
+pub struct PairedColumn {
+    /// The column.
+    pub group: String,
+    /// How the successes pair up (first = the reference, second = this method).
+    #[serde(flatten)]
+    pub paired: Paired,
+}
+
+/// The paper's columns, each a name and which episodes it holds: Total; simple / noisy /
+/// multiple objects (static last-mile episodes); dynamic; without obstacle (last-mile) / with
+/// obstacle; long distance; per scene kind.
+type Column = (String, Box<dyn Fn(&EpisodeResult) -> bool>);
+
+fn columns() -> Vec<Column> {
+    let kind = |k: EpisodeKind| -> Box<dyn Fn(&EpisodeResult) -> bool> {
+        Box::new(move |r| r.spec.kind == k)
+    };
+    let mut cols: Vec<Column> = vec![("total".into(), Box::new(|_| true))];
     for pk in PromptKind::ALL {
-        cols.push(score(
-            pk.name(),
-            &pick(&|r| r.spec.kind == EpisodeKind::LastMile && r.spec.prompt.kind == pk),
+        cols.push((
+            pk.name().into(),
+            Box::new(move |r| r.spec.kind == EpisodeKind::LastMile && r.spec.prompt.kind == pk),
         ));
     }
-    cols.push(score(
-        "dynamic",
-        &pick(&|r| r.spec.kind == EpisodeKind::Dynamic),
-    ));
-    cols.push(score(
-        "without obstacle",
-        &pick(&|r| r.spec.kind == EpisodeKind::LastMile),
-    ));
-    cols.push(score(
-        "with obstacle",
-        &pick(&|r| r.spec.kind == EpisodeKind::Obstacle),
-    ));
-    cols.push(score(
-        "long distance",
-        &pick(&|r| r.spec.kind == EpisodeKind::LongDistance),
-    ));
+    cols.push(("dynamic".into(), kind(EpisodeKind::Dynamic)));
+    cols.push(("without obstacle".into(), kind(EpisodeKind::LastMile)));
+    cols.push(("with obstacle".into(), kind(EpisodeKind::Obstacle)));
+    cols.push(("long distance".into(), kind(EpisodeKind::LongDistance)));
     for sk in SceneKind::ALL {
-        cols.push(score(sk.name(), &pick(&|r| r.spec.scene == sk)));
+        cols.push((sk.name().into(), Box::new(move |r| r.spec.scene == sk)));
     }
     cols
 }
+
+fn pick<'a>(
+    results: &'a [EpisodeResult],
+    f: &dyn Fn(&EpisodeResult) -> bool,
+) -> Vec<&'a EpisodeResult> {
+    results.iter().filter(|r| f(r)).collect()
+}
+
+/// The paper's columns of `results` (see [`columns`]).
+pub fn paper_columns(results: &[EpisodeResult]) -> Vec<ScoreRow> {
+    columns()
+        .iter()
+        .map(|(name, f)| score(name, &pick(results, f)))
+        .collect()
+}
+
+/// `results` paired against `reference`, run on the same episodes in the same order, for the
+/// columns of the paired table: total, without and with obstacle, dynamic.
+pub fn paired_columns(
+    reference: &[EpisodeResult],
+    results: &[EpisodeResult],
+) -> Result<Vec<PairedColumn>, PairingError> {
+    let columns = columns();
+    PAIRED_GROUPS
+        .iter()
+        .filter_map(|g| columns.iter().find(|(name, _)| name == g))
+        .map(|(name, f)| {
+            Ok(PairedColumn {
+                group: name.clone(),
+                paired: paired(&pick(reference, f), &pick(results, f))?,
+            })
+        })
+        .collect()
+}
+
+/// The columns of the paired table.
+const PAIRED_GROUPS: [&str; 4] = ["total", "without obstacle", "with obstacle", "dynamic"];
 
 /// The comparison table: one row per method, success with its 95 % interval and episode count
 /// per column; then collision, wrong object and SPL for the totals; then how the episodes
@@ -240,6 +288,34 @@ pub fn paper_markdown(methods: &[MethodScores]) -> String {
             t.spl,
             t.time_to_goal_s.map_or("–".into(), |v| format!("{v:.1}"))
         );
+    }
+    if methods.iter().any(|m| !m.against_first.is_empty()) {
+        s += &format!(
+            "\nPaired against {}, episode by episode: successes gained (episodes only this \
+             method succeeded in / only {} did; exact McNemar p, below 0.05 a difference at \
+             the 5 % level):\n\n| method |",
+            first.method, first.method
+        );
+        for g in PAIRED_GROUPS {
+            s += &format!(" {g} |");
+        }
+        s += "\n|---|";
+        s += &"---:|".repeat(PAIRED_GROUPS.len());
+        s.push('\n');
+        for m in methods.iter().filter(|m| !m.against_first.is_empty()) {
+            s += &format!("| {} |", m.method);
+            for c in &m.against_first {
+                let p = &c.paired;
+                s += &format!(
+                    " {:+} ({}/{}, p={:.2}) |",
+                    p.difference(),
+                    p.only_second,
+                    p.only_first,
+                    p.mcnemar_p
+                );
+            }
+            s.push('\n');
+        }
     }
     for group in ["total", "without obstacle", "with obstacle"] {
         let rows: Vec<(&str, &ScoreRow)> = methods
@@ -321,29 +397,35 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         .unwrap_or(96);
     let rig = eval_rig(size);
     let t = Instant::now();
-    let specs = crate::sim::eval_episodes(a.seeds, &rig, &robot);
+    let seeds = a.first_seed..a.first_seed + a.seeds;
+    let specs = crate::sim::eval_episodes(seeds.clone(), &rig, &robot);
+    if specs.is_empty() {
+        bail!(
+            "no episodes to run: --seeds {} gives no world seeds",
+            a.seeds
+        );
+    }
+    let seed_names = if a.seeds == 1 {
+        format!("seed {}", seeds.start)
+    } else {
+        format!("seeds {}–{}", seeds.start, seeds.end - 1)
+    };
     println!(
-        "{} held-out episodes ({} seeds × 4 scene kinds, {size}×{size} camera) in {:.1} s",
+        "{} held-out episodes ({seed_names} × 4 scene kinds, {size}×{size} camera) in {:.1} s",
         specs.len(),
-        a.seeds,
         t.elapsed().as_secs_f64()
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut methods = Vec::new();
+    // Every method's results, in table order; the first is the reference of the paired table.
+    let mut runs: Vec<(String, Vec<EpisodeResult>)> = Vec::new();
     let shuffled = a.shuffled_prompts.then(|| shuffled_prompts(&specs));
     for (name, driver) in &mut drivers {
         let results = run_all(name, &specs, &rig, &robot, driver, &a.out, a.pictures)?;
-        methods.push(MethodScores {
-            method: name.clone(),
-            columns: paper_columns(&results),
-        });
+        runs.push((name.clone(), results));
         if let Some(shuffled) = &shuffled {
             let control = format!("{name}, prompts shuffled across episodes");
             let results = run_all(&control, shuffled, &rig, &robot, driver, &a.out, 0)?;
-            methods.push(MethodScores {
-                method: control,
-                columns: paper_columns(&results),
-            });
+            runs.push((control, results));
         }
     }
     for b in a.baselines.iter().filter(|b| b.as_str() != "none") {
@@ -373,9 +455,18 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             &a.out,
             a.pictures,
         )?;
+        runs.push((method, results));
+    }
+    let mut methods = Vec::with_capacity(runs.len());
+    for (i, (method, results)) in runs.iter().enumerate() {
         methods.push(MethodScores {
-            method,
-            columns: paper_columns(&results),
+            method: method.clone(),
+            columns: paper_columns(results),
+            against_first: if i == 0 {
+                Vec::new()
+            } else {
+                paired_columns(&runs[0].1, results)?
+            },
         });
     }
     let md = paper_markdown(&methods);
@@ -500,10 +591,65 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_blind_controller_pairs_with_its_shuffled_prompt_run_without_a_discordant_episode() {
+        // Driving straight ahead ignores the words, so with every prompt moved half the list
+        // on each episode ends exactly as before: no episode where only one run succeeded,
+        // p = 1 in every column, and the successes agree with the score table's.
+        let robot = RobotConfig::default();
+        let rig = eval_rig(32);
+        let specs = crate::sim::eval_episodes(0..1, &rig, &robot);
+        let mut straight = StraightAhead {
+            v_mps: robot.v_max_mps,
+        };
+        let run = |specs: &[EpisodeSpec], c: &mut StraightAhead| -> Vec<EpisodeResult> {
+            specs
+                .iter()
+                .map(|s| run_episode(s, &rig, &robot, c, None))
+                .collect()
+        };
+        let own = run(&specs, &mut straight);
+        let shuffled = run(&shuffled_prompts(&specs), &mut straight);
+        let cols = paired_columns(&own, &shuffled).expect("the same episodes, reworded");
+        let names: Vec<&str> = cols.iter().map(|c| c.group.as_str()).collect();
+        assert_eq!(names, PAIRED_GROUPS);
+        let table = paper_columns(&own);
+        for c in &cols {
+            let row = table
+                .iter()
+                .find(|r| r.group == c.group)
+                .expect("every paired column is a table column");
+            let p = c.paired;
+            assert_eq!(p.episodes, row.episodes, "{}", c.group);
+            assert_eq!(
+                (p.only_first, p.only_second, p.mcnemar_p),
+                (0, 0, 1.0),
+                "{}",
+                c.group
+            );
+            assert_eq!(
+                p.both,
+                (row.success * row.episodes as f64).round() as usize,
+                "{}",
+                c.group
+            );
+        }
+        assert!(
+            cols[0].paired.both > 0,
+            "straight ahead reaches some targets"
+        );
+        // Runs of other episodes do not pair.
+        let other = run(
+            &crate::sim::eval_episodes(1..2, &rig, &robot),
+            &mut straight,
+        );
+        assert!(paired_columns(&own, &other).is_err());
+    }
+
+    #[test]
     fn shuffled_prompts_move_every_prompt_half_the_list_on_and_keep_the_episodes() {
         let robot = RobotConfig::default();
         let rig = eval_rig(32);
-        let specs = crate::sim::eval_episodes(1, &rig, &robot);
+        let specs = crate::sim::eval_episodes(0..1, &rig, &robot);
         let n = specs.len();
         assert!(n >= 2, "{n} episodes");
         let shuffled = shuffled_prompts(&specs);

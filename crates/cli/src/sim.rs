@@ -131,6 +131,10 @@ pub struct EvalArgs {
     /// Number of held-out world seeds per scene kind (seeds 0..N of the eval split).
     #[arg(long, default_value_t = 4)]
     pub seeds: u64,
+    /// First world seed: `--first-seed 100 --seeds 4` runs seeds 100–103, a second episode
+    /// set drawn the same way.
+    #[arg(long, default_value_t = 0)]
+    pub first_seed: u64,
     /// Image side of the robot camera (pinhole 90°, 0.5 m), pixels.
     #[arg(long, default_value_t = 96)]
     pub size: usize,
@@ -281,12 +285,18 @@ fn walk_cmd(a: WalkArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Held-out episodes: for each scene kind and seed, one episode per episode kind × prompt
-/// kind where the world offers one.
-pub fn eval_episodes(seeds: u64, rig: &CameraRig, robot: &RobotConfig) -> Vec<EpisodeSpec> {
+/// Held-out episodes: for each world seed in `seeds` and each scene kind, one episode per
+/// episode kind × prompt kind where the world offers one. Starts, targets and prompts are
+/// drawn from one generator in that order, so a seed's episodes depend on where the range
+/// starts: `0..4` is the benchmark of the tables, `100..104` a second set drawn the same way.
+pub fn eval_episodes(
+    seeds: std::ops::Range<u64>,
+    rig: &CameraRig,
+    robot: &RobotConfig,
+) -> Vec<EpisodeSpec> {
     let mut rng = SampleRng(0x6576_616c);
     let mut specs = Vec::new();
-    for seed in 0..seeds {
+    for seed in seeds {
         for scene in SceneKind::ALL {
             for kind in EpisodeKind::ALL {
                 for pk in PromptKind::ALL {
@@ -342,11 +352,12 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let robot = RobotConfig::default();
     let rig = CameraRig::pinhole(a.size, a.size, 90.0, 0.5, 0.0);
     let t = Instant::now();
-    let specs = eval_episodes(a.seeds, &rig, &robot);
+    let specs = eval_episodes(a.first_seed..a.first_seed + a.seeds, &rig, &robot);
     println!(
-        "{} held-out episodes from {} seeds × 4 scene kinds ({:.1} s)",
+        "{} held-out episodes from {} seeds (from {}) × 4 scene kinds ({:.1} s)",
         specs.len(),
         a.seeds,
+        a.first_seed,
         t.elapsed().as_secs_f32()
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;

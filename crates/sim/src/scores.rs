@@ -1,6 +1,7 @@
 //! Scores over episodes, grouped as the paper's tables: success (with a 95 % Wilson
 //! interval), collision rate, wrong-object rate, SPL, time to goal and how the episodes
-//! ended; JSON and Markdown.
+//! ended; two methods on the same episodes paired up (McNemar's exact test); JSON and
+//! Markdown.
 
 use std::collections::BTreeMap;
 
@@ -83,6 +84,126 @@ pub fn score(group: &str, results: &[&EpisodeResult]) -> ScoreRow {
             .filter(|r| !r.success && r.closest_to_target_m <= WRONG_OBJECT_RADIUS_M)
             .count(),
     }
+}
+
+/// Two methods run on the same episodes: how their successes pair up, episode by episode.
+///
+/// Two success rates measured on the same episodes are not independent, so comparing their
+/// Wilson intervals is far too cautious: what tells the methods apart is only the episodes
+/// where exactly one of them succeeded (`only_first`, `only_second`). McNemar's exact test
+/// asks whether that split could come from a fair coin.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Paired {
+    /// Episodes compared.
+    pub episodes: usize,
+    /// Both succeeded.
+    pub both: usize,
+    /// Only the first (the reference) succeeded.
+    pub only_first: usize,
+    /// Only the second succeeded.
+    pub only_second: usize,
+    /// Two-sided exact McNemar p-value of `only_first` against `only_second`
+    /// ([`mcnemar_exact_p`]): below 0.05, the two success rates differ at the 5 % level.
+    pub mcnemar_p: f64,
+}
+
+impl Paired {
+    /// Successes of the second method less those of the first.
+    pub fn difference(&self) -> i64 {
+        self.only_second as i64 - self.only_first as i64
+    }
+}
+
+/// Two-sided exact McNemar test: the probability, under a fair coin, of a split of
+/// `only_first + only_second` discordant episodes at least as uneven as the one seen,
+/// `min(1, 2 · Σ_{i ≤ min(b, c)} C(b + c, i) / 2^(b + c))`; 1 without discordant episodes.
+pub fn mcnemar_exact_p(only_first: usize, only_second: usize) -> f64 {
+    let n = only_first + only_second;
+    let k = only_first.min(only_second);
+    // Terms in log space: 2^-n underflows for n > 1074.
+    let (mut ln_term, mut tail) = (-(n as f64) * std::f64::consts::LN_2, 0.0f64);
+    for i in 0..=k {
+        if i > 0 {
+            ln_term += ((n - i + 1) as f64 / i as f64).ln();
+        }
+        tail += ln_term.exp();
+    }
+    (2.0 * tail).min(1.0)
+}
+
+/// The episodes of two runs to pair are not the same ones.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PairingError {
+    /// Different numbers of episodes.
+    #[error("cannot pair {first} episodes with {second}")]
+    Count {
+        /// Episodes of the first run.
+        first: usize,
+        /// Episodes of the second run.
+        second: usize,
+    },
+    /// Episode `index` differs in world, kind, target or start.
+    #[error(
+        "episode {index} differs: {first} against {second} (world seed, scene, kind, target, start)"
+    )]
+    Episode {
+        /// Its position in both lists.
+        index: usize,
+        /// The first run's episode.
+        first: String,
+        /// The second run's episode.
+        second: String,
+    },
+}
+
+/// Pairs two runs of the same episodes, in the same order. An episode is the same when its
+/// world, episode kind, target and start agree; the prompt's words may differ (the
+/// shuffled-prompt control of `lelan eval` pairs with the run it shuffles).
+pub fn paired(first: &[&EpisodeResult], second: &[&EpisodeResult]) -> Result<Paired, PairingError> {
+    if first.len() != second.len() {
+        return Err(PairingError::Count {
+            first: first.len(),
+            second: second.len(),
+        });
+    }
+    let key = |r: &EpisodeResult| {
+        let s = &r.spec;
+        format!(
+            "(seed {}, {:?}, {:?}, {:?}, target {}, start ({:.3} m, {:.3} m, {:.3} rad))",
+            s.scene_seed,
+            s.split,
+            s.scene,
+            s.kind,
+            s.prompt.target,
+            s.start.x_m,
+            s.start.y_m,
+            s.start.yaw_rad
+        )
+    };
+    let (mut both, mut only_first, mut only_second) = (0, 0, 0);
+    for (index, (a, b)) in first.iter().zip(second).enumerate() {
+        let (ka, kb) = (key(a), key(b));
+        if ka != kb {
+            return Err(PairingError::Episode {
+                index,
+                first: ka,
+                second: kb,
+            });
+        }
+        match (a.success, b.success) {
+            (true, true) => both += 1,
+            (true, false) => only_first += 1,
+            (false, true) => only_second += 1,
+            (false, false) => {}
+        }
+    }
+    Ok(Paired {
+        episodes: first.len(),
+        both,
+        only_first,
+        only_second,
+        mcnemar_p: mcnemar_exact_p(only_first, only_second),
+    })
 }
 
 /// A Markdown table of how the episodes of each `(label, row)` ended: one column per
@@ -168,6 +289,106 @@ pub fn markdown(title: &str, rows: &[ScoreRow]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::episode::{EpisodeKind, EpisodeSpec};
+    use crate::geometry::Pose2;
+    use crate::prompt::{Prompt, PromptKind};
+    use crate::world::{SceneKind, Split};
+
+    /// An episode result that only says whether episode `seed` succeeded.
+    fn result(seed: u64, success: bool) -> EpisodeResult {
+        let spec = EpisodeSpec {
+            scene_seed: seed,
+            split: Split::Eval,
+            scene: SceneKind::Home,
+            kind: EpisodeKind::LastMile,
+            prompt: Prompt {
+                text: "go to the red box".into(),
+                kind: PromptKind::Simple,
+                target: 1,
+            },
+            start: Pose2::new(0.0, 0.0, 0.0),
+            time_limit_s: 10.0,
+            motion: None,
+            obstacle: None,
+        };
+        EpisodeResult {
+            spec,
+            success,
+            collision: None,
+            wrong_object: false,
+            ending: if success {
+                Ending::Arrived
+            } else {
+                Ending::TimeLimit
+            },
+            closest_to_target_m: 1.0,
+            time_to_goal_s: success.then_some(3.0),
+            duration_s: 3.0,
+            path_length_m: 1.0,
+            shortest_path_m: 1.0,
+            spl: if success { 1.0 } else { 0.0 },
+            trajectory: vec![],
+            commands: vec![],
+            predicted: vec![],
+            target_footprint: vec![],
+        }
+    }
+
+    #[test]
+    fn mcnemar_exact_p_is_the_two_sided_binomial_tail() {
+        // 2 against 8: 2 · (C(10,0) + C(10,1) + C(10,2)) / 2^10 = 2 · 56 / 1024.
+        assert!((mcnemar_exact_p(2, 8) - 0.109_375).abs() < 1e-12);
+        assert!((mcnemar_exact_p(8, 2) - 0.109_375).abs() < 1e-12);
+        // 0 against 6: 2 / 64; 0 against 5: 2 / 32.
+        assert!((mcnemar_exact_p(0, 6) - 0.031_25).abs() < 1e-12);
+        assert!((mcnemar_exact_p(5, 0) - 0.062_5).abs() < 1e-12);
+        // An even split and no discordant episode say nothing.
+        assert_eq!(mcnemar_exact_p(7, 7), 1.0);
+        assert_eq!(mcnemar_exact_p(0, 0), 1.0);
+        // 1 500 discordant episodes, where 2^-1500 underflows: 700 against 800 gives
+        // 0.010559255466711544 in exact integer arithmetic (Python's math.comb).
+        let p = mcnemar_exact_p(700, 800);
+        assert!((p / 0.010_559_255_466_711_544 - 1.0).abs() < 1e-9, "{p}");
+    }
+
+    #[test]
+    fn pairing_counts_the_episodes_where_only_one_method_succeeded() {
+        // Episode i: the first method succeeds on 0..6, the second on 4..10.
+        let first: Vec<_> = (0..12).map(|i| result(i, i < 6)).collect();
+        let second: Vec<_> = (0..12).map(|i| result(i, (4..10).contains(&i))).collect();
+        fn refs(v: &[EpisodeResult]) -> Vec<&EpisodeResult> {
+            v.iter().collect()
+        }
+        let p = paired(&refs(&first), &refs(&second)).expect("the same episodes");
+        assert_eq!(
+            (p.episodes, p.both, p.only_first, p.only_second),
+            (12, 2, 4, 4)
+        );
+        assert_eq!((p.difference(), p.mcnemar_p), (0, 1.0));
+        // Other words for the same episode still pair (the shuffled-prompt control).
+        let mut reworded = second.clone();
+        reworded[3].spec.prompt.text = "go to the blue lamp".into();
+        assert_eq!(
+            paired(&refs(&first), &refs(&reworded)).expect("the same episodes, reworded"),
+            p
+        );
+        // A different episode, or a different count, is an error naming it.
+        let mut moved = second.clone();
+        moved[5].spec.start = Pose2::new(1.0, 0.0, 0.0);
+        let e = paired(&refs(&first), &refs(&moved)).expect_err("a moved start");
+        assert!(
+            matches!(&e, PairingError::Episode { index: 5, .. })
+                && e.to_string().contains("start (1.000 m"),
+            "{e}"
+        );
+        assert_eq!(
+            paired(&refs(&first), &refs(&second[..11])).expect_err("11 episodes against 12"),
+            PairingError::Count {
+                first: 12,
+                second: 11
+            }
+        );
+    }
 
     #[test]
     fn wilson_interval_matches_the_closed_form() {
