@@ -124,8 +124,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 4)]
     pub seeds: u64,
     /// First world seed: `--first-seed 100 --seeds 4` runs seeds 100–103, a second episode
-    /// set drawn the same way (183 episodes against 180), for checking a choice made on the
-    /// first.
+    /// set drawn the same way (179 episodes against the 183 of seeds 0–3), for checking on
+    /// fresh episodes a choice made on the first.
     #[arg(long, default_value_t = 0)]
     pub first_seed: u64,
     /// Camera image side, pixels (default: the first policy's input size, else 96).
