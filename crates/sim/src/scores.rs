@@ -289,50 +289,6 @@ pub fn markdown(title: &str, rows: &[ScoreRow]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::episode::{EpisodeKind, EpisodeSpec};
-    use crate::geometry::Pose2;
-    use crate::prompt::{Prompt, PromptKind};
-    use crate::world::{SceneKind, Split};
-
-    /// An episode result that only says whether episode `seed` succeeded.
-    fn result(seed: u64, success: bool) -> EpisodeResult {
-        let spec = EpisodeSpec {
-            scene_seed: seed,
-            split: Split::Eval,
-            scene: SceneKind::Home,
-            kind: EpisodeKind::LastMile,
-            prompt: Prompt {
-                text: "go to the red box".into(),
-                kind: PromptKind::Simple,
-                target: 1,
-            },
-            start: Pose2::new(0.0, 0.0, 0.0),
-            time_limit_s: 10.0,
-            motion: None,
-            obstacle: None,
-        };
-        EpisodeResult {
-            spec,
-            success,
-            collision: None,
-            wrong_object: false,
-            ending: if success {
-                Ending::Arrived
-            } else {
-                Ending::TimeLimit
-            },
-            closest_to_target_m: 1.0,
-            time_to_goal_s: success.then_some(3.0),
-            duration_s: 3.0,
-            path_length_m: 1.0,
-            shortest_path_m: 1.0,
-            spl: if success { 1.0 } else { 0.0 },
-            trajectory: vec![],
-            commands: vec![],
-            predicted: vec![],
-            target_footprint: vec![],
-        }
-    }
 
     #[test]
     fn mcnemar_exact_p_is_the_two_sided_binomial_tail() {
@@ -349,45 +305,6 @@ mod tests {
         // 0.010559255466711544 in exact integer arithmetic (Python's math.comb).
         let p = mcnemar_exact_p(700, 800);
         assert!((p / 0.010_559_255_466_711_544 - 1.0).abs() < 1e-9, "{p}");
-    }
-
-    #[test]
-    fn pairing_counts_the_episodes_where_only_one_method_succeeded() {
-        // Episode i: the first method succeeds on 0..6, the second on 4..10.
-        let first: Vec<_> = (0..12).map(|i| result(i, i < 6)).collect();
-        let second: Vec<_> = (0..12).map(|i| result(i, (4..10).contains(&i))).collect();
-        fn refs(v: &[EpisodeResult]) -> Vec<&EpisodeResult> {
-            v.iter().collect()
-        }
-        let p = paired(&refs(&first), &refs(&second)).expect("the same episodes");
-        assert_eq!(
-            (p.episodes, p.both, p.only_first, p.only_second),
-            (12, 2, 4, 4)
-        );
-        assert_eq!((p.difference(), p.mcnemar_p), (0, 1.0));
-        // Other words for the same episode still pair (the shuffled-prompt control).
-        let mut reworded = second.clone();
-        reworded[3].spec.prompt.text = "go to the blue lamp".into();
-        assert_eq!(
-            paired(&refs(&first), &refs(&reworded)).expect("the same episodes, reworded"),
-            p
-        );
-        // A different episode, or a different count, is an error naming it.
-        let mut moved = second.clone();
-        moved[5].spec.start = Pose2::new(1.0, 0.0, 0.0);
-        let e = paired(&refs(&first), &refs(&moved)).expect_err("a moved start");
-        assert!(
-            matches!(&e, PairingError::Episode { index: 5, .. })
-                && e.to_string().contains("start (1.000 m"),
-            "{e}"
-        );
-        assert_eq!(
-            paired(&refs(&first), &refs(&second[..11])).expect_err("11 episodes against 12"),
-            PairingError::Count {
-                first: 12,
-                second: 11
-            }
-        );
     }
 
     #[test]

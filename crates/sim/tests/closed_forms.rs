@@ -660,3 +660,84 @@ fn every_episode_ends_one_way_and_the_way_follows_from_where_the_body_stopped() 
     names.dedup();
     assert_eq!(names.len(), Ending::ALL.len());
 }
+
+/// An episode result that only says whether it succeeded, for an episode starting at `start`.
+fn outcome(start: Pose2, success: bool) -> lelan_sim::episode::EpisodeResult {
+    lelan_sim::episode::EpisodeResult {
+        spec: spec(1, start, 10.0),
+        success,
+        collision: None,
+        wrong_object: false,
+        ending: if success {
+            Ending::Arrived
+        } else {
+            Ending::TimeLimit
+        },
+        closest_to_target_m: 1.0,
+        time_to_goal_s: success.then_some(3.0),
+        duration_s: 3.0,
+        path_length_m: 1.0,
+        shortest_path_m: 1.0,
+        spl: if success { 1.0 } else { 0.0 },
+        trajectory: vec![],
+        commands: vec![],
+        predicted: vec![],
+        target_footprint: vec![],
+    }
+}
+
+#[test]
+fn pairing_counts_the_episodes_where_only_one_method_succeeded() {
+    use lelan_sim::episode::EpisodeResult;
+    use lelan_sim::scores::{PairingError, paired};
+    fn refs(v: &[EpisodeResult]) -> Vec<&EpisodeResult> {
+        v.iter().collect()
+    }
+    // Episode i starts at (i, 0): the first method succeeds on 0..6, the second on 4..10.
+    let at = |i: usize| Pose2::new(i as f32, 0.0, 0.0);
+    let run = |succeeds: &dyn Fn(usize) -> bool| -> Vec<EpisodeResult> {
+        (0..12).map(|i| outcome(at(i), succeeds(i))).collect()
+    };
+    let first = run(&|i| i < 6);
+    let second = run(&|i| (4..10).contains(&i));
+    let p = paired(&refs(&first), &refs(&second)).expect("the same episodes");
+    assert_eq!(
+        (p.episodes, p.both, p.only_first, p.only_second),
+        (12, 2, 4, 4)
+    );
+    assert_eq!((p.difference(), p.mcnemar_p), (0, 1.0));
+    // Other words for the same episode still pair (the shuffled-prompt control).
+    let mut reworded = second.clone();
+    reworded[3].spec.prompt.text = "go to the blue lamp".into();
+    assert_eq!(
+        paired(&refs(&first), &refs(&reworded)).expect("the same episodes, reworded"),
+        p
+    );
+    // A different episode, or a different count, is an error naming it.
+    let mut moved = second.clone();
+    moved[5].spec.start = Pose2::new(5.0, 1.0, 0.0);
+    let e = paired(&refs(&first), &refs(&moved)).expect_err("a moved start");
+    assert!(
+        matches!(&e, PairingError::Episode { index: 5, .. })
+            && e.to_string().contains("start (5.000 m, 1.000 m"),
+        "{e}"
+    );
+    assert_eq!(
+        paired(&refs(&first), &refs(&second[..11])).expect_err("11 episodes against 12"),
+        PairingError::Count {
+            first: 12,
+            second: 11
+        }
+    );
+    // 2 only-first against 8 only-second: the exact two-sided tail, 2 · 56 / 1024.
+    let p = paired(
+        &refs(&run(&|i| i < 2)),
+        &refs(&run(&|i| (2..10).contains(&i))),
+    )
+    .expect("the same episodes");
+    assert_eq!(
+        (p.both, p.only_first, p.only_second, p.difference()),
+        (0, 2, 8, 6)
+    );
+    assert!((p.mcnemar_p - 0.109_375).abs() < 1e-12, "{}", p.mcnemar_p);
+}
