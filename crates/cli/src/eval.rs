@@ -190,11 +190,11 @@ pub struct PairedColumn {
     pub paired: Paired,
 }
 
-/// The paper's columns, each a name and which episodes it holds: Total; simple / noisy /
-/// multiple objects (static last-mile episodes); dynamic; without obstacle (last-mile) / with
-/// obstacle; long distance; per scene kind.
+/// A table column: its name and which episodes it holds.
 type Column = (String, Box<dyn Fn(&EpisodeResult) -> bool>);
 
+/// The paper's columns: Total; simple / noisy / multiple objects (static last-mile episodes);
+/// dynamic; without obstacle (last-mile) / with obstacle; long distance; per scene kind.
 fn columns() -> Vec<Column> {
     let kind = |k: EpisodeKind| -> Box<dyn Fn(&EpisodeResult) -> bool> {
         Box::new(move |r| r.spec.kind == k)
