@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::episode::{Ending, EpisodeResult, WRONG_OBJECT_RADIUS_M};
+use crate::episode::{Ending, EpisodeResult, EpisodeSpec, WRONG_OBJECT_RADIUS_M};
 
 /// One row of a score table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -166,10 +166,28 @@ pub fn paired(first: &[&EpisodeResult], second: &[&EpisodeResult]) -> Result<Pai
             second: second.len(),
         });
     }
-    let key = |r: &EpisodeResult| {
-        let s = &r.spec;
+    // The same episode: equal world, kind, target and start (exactly: the lists come from one
+    // draw); the words may differ.
+    let same = |a: &EpisodeSpec, b: &EpisodeSpec| {
+        (
+            a.scene_seed,
+            a.split,
+            a.scene,
+            a.kind,
+            a.prompt.target,
+            a.start,
+        ) == (
+            b.scene_seed,
+            b.split,
+            b.scene,
+            b.kind,
+            b.prompt.target,
+            b.start,
+        )
+    };
+    let describe = |s: &EpisodeSpec| {
         format!(
-            "(seed {}, {:?}, {:?}, {:?}, target {}, start ({:.3} m, {:.3} m, {:.3} rad))",
+            "(seed {}, {:?}, {:?}, {:?}, target {}, start ({} m, {} m, {} rad))",
             s.scene_seed,
             s.split,
             s.scene,
@@ -182,12 +200,11 @@ pub fn paired(first: &[&EpisodeResult], second: &[&EpisodeResult]) -> Result<Pai
     };
     let (mut both, mut only_first, mut only_second) = (0, 0, 0);
     for (index, (a, b)) in first.iter().zip(second).enumerate() {
-        let (ka, kb) = (key(a), key(b));
-        if ka != kb {
+        if !same(&a.spec, &b.spec) {
             return Err(PairingError::Episode {
                 index,
-                first: ka,
-                second: kb,
+                first: describe(&a.spec),
+                second: describe(&b.spec),
             });
         }
         match (a.success, b.success) {

@@ -719,7 +719,14 @@ fn pairing_counts_the_episodes_where_only_one_method_succeeded() {
     let e = paired(&refs(&first), &refs(&moved)).expect_err("a moved start");
     assert!(
         matches!(&e, PairingError::Episode { index: 5, .. })
-            && e.to_string().contains("start (5.000 m, 1.000 m"),
+            && e.to_string().contains("start (5 m, 1 m, 0 rad)"),
+        "{e}"
+    );
+    // Exactly: a start 0.1 mm away is another episode.
+    moved[5].spec.start = Pose2::new(5.0001, 0.0, 0.0);
+    let e = paired(&refs(&first), &refs(&moved)).expect_err("a start 0.1 mm away");
+    assert!(
+        e.to_string().contains("start (5.0001 m, 0 m, 0 rad)"),
         "{e}"
     );
     assert_eq!(
