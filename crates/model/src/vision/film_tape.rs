@@ -20,8 +20,10 @@
 //! that path does. The generator stays outside: its output (the FiLM parameters) comes in as
 //! values and its gradient goes out as a tensor, which the caller back-propagates through the
 //! generator and the text tower ([`crate::LelanPolicy::forward_taped`]). The gradients equal
-//! the modules' autodiff within 1e-5 (tests, including batch 3 and odd non-square maps). The
-//! modules are unchanged; a GPU device trains through them.
+//! the modules' autodiff within 1e-5 (tests, including batch 3 and odd non-square maps) where
+//! both forwards take the same side of every ReLU; an input within their rounding of 0 (about
+//! one draw in 40 of the test's) may not, and moves that input's gradient to the other branch.
+//! The modules are unchanged; a GPU device trains through them.
 
 use burn::module::{Param, ParamId};
 use burn::nn::conv::Conv2d;
@@ -1043,6 +1045,73 @@ mod tests {
         assert!(e < 1e-5, "{what}: relative error {e:e}");
     }
 
+    /// How many ReLU inputs the modules' forward and the taped forward put on different sides
+    /// of the kink. Both round differently (their features agree within 1e-5), so an input
+    /// within that rounding of 0 may take the other branch in one of them, and the gradients
+    /// then differ by that value's whole contribution (1e-3 of a weight gradient's norm, drawn
+    /// in 2 of 60 unseeded runs here), which is no error of the backward.
+    fn branch_disagreements(
+        net: &FilmNetwork,
+        image: Tensor<4>,
+        film: Tensor<4>,
+        tape: &FilmTape,
+    ) -> usize {
+        use crate::vision::lowering::conv2d_lowered;
+        use burn::tensor::activation::relu;
+        // The modules' ReLU inputs, in the order of the tape's buffers below.
+        let mut module: Vec<Tensor<4>> = Vec::new();
+        let mut x = image;
+        for block in &net.stem {
+            let pre = conv2d_lowered(&block.conv, x);
+            module.push(pre.clone());
+            x = block.norm.forward(relu(pre));
+        }
+        let [batch, c, h, w] = x.dims();
+        let (coord_x, coord_y) = coordinate_maps(batch, h, w, &x.device(), x.dtype());
+        for (i, block) in net.residual.iter().enumerate() {
+            let params = film.clone().narrow(1, i, 1);
+            let scale = params.clone().narrow(2, 0, 1).reshape([batch, c, 1, 1]);
+            let shift = params.narrow(2, 1, 1).reshape([batch, c, 1, 1]);
+            let input = Tensor::cat(vec![x, coord_x.clone(), coord_y.clone()], 1);
+            let pre1 = block.conv1.forward(input);
+            module.push(pre1.clone());
+            let identity = relu(pre1);
+            let y = block
+                .norm2
+                .forward(conv2d_lowered(&block.conv2, identity.clone()));
+            let pre2 = y * scale + shift;
+            module.push(pre2.clone());
+            x = relu(pre2) + identity;
+        }
+        for block in &net.deep {
+            let pre = conv2d_lowered(&block.conv, x);
+            module.push(pre.clone());
+            x = block.norm.forward(relu(pre));
+        }
+        // The tape's: ReLU outputs (positive where the input was) and the FiLM pre-activation.
+        let mut taped: Vec<&[f32]> = tape.stem.iter().map(|b| &*b.relu).collect();
+        for r in &tape.residual {
+            taped.push(&r.identity);
+            taped.push(&r.pre);
+        }
+        taped.extend(tape.deep.iter().map(|b| &*b.relu));
+        assert_eq!(module.len(), taped.len());
+        module
+            .into_iter()
+            .zip(taped)
+            .map(|(pre, taped)| {
+                // NCHW → channels last, as the tape holds its maps.
+                let pre = pre.permute([0, 2, 3, 1]).into_data();
+                let pre = pre.as_slice::<f32>().expect("f32");
+                assert_eq!(pre.len(), taped.len());
+                pre.iter()
+                    .zip(taped)
+                    .filter(|(m, t)| (**m > 0.0) != (**t > 0.0))
+                    .count()
+            })
+            .sum()
+    }
+
     /// Every gradient of the host path against burn's autodiff through the modules, on a
     /// network with several groups per norm, random affine maps and biases, batch 3 and an odd
     /// non-square image.
@@ -1060,20 +1129,29 @@ mod tests {
             crate::vision::prepared::tests::randomise_affine(&mut block.norm2);
         }
         let [batch, h, w] = [3, 45, 38];
-        let image = Tensor::<4>::random([batch, 3, h, w], Distribution::Normal(0.0, 1.0), &device);
-        let text = Tensor::<2>::random([batch, 6], Distribution::Normal(0.0, 1.0), &device);
-        // The reference: autodiff through the modules of a weighted sum of the features.
-        let features = net.forward(image.clone(), text.clone());
-        let weights = Tensor::<2>::random(features.dims(), Distribution::Normal(0.0, 1.0), &device);
-        let reference = (features.clone() * weights.clone()).sum().backward();
-
-        let film = net.film_parameters(text.clone());
-        let (image_again, film_again) = (image.clone(), film.clone());
-        let (taped_features, tape) = net
-            .forward_taped(image, film.clone())
-            .expect("host forward");
-        let e = relative(taped_features.clone(), features.inner());
+        // Inputs on which both forwards take the same branch at every ReLU: 195 draws in 200
+        // here (`branch_disagreements`; each of the other 5 had one such input and failed).
+        let (image, film, features, taped_features, tape) =
+            (0..8)
+                .find_map(|_| {
+                    let normal = Distribution::Normal(0.0, 1.0);
+                    let image = Tensor::<4>::random([batch, 3, h, w], normal, &device);
+                    let text = Tensor::<2>::random([batch, 6], normal, &device);
+                    let features = net.forward(image.clone(), text.clone());
+                    let film = net.film_parameters(text);
+                    let (taped_features, tape) = net
+                        .forward_taped(image.clone(), film.clone())
+                        .expect("host forward");
+                    (branch_disagreements(&net, image.clone(), film.clone(), &tape) == 0)
+                        .then_some((image, film, features, taped_features, tape))
+                })
+                .expect("8 draws in a row each put a ReLU input on both sides of its kink");
+        let e = relative(taped_features, features.clone().inner());
         assert!(e < 1e-5, "features: relative error {e:e}");
+        // The reference: autodiff through the modules of a weighted sum of the features.
+        let weights = Tensor::<2>::random(features.dims(), Distribution::Normal(0.0, 1.0), &device);
+        let reference = (features * weights.clone()).sum().backward();
+        let (image_again, film_again) = (image, film.clone());
         let grads = tape
             .backward(&net, weights.clone().inner())
             .expect("host backward");
