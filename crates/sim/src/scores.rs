@@ -168,21 +168,14 @@ pub fn paired(first: &[&EpisodeResult], second: &[&EpisodeResult]) -> Result<Pai
     }
     // The same episode: equal world, kind, target and start (exactly: the lists come from one
     // draw); the words may differ.
-    let same = |a: &EpisodeSpec, b: &EpisodeSpec| {
+    let key = |s: &EpisodeSpec| {
         (
-            a.scene_seed,
-            a.split,
-            a.scene,
-            a.kind,
-            a.prompt.target,
-            a.start,
-        ) == (
-            b.scene_seed,
-            b.split,
-            b.scene,
-            b.kind,
-            b.prompt.target,
-            b.start,
+            s.scene_seed,
+            s.split,
+            s.scene,
+            s.kind,
+            s.prompt.target,
+            s.start,
         )
     };
     let describe = |s: &EpisodeSpec| {
@@ -200,7 +193,7 @@ pub fn paired(first: &[&EpisodeResult], second: &[&EpisodeResult]) -> Result<Pai
     };
     let (mut both, mut only_first, mut only_second) = (0, 0, 0);
     for (index, (a, b)) in first.iter().zip(second).enumerate() {
-        if !same(&a.spec, &b.spec) {
+        if key(&a.spec) != key(&b.spec) {
             return Err(PairingError::Episode {
                 index,
                 first: describe(&a.spec),

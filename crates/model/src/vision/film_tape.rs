@@ -1048,8 +1048,8 @@ mod tests {
     /// How many ReLU inputs the modules' forward and the taped forward put on different sides
     /// of the kink. Both round differently (their features agree within 1e-5), so an input
     /// within that rounding of 0 may take the other branch in one of them, and the gradients
-    /// then differ by that value's whole contribution (1e-3 of a weight gradient's norm, drawn
-    /// in 2 of 60 unseeded runs here), which is no error of the backward.
+    /// then differ by that value's whole contribution (5e-5 to 2e-2 of a gradient's norm in
+    /// the 5 of 200 unseeded runs here that drew one), which is no error of the backward.
     fn branch_disagreements(
         net: &FilmNetwork,
         image: Tensor<4>,
