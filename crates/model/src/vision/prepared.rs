@@ -22,7 +22,10 @@
 //! values in the official shapes) and in f64 over positions, the variance around the mean in a
 //! second pass (per-channel sums over positions, even in f64, moved the `lelan` parity fixture
 //! from 9.0e-5 to 1.7e-4: its error is dominated by the f32 conv sums, and this order happens
-//! to sit lower). Inference only: nothing here records a gradient (training on a CPU takes
+//! to sit lower). EfficientNet sums per channel instead
+//! ([`PreparedNorm::add_bias_and_stats_by_channel`], which vectorises). Every host pass runs
+//! under [`vectorised`], compiled for AVX-512 or AVX2 at run time. Inference only: nothing
+//! here records a gradient (training on a CPU takes
 //! `film_tape.rs`, on a GPU the modules).
 //! It needs the matrix product on a CPU device (flex, ndarray). Batch samples run one after
 //! another.
@@ -30,6 +33,7 @@
 use burn::nn::conv::Conv2d;
 use burn::nn::{Linear, PaddingConfig2d};
 use burn::tensor::{Device, Tensor, TensorData};
+use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 use std::sync::Mutex;
 use std::time::Instant;
@@ -544,19 +548,20 @@ impl PreparedNorm {
         // Values per group.
         let n = (y.len() / c * per_group) as f64;
         let sums = per_task_sums(y.par_chunks_mut(ROWS_PER_TASK * c).map(|rows| {
-            let mut acc = vec![0.0f64; self.groups];
-            for row in rows.chunks_mut(c) {
-                add_bias_and_group_sums(row, bias, relu, &mut acc);
-            }
-            acc
+            vectorised(GroupSums {
+                rows,
+                shift: bias,
+                relu,
+                groups: self.groups,
+            })
         }));
         let mean: Vec<f32> = sums.into_iter().map(|s| (s / n) as f32).collect();
         let var = per_task_sums(y.par_chunks(ROWS_PER_TASK * c).map(|rows| {
-            let mut acc = vec![0.0f64; self.groups];
-            for row in rows.chunks(c) {
-                add_group_squared_deviations(row, &mean, &mut acc);
-            }
-            acc
+            vectorised(GroupSquares {
+                rows,
+                mean: &mean,
+                channels: c,
+            })
         }));
         let mean_c = (0..c).map(|ch| mean[ch / per_group]).collect();
         let scale_c = (0..c)
@@ -569,8 +574,135 @@ impl PreparedNorm {
     }
 }
 
+impl PreparedNorm {
+    /// [`PreparedNorm::add_bias_and_stats`] without ReLU, summed in another order so that
+    /// every pass vectorises across the channels: per channel in f32 over one task's
+    /// [`ROWS_PER_TASK`] positions, then in f64 over tasks and over a group's channels. The
+    /// FiLM network keeps the order of `add_bias_and_stats` (module docs: the `lelan` parity
+    /// fixture sits lower with it); EfficientNet's share of the `lelan_col` outputs is at the
+    /// 1e-6 level either way.
+    pub(super) fn add_bias_and_stats_by_channel(
+        &self,
+        y: &mut [f32],
+        bias: &[f32],
+    ) -> (Vec<f32>, Vec<f32>) {
+        let c = self.gamma.len();
+        let per_group = c / self.groups;
+        let n = (y.len() / c * per_group) as f64;
+        let by_group = |per_channel: Vec<f64>| -> Vec<f64> {
+            per_channel
+                .chunks(per_group)
+                .map(|g| g.iter().sum())
+                .collect()
+        };
+        let sums = per_task_sums(y.par_chunks_mut(ROWS_PER_TASK * c).map(|rows| {
+            vectorised(ChannelSums {
+                rows,
+                shift: bias,
+                square: false,
+            })
+        }));
+        let mean_c: Vec<f32> = by_group(sums)
+            .into_iter()
+            .flat_map(|s| std::iter::repeat_n((s / n) as f32, per_group))
+            .collect();
+        let squares = per_task_sums(y.par_chunks_mut(ROWS_PER_TASK * c).map(|rows| {
+            vectorised(ChannelSums {
+                rows,
+                shift: &mean_c,
+                square: true,
+            })
+        }));
+        let scale_c = by_group(squares)
+            .into_iter()
+            .enumerate()
+            .flat_map(|(g, v)| {
+                let inv_std = 1.0 / (v / n + self.epsilon).sqrt();
+                (g * per_group..(g + 1) * per_group).map(move |ch| (ch, inv_std))
+            })
+            .map(|(ch, inv_std)| self.gamma[ch] * inv_std as f32)
+            .collect();
+        (mean_c, scale_c)
+    }
+}
+
+/// Per channel over rows `[r, C]`: with `square` false, `v ← v + shift[c]` in place and the
+/// sum of the results; with `square` true, `Σ (v − shift[c])²` (rows unchanged). Summed in f32
+/// in row order, returned in f64.
+struct ChannelSums<'a> {
+    rows: &'a mut [f32],
+    shift: &'a [f32],
+    square: bool,
+}
+
+impl WithSimd for ChannelSums<'_> {
+    type Output = Vec<f64>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> Vec<f64> {
+        let mut acc = vec![0.0f32; self.shift.len()];
+        for row in self.rows.chunks_mut(self.shift.len()) {
+            if self.square {
+                for ((a, v), m) in acc.iter_mut().zip(row.iter()).zip(self.shift) {
+                    *a += (v - m) * (v - m);
+                }
+            } else {
+                for ((a, v), b) in acc.iter_mut().zip(row.iter_mut()).zip(self.shift) {
+                    *v += b;
+                    *a += *v;
+                }
+            }
+        }
+        acc.into_iter().map(f64::from).collect()
+    }
+}
+
+/// [`add_bias_and_group_sums`] over the rows `[r, C]` of one task, into fresh sums.
+struct GroupSums<'a> {
+    rows: &'a mut [f32],
+    shift: &'a [f32],
+    relu: bool,
+    groups: usize,
+}
+
+impl WithSimd for GroupSums<'_> {
+    type Output = Vec<f64>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> Vec<f64> {
+        let mut acc = vec![0.0f64; self.groups];
+        for row in self.rows.chunks_mut(self.shift.len()) {
+            add_bias_and_group_sums(row, self.shift, self.relu, &mut acc);
+        }
+        acc
+    }
+}
+
+/// [`add_group_squared_deviations`] over the rows `[r, C]` of one task, into fresh sums.
+struct GroupSquares<'a> {
+    rows: &'a [f32],
+    mean: &'a [f32],
+    channels: usize,
+}
+
+impl WithSimd for GroupSquares<'_> {
+    type Output = Vec<f64>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> Vec<f64> {
+        let mut acc = vec![0.0f64; self.mean.len()];
+        for row in self.rows.chunks(self.channels) {
+            add_group_squared_deviations(row, self.mean, &mut acc);
+        }
+        acc
+    }
+}
+
 /// On one channels-last row: `v ← v + bias[c]` (then ReLU when `relu`), and each group's sum
-/// of the result (f32 within the group) added to `sums` (one per group).
+/// of the result (f32 within the group, in channel order) added to `sums` (one per group).
+/// The bias pass and the sum are two loops over the group's channels, so that the first
+/// vectorises (the sum, one chain of adds in a fixed order, cannot); the same bits as one.
+#[inline(always)]
 pub(super) fn add_bias_and_group_sums(row: &mut [f32], bias: &[f32], relu: bool, sums: &mut [f64]) {
     let per_group = row.len() / sums.len();
     for ((s, vs), bs) in sums
@@ -578,9 +710,17 @@ pub(super) fn add_bias_and_group_sums(row: &mut [f32], bias: &[f32], relu: bool,
         .zip(row.chunks_mut(per_group))
         .zip(bias.chunks(per_group))
     {
+        if relu {
+            for (v, b) in vs.iter_mut().zip(bs) {
+                *v = (*v + b).max(0.0);
+            }
+        } else {
+            for (v, b) in vs.iter_mut().zip(bs) {
+                *v += b;
+            }
+        }
         let mut sum = 0.0f32;
-        for (v, b) in vs.iter_mut().zip(bs) {
-            *v = if relu { (*v + b).max(0.0) } else { *v + b };
+        for v in vs.iter() {
             sum += *v;
         }
         *s += sum as f64;
@@ -589,11 +729,25 @@ pub(super) fn add_bias_and_group_sums(row: &mut [f32], bias: &[f32], relu: bool,
 
 /// Each group's `Σ (v − mean)²` over one channels-last row (f32 within the group) added to
 /// `sums`.
+#[inline(always)]
 pub(super) fn add_group_squared_deviations(row: &[f32], mean: &[f32], sums: &mut [f64]) {
     let per_group = row.len() / sums.len();
     for ((s, vs), m) in sums.iter_mut().zip(row.chunks(per_group)).zip(mean) {
         *s += vs.iter().map(|v| (v - m) * (v - m)).sum::<f32>() as f64;
     }
+}
+
+/// Runs `op` with the widest SIMD instructions of this CPU enabled (AVX-512, else AVX2 + FMA;
+/// plain code elsewhere), so that its loops vectorise at that width: our own code is built for
+/// baseline x86-64 (SSE2, 4 lanes), and the workspace forbids the `unsafe` of
+/// `#[target_feature]`, so `pulp` chooses at run time. `op`'s `with_simd` and every function its
+/// loop calls must be `#[inline(always)]`: what is not inlined into pulp's target-feature
+/// function is built for SSE2 (a closure is not, measured). Nothing is fused or reordered by
+/// this (Rust contracts no `a·b + c` into an FMA), so the results are the same bits on every
+/// machine. Call it inside each parallel task: a rayon task is a function of its own.
+#[inline(always)]
+pub(super) fn vectorised<Op: WithSimd>(op: Op) -> Op::Output {
+    pulp::Arch::new().dispatch(op)
 }
 
 /// The sums of fixed tasks, added in task order (so every run sums alike).
@@ -773,12 +927,80 @@ fn bias_relu_group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm) {
     let c = bias.len();
     let (mean, scale) = norm.add_bias_and_stats(y, bias, true);
     y.par_chunks_mut(ROWS_PER_TASK * c).for_each(|rows| {
-        for row in rows.chunks_mut(c) {
-            for (((v, m), a), b) in row.iter_mut().zip(&mean).zip(&scale).zip(&norm.beta) {
+        vectorised(Affine {
+            rows,
+            mean: &mean,
+            scale: &scale,
+            beta: &norm.beta,
+        })
+    });
+}
+
+/// On rows `[r, C]` in place: `(v − mean)·scale + beta` per channel.
+struct Affine<'a> {
+    rows: &'a mut [f32],
+    mean: &'a [f32],
+    scale: &'a [f32],
+    beta: &'a [f32],
+}
+
+impl WithSimd for Affine<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        for row in self.rows.chunks_mut(self.mean.len()) {
+            for (((v, m), a), b) in row.iter_mut().zip(self.mean).zip(self.scale).zip(self.beta) {
                 *v = (*v - m) * a + b;
             }
         }
-    });
+    }
+}
+
+/// `relu(v + b)` in place, per value of two equal slices.
+struct AddRelu<'a> {
+    v: &'a mut [f32],
+    b: &'a [f32],
+}
+
+impl WithSimd for AddRelu<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        for (v, b) in self.v.iter_mut().zip(self.b) {
+            *v = (*v + b).max(0.0);
+        }
+    }
+}
+
+/// A residual block's closing pass on rows `[r, C]`: `relu(a·(v − mean) + b) + identity`.
+struct FilmClose<'a> {
+    rows: &'a mut [f32],
+    identity: &'a [f32],
+    mean: &'a [f32],
+    a: &'a [f32],
+    b: &'a [f32],
+}
+
+impl WithSimd for FilmClose<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let c = self.mean.len();
+        for (row, id) in self.rows.chunks_mut(c).zip(self.identity.chunks(c)) {
+            for ((((v, i), m), a), b) in row
+                .iter_mut()
+                .zip(id)
+                .zip(self.mean)
+                .zip(self.a)
+                .zip(self.b)
+            {
+                *v = ((*v - m) * a + b).max(0.0) + i;
+            }
+        }
+    }
 }
 
 impl PreparedBlock {
@@ -876,11 +1098,7 @@ impl PreparedResidual {
         values_mut(&mut identity)
             .par_chunks_mut(ROWS_PER_TASK * c)
             .zip(bias_map.par_chunks(ROWS_PER_TASK * c))
-            .for_each(|(v, b)| {
-                for (v, b) in v.iter_mut().zip(b) {
-                    *v = (*v + b).max(0.0);
-                }
-            });
+            .for_each(|(v, b)| vectorised(AddRelu { v, b }));
         drop(cached);
         let identity = values(&identity);
         pass.fused();
@@ -898,12 +1116,14 @@ impl PreparedResidual {
         y_values
             .par_chunks_mut(ROWS_PER_TASK * c)
             .zip(identity.par_chunks(ROWS_PER_TASK * c))
-            .for_each(|(rows, ids)| {
-                for (row, id) in rows.chunks_mut(c).zip(ids.chunks(c)) {
-                    for ((((v, i), m), a), b) in row.iter_mut().zip(id).zip(&mean).zip(&a).zip(&b) {
-                        *v = ((*v - m) * a + b).max(0.0) + i;
-                    }
-                }
+            .for_each(|(rows, identity)| {
+                vectorised(FilmClose {
+                    rows,
+                    identity,
+                    mean: &mean,
+                    a: &a,
+                    b: &b,
+                })
             });
         pass.fused();
         y
@@ -1073,6 +1293,90 @@ pub(super) mod tests {
         let random = |d| burn::module::Param::from_tensor(Tensor::random([ch], d, &device));
         norm.gamma = random(Distribution::Uniform(0.5, 1.5));
         norm.beta = random(Distribution::Normal(0.0, 0.3));
+    }
+
+    #[test]
+    fn both_group_norm_statistics_match_a_float64_reference() {
+        // Three whole tasks and a partial one, 48 channels in 3 groups of 16, values far from
+        // zero (so the variance cancels as GroupNorm's does).
+        let (n, c, groups) = (ROWS_PER_TASK * 3 + 7, 48, 3);
+        let norm = PreparedNorm {
+            gamma: (0..c).map(|i| 0.5 + i as f32 * 0.01).collect(),
+            beta: vec![0.0; c],
+            groups,
+            epsilon: 1e-5,
+        };
+        let bias: Vec<f32> = (0..c).map(|i| (i as f32 * 0.3).sin()).collect();
+        let x: Vec<f32> = (0..n * c)
+            .map(|i| 3.0 + 2.0 * (i as f32 * 0.737).sin())
+            .collect();
+        let shifted: Vec<f32> = x.iter().enumerate().map(|(i, v)| v + bias[i % c]).collect();
+        let per_group = c / groups;
+        for by_channel in [false, true] {
+            let mut y = x.clone();
+            let (mean, scale) = if by_channel {
+                norm.add_bias_and_stats_by_channel(&mut y, &bias)
+            } else {
+                norm.add_bias_and_stats(&mut y, &bias, false)
+            };
+            assert!(
+                y.iter()
+                    .zip(&shifted)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+            for ch in 0..c {
+                let g = ch / per_group;
+                let values: Vec<f64> = shifted
+                    .chunks(c)
+                    .flat_map(|row| row[g * per_group..][..per_group].iter().map(|&v| v as f64))
+                    .collect();
+                let mu = values.iter().sum::<f64>() / values.len() as f64;
+                let var =
+                    values.iter().map(|v| (v - mu).powi(2)).sum::<f64>() / values.len() as f64;
+                let want_scale = norm.gamma[ch] as f64 / (var + norm.epsilon).sqrt();
+                let e_mean = (mean[ch] as f64 - mu).abs() / mu.abs();
+                let e_scale = (scale[ch] as f64 - want_scale).abs() / want_scale;
+                assert!(
+                    e_mean < 1e-6 && e_scale < 1e-6,
+                    "by channel {by_channel}, channel {ch}: mean error {e_mean:e}, scale {e_scale:e}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn simd_dispatched_passes_give_the_bits_of_the_plain_loops() {
+        // 40 channels (two AVX-512 vectors and a half), 70 rows.
+        let (c, n) = (40, 70);
+        let x: Vec<f32> = (0..n * c).map(|i| (i as f32 * 0.37).sin() * 3.0).collect();
+        let id: Vec<f32> = (0..n * c).map(|i| (i as f32 * 0.11).cos()).collect();
+        let [mean, scale, beta]: [Vec<f32>; 3] =
+            [0.7f32, 1.3, 2.9].map(|f| (0..c).map(|ch| (ch as f32 * f).sin()).collect());
+        let mut affine = x.clone();
+        vectorised(Affine {
+            rows: &mut affine,
+            mean: &mean,
+            scale: &scale,
+            beta: &beta,
+        });
+        let mut close = x.clone();
+        vectorised(FilmClose {
+            rows: &mut close,
+            identity: &id,
+            mean: &mean,
+            a: &scale,
+            b: &beta,
+        });
+        for (i, v) in x.iter().enumerate() {
+            let ch = i % c;
+            let z = (v - mean[ch]) * scale[ch] + beta[ch];
+            assert_eq!(affine[i].to_bits(), z.to_bits(), "affine, value {i}");
+            assert_eq!(
+                close[i].to_bits(),
+                (z.max(0.0) + id[i]).to_bits(),
+                "close, value {i}"
+            );
+        }
     }
 
     #[test]

@@ -4,16 +4,19 @@
 //! stem convolution, and the rest as host loops that run over the channels of one position
 //! (so they vectorise): the depthwise convolutions, GroupNorm with swish fused into its
 //! normalising pass, squeeze-excitation (pooled mean, two small linear maps, gate multiplied
-//! in place) and the skip add. Inference only.
+//! in place) and the skip add. The passes run under `vectorised` (AVX-512 or AVX2 chosen at
+//! run time, not the SSE2 our code is built for), GroupNorm's statistics summed per channel
+//! so that they vectorise too (README, Speed, has the figures). Inference only.
 
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor, TensorData};
+use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 use super::efficientnet::{ConvNorm, EfficientNet, MbConv};
 use super::prepared::{
     Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, bias_or_zeros, host,
-    padding, values, values_mut,
+    padding, values, values_mut, vectorised,
 };
 
 /// What follows a GroupNorm.
@@ -26,15 +29,22 @@ enum Activation {
 /// `e^x` in plain f32 arithmetic, so that loops over it vectorise (`f32::exp` is a libm
 /// call): Cody–Waite range reduction `x = n·ln 2 + r`, |r| ≤ ln 2 / 2, Cephes' degree-6
 /// polynomial for `e^r`, and `2^n` built in the exponent bits. Within 2 ulp of `f32::exp` on
-/// [−87, 88] (tested); clamped outside, where `e^x` leaves the normal range.
+/// [−87, 88] (tested); clamped outside, where `e^x` leaves the normal range; NaN stays NaN.
+/// No step converts
+/// a float to an integer with `as` (a saturating cast, with a NaN check per lane that keeps
+/// the loop scalar): `n` is read from the bits of the rounded sum instead.
+#[inline(always)]
 pub(super) fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    // Round to nearest by adding 1.5·2²³ (no libm call, unlike `round`).
+    // Round to nearest by adding 1.5·2²³ (no libm call, unlike `round`): the sum's low
+    // mantissa bits then hold n + 2²², whatever the sign of n.
     const ROUND: f32 = 12_582_912.0;
+    // `clamp` keeps NaN (both comparisons fail), and so the result is NaN.
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    let shifted = x * LOG2E + ROUND;
+    let n = shifted - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.987_569_1e-4_f32;
     let p = p * r + 1.398_199_9e-3;
@@ -43,13 +53,17 @@ pub(super) fn exp(x: f32) -> f32 {
     let p = p * r + 1.666_666_5e-1;
     let p = p * r + 0.5;
     let e_r = p * r * r + r + 1.0;
-    e_r * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    // n + 127 in the exponent field: the bits of `shifted` are ROUND's bits plus n.
+    let two_n = (shifted.to_bits().wrapping_sub(ROUND.to_bits()) as i32 + 127) << 23;
+    e_r * f32::from_bits(two_n as u32)
 }
 
+#[inline(always)]
 fn swish(v: f32) -> f32 {
     v / (1.0 + exp(-v))
 }
 
+#[inline(always)]
 fn sigmoid(v: f32) -> f32 {
     1.0 / (1.0 + exp(-v))
 }
@@ -156,19 +170,51 @@ impl PreparedConvNorm {
 /// In place on one frame `[n, C]`: `+ bias`, GroupNorm, activation.
 fn group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm, act: Activation) {
     let c = bias.len();
-    let (mean, scale) = norm.add_bias_and_stats(y, bias, false);
+    let (mean, scale) = norm.add_bias_and_stats_by_channel(y, bias);
     let beta = norm.beta();
     y.par_chunks_mut(ROWS_PER_TASK * c).for_each(|rows| {
-        for row in rows.chunks_mut(c) {
-            for (((v, m), a), b) in row.iter_mut().zip(&mean).zip(&scale).zip(beta) {
-                let z = (*v - m) * a + b;
-                *v = match act {
-                    Activation::Identity => z,
-                    Activation::Swish => swish(z),
-                };
+        vectorised(Normalise {
+            rows,
+            mean: &mean,
+            scale: &scale,
+            beta,
+            act,
+        })
+    });
+}
+
+/// On rows `[r, C]` in place: `(v − mean)·scale + beta`, then the activation.
+struct Normalise<'a> {
+    rows: &'a mut [f32],
+    mean: &'a [f32],
+    scale: &'a [f32],
+    beta: &'a [f32],
+    act: Activation,
+}
+
+impl WithSimd for Normalise<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let c = self.mean.len();
+        for row in self.rows.chunks_mut(c) {
+            let normalised = row.iter_mut().zip(self.mean).zip(self.scale).zip(self.beta);
+            // One loop per activation: a `match` per value keeps the loop from vectorising.
+            match self.act {
+                Activation::Identity => {
+                    for (((v, m), a), b) in normalised {
+                        *v = (*v - m) * a + b;
+                    }
+                }
+                Activation::Swish => {
+                    for (((v, m), a), b) in normalised {
+                        *v = swish((*v - m) * a + b);
+                    }
+                }
             }
         }
-    });
+    }
 }
 
 impl Depthwise {
@@ -200,56 +246,75 @@ impl Depthwise {
     /// One frame `[h·w, C]` → `out` `[h_o·w_o, C]` (zeros on entry), then GroupNorm and
     /// swish.
     fn forward_into(&self, x: &[f32], [h, w]: [usize; 2], out: &mut [f32], zeros: &[f32]) {
-        let (c, k, s, p) = (self.channels, self.kernel, self.stride, self.padding[0]);
         let wo = self.output_side(w);
+        let c = self.channels;
         out.par_chunks_mut(wo * c)
             .enumerate()
             .for_each(|(oy, out_row)| {
-                // (input offset, weight offset) of each tap inside the image, in (i, j) order.
-                let mut taps = Vec::with_capacity(k * k);
-                for (ox, out) in out_row.chunks_mut(c).enumerate() {
-                    taps.clear();
-                    for i in 0..k {
-                        let yy = oy * s + i;
-                        if yy < p || yy - p >= h {
-                            continue;
-                        }
-                        for j in 0..k {
-                            let xx = ox * s + j;
-                            if xx >= p && xx - p < w {
-                                taps.push((((yy - p) * w + xx - p) * c, (i * k + j) * c));
-                            }
-                        }
-                    }
-                    depthwise_position(x, &self.weight, &taps, out);
-                }
+                vectorised(DepthwiseRow {
+                    conv: self,
+                    x,
+                    hw: [h, w],
+                    oy,
+                    out_row,
+                })
             });
         group_norm(out, zeros, &self.norm, Activation::Swish);
     }
 }
 
-/// Channels summed in registers at a time by [`depthwise_position`].
-const LANES: usize = 16;
+/// Output row `oy` of a [`Depthwise`] convolution of one frame `x` `[h·w, C]`.
+struct DepthwiseRow<'a> {
+    conv: &'a Depthwise,
+    x: &'a [f32],
+    hw: [usize; 2],
+    oy: usize,
+    out_row: &'a mut [f32],
+}
+
+impl WithSimd for DepthwiseRow<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        let Self {
+            conv,
+            x,
+            hw: [h, w],
+            oy,
+            out_row,
+        } = self;
+        let (c, k, s, p) = (conv.channels, conv.kernel, conv.stride, conv.padding[0]);
+        // (input offset, weight offset) of each tap inside the image, in (i, j) order.
+        let mut taps = Vec::with_capacity(k * k);
+        for (ox, out) in out_row.chunks_mut(c).enumerate() {
+            taps.clear();
+            for i in 0..k {
+                let yy = oy * s + i;
+                if yy < p || yy - p >= h {
+                    continue;
+                }
+                for j in 0..k {
+                    let xx = ox * s + j;
+                    if xx >= p && xx - p < w {
+                        taps.push((((yy - p) * w + xx - p) * c, (i * k + j) * c));
+                    }
+                }
+            }
+            depthwise_position(x, &conv.weight, &taps, out);
+        }
+    }
+}
 
 /// One output position of a depthwise convolution: `out[ch] = Σ_taps x[src + ch]·w[tap + ch]`,
-/// the taps summed in their order, [`LANES`] channels at a time in a register block (so the
-/// output is written once, not once per tap).
+/// the taps summed in their order, in register blocks of 64 channels (four AVX-512 registers,
+/// so four independent chains of adds, not one), then of 16, then the rest; each output is
+/// written once, not once per tap.
+#[inline(always)]
 fn depthwise_position(x: &[f32], weight: &[f32], taps: &[(usize, usize)], out: &mut [f32]) {
-    let mut blocks = out.chunks_exact_mut(LANES);
-    let mut c0 = 0;
-    for block in &mut blocks {
-        let mut acc = [0.0f32; LANES];
-        for &(src, tap) in taps {
-            let v = &x[src + c0..][..LANES];
-            let t = &weight[tap + c0..][..LANES];
-            for l in 0..LANES {
-                acc[l] += v[l] * t[l];
-            }
-        }
-        block.copy_from_slice(&acc);
-        c0 += LANES;
-    }
-    let rest = blocks.into_remainder();
+    let c0 = depthwise_blocks::<64>(x, weight, taps, out, 0);
+    let c0 = depthwise_blocks::<16>(x, weight, taps, out, c0);
+    let rest = &mut out[c0..];
     let n = rest.len();
     rest.fill(0.0);
     for &(src, tap) in taps {
@@ -261,6 +326,31 @@ fn depthwise_position(x: &[f32], weight: &[f32], taps: &[(usize, usize)], out: &
             *o += v * t;
         }
     }
+}
+
+/// [`depthwise_position`] on the whole blocks of `L` channels from channel `c0`; returns the
+/// channel after the last block.
+#[inline(always)]
+fn depthwise_blocks<const L: usize>(
+    x: &[f32],
+    weight: &[f32],
+    taps: &[(usize, usize)],
+    out: &mut [f32],
+    mut c0: usize,
+) -> usize {
+    for block in out[c0..].chunks_exact_mut(L) {
+        let mut acc = [0.0f32; L];
+        for &(src, tap) in taps {
+            let v = &x[src + c0..][..L];
+            let t = &weight[tap + c0..][..L];
+            for l in 0..L {
+                acc[l] += v[l] * t[l];
+            }
+        }
+        block.copy_from_slice(&acc);
+        c0 += L;
+    }
+    c0
 }
 
 impl Dense {
@@ -278,8 +368,27 @@ impl Dense {
 
     /// `x [c_in]` → `bias + x·W` (a vector update across the outputs per input).
     fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let mut y = self.bias.clone();
-        for (v, row) in x.iter().zip(self.weight.chunks(self.c_out)) {
+        vectorised(DenseForward { dense: self, x })
+    }
+}
+
+/// [`Dense::forward`]'s loop.
+struct DenseForward<'a> {
+    dense: &'a Dense,
+    x: &'a [f32],
+}
+
+impl WithSimd for DenseForward<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> Vec<f32> {
+        let mut y = self.dense.bias.clone();
+        for (v, row) in self
+            .x
+            .iter()
+            .zip(self.dense.weight.chunks(self.dense.c_out))
+        {
             for (o, w) in y.iter_mut().zip(row) {
                 *o += v * w;
             }
@@ -290,14 +399,48 @@ impl Dense {
 
 /// Per channel, the mean over the positions of one frame `[n, C]` (in f64).
 fn channel_means(x: &[f32], c: usize) -> Vec<f32> {
-    let mut sums = vec![0.0f64; c];
-    for row in x.chunks(c) {
-        for (s, v) in sums.iter_mut().zip(row) {
-            *s += *v as f64;
+    vectorised(ChannelMeans { x, c })
+}
+
+/// [`channel_means`]' loop.
+struct ChannelMeans<'a> {
+    x: &'a [f32],
+    c: usize,
+}
+
+impl WithSimd for ChannelMeans<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> Vec<f32> {
+        let mut sums = vec![0.0f64; self.c];
+        for row in self.x.chunks(self.c) {
+            for (s, v) in sums.iter_mut().zip(row) {
+                *s += *v as f64;
+            }
+        }
+        let n = (self.x.len() / self.c) as f64;
+        sums.into_iter().map(|s| (s / n) as f32).collect()
+    }
+}
+
+/// Rows `[r, C]` multiplied in place by a per-channel gate.
+struct Gate<'a> {
+    rows: &'a mut [f32],
+    gate: &'a [f32],
+}
+
+impl WithSimd for Gate<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) {
+        for row in self.rows.chunks_mut(self.gate.len()) {
+            for (v, g) in row.iter_mut().zip(self.gate) {
+                *v *= g;
+            }
         }
     }
-    let n = (x.len() / c) as f64;
-    sums.into_iter().map(|s| (s / n) as f32).collect()
 }
 
 impl PreparedMbConv {
@@ -356,13 +499,8 @@ impl PreparedMbConv {
                 .into_iter()
                 .map(sigmoid)
                 .collect();
-            out.par_chunks_mut(ROWS_PER_TASK * c).for_each(|rows| {
-                for row in rows.chunks_mut(c) {
-                    for (v, g) in row.iter_mut().zip(&gate) {
-                        *v *= g;
-                    }
-                }
-            });
+            out.par_chunks_mut(ROWS_PER_TASK * c)
+                .for_each(|rows| vectorised(Gate { rows, gate: &gate }));
         }
         pass.fused();
         // Without an expansion the block's input is the depthwise conv's input.
@@ -464,12 +602,34 @@ mod tests {
         assert!(worst <= 2, "worst difference {worst} ulp");
         assert_eq!(exp(0.0), 1.0);
         assert!(exp(-200.0) > 0.0 && exp(200.0).is_finite());
+        assert!(exp(f32::NAN).is_nan() && swish(f32::NAN).is_nan() && sigmoid(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn simd_dispatched_swish_normalise_gives_the_bits_of_the_plain_loop() {
+        let (c, n) = (40, 70);
+        let x: Vec<f32> = (0..n * c).map(|i| (i as f32 * 0.37).sin() * 9.0).collect();
+        let [mean, scale, beta]: [Vec<f32>; 3] =
+            [0.7f32, 1.3, 2.9].map(|f| (0..c).map(|ch| (ch as f32 * f).sin()).collect());
+        let mut ours = x.clone();
+        vectorised(Normalise {
+            rows: &mut ours,
+            mean: &mean,
+            scale: &scale,
+            beta: &beta,
+            act: Activation::Swish,
+        });
+        for (i, v) in x.iter().enumerate() {
+            let ch = i % c;
+            let want = swish((v - mean[ch]) * scale[ch] + beta[ch]);
+            assert_eq!(ours[i].to_bits(), want.to_bits(), "value {i}");
+        }
     }
 
     #[test]
     fn depthwise_position_sums_each_channel_over_its_taps_in_order() {
-        // 37 channels: two register blocks of 16 and a remainder of 5.
-        let c = 37;
+        // 101 channels: a register block of 64, two of 16 and a remainder of 5.
+        let c = 101;
         let x: Vec<f32> = (0..4 * c).map(|i| (i as f32 * 0.37).sin()).collect();
         let weight: Vec<f32> = (0..3 * c).map(|i| (i as f32 * 0.11).cos()).collect();
         let taps = [(2 * c, 0), (0, 2 * c), (3 * c, c)];
