@@ -17,7 +17,9 @@
 //! Bias, ReLU, GroupNorm, the FiLM scale and shift and the residual add run as host loops,
 //! forward and backward, their sums in f32 within a row and f64 across rows; the forward
 //! rounds as the prepared inference path does, so it meets the official parity fixtures as
-//! that path does. The generator stays outside: its output (the FiLM parameters) comes in as
+//! that path does. GroupNorm's backward, which a profile showed as the largest of those loops
+//! and scalar, runs under `vectorised` (AVX-512 or AVX2 chosen at run time) with the same
+//! operations in the same order per value. The generator stays outside: its output (the FiLM parameters) comes in as
 //! values and its gradient goes out as a tensor, which the caller back-propagates through the
 //! generator and the text tower ([`crate::LelanPolicy::forward_taped`]). The gradients equal
 //! the modules' autodiff within 1e-5 (tests, including batch 3 and odd non-square maps) where
@@ -28,6 +30,7 @@
 use burn::module::{Param, ParamId};
 use burn::nn::conv::Conv2d;
 use burn::tensor::{DType, Device, Tensor, TensorData};
+use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 use super::conv_block::ConvReluNorm;
@@ -35,7 +38,7 @@ use super::film::{FilmNetwork, FilmResidualBlock, coordinate_maps};
 use super::group_norm::GroupNorm;
 use super::prepared::{
     ROWS_PER_TASK, Scratch, add_bias_and_group_sums, add_group_squared_deviations, bias_or_zeros,
-    channels_last, host, im2row_into, padding,
+    channels_last, host, im2row_into, padding, vectorised,
 };
 
 /// f32 values on the host held in a `TensorData`, so they move to and from flex tensors without
@@ -493,6 +496,7 @@ fn group_norm(
 }
 
 /// Adds `f32` partial sums, accumulated over at most [`ROWS_PER_TASK`] rows, into f64 totals.
+#[inline(always)]
 fn flush(total: &mut [f64], partial: &mut [f32]) {
     for (t, p) in total.iter_mut().zip(partial.iter_mut()) {
         *t += *p as f64;
@@ -516,67 +520,95 @@ fn group_norm_backward(
 ) -> (Buf, Vec<f32>, Vec<f32>) {
     let per_sample = x.len() / batch;
     let groups = tape.groups;
-    let per_group = c / groups;
-    let m = (per_sample / c * per_group) as f64;
     let partial: Vec<(Vec<f64>, Vec<f64>)> = d_out
         .par_chunks_mut(per_sample)
         .zip(x.par_chunks(per_sample))
         .enumerate()
         .map(|(n, (d_out, x))| {
             let (mean, rstd) = tape.per_channel(n, c);
-            // Per channel: Σ d·x̂ and Σ d (γ's and β's gradients), in f32 over blocks of rows.
-            let (mut d_gamma, mut d_beta) = (vec![0.0f64; c], vec![0.0f64; c]);
-            let (mut p_gamma, mut p_beta) = (vec![0.0f32; c], vec![0.0f32; c]);
-            for (block_d, block_x) in d_out
-                .chunks(ROWS_PER_TASK * c)
-                .zip(x.chunks(ROWS_PER_TASK * c))
-            {
-                for (d, x) in block_d.chunks(c).zip(block_x.chunks(c)) {
-                    for ((((pg, pb), d), x), (m, r)) in p_gamma
-                        .iter_mut()
-                        .zip(p_beta.iter_mut())
-                        .zip(d)
-                        .zip(x)
-                        .zip(mean.iter().zip(&rstd))
-                    {
-                        *pg += d * (x - m) * r;
-                        *pb += d;
-                    }
-                }
-                flush(&mut d_gamma, &mut p_gamma);
-                flush(&mut d_beta, &mut p_beta);
-            }
-            // With g = d·γ: Σ g = γ·Σ d and Σ g·x̂ = γ·Σ d·x̂, per group.
-            let mut mean_g = vec![0.0f64; groups];
-            let mut mean_gx = vec![0.0f64; groups];
-            for ch in 0..c {
-                mean_g[ch / per_group] += gamma[ch] as f64 * d_beta[ch] / m;
-                mean_gx[ch / per_group] += gamma[ch] as f64 * d_gamma[ch] / m;
-            }
-            let mg: Vec<f32> = (0..c).map(|ch| mean_g[ch / per_group] as f32).collect();
-            let mgx: Vec<f32> = (0..c).map(|ch| mean_gx[ch / per_group] as f32).collect();
-            for (o, x) in d_out.chunks_mut(c).zip(x.chunks(c)) {
-                for (((((o, x), (m, r)), g), a), b) in o
-                    .iter_mut()
-                    .zip(x)
-                    .zip(mean.iter().zip(&rstd))
-                    .zip(gamma)
-                    .zip(&mg)
-                    .zip(&mgx)
-                {
-                    let d = *o;
-                    *o = if relu_input && *x <= 0.0 {
-                        0.0
-                    } else {
-                        r * (d * g - a - (x - m) * r * b)
-                    };
-                }
-            }
-            (d_gamma, d_beta)
+            vectorised(NormBackwardSample {
+                d_out,
+                x,
+                mean: &mean,
+                rstd: &rstd,
+                gamma,
+                groups,
+                relu_input,
+            })
         })
         .collect();
     let (d_gamma, d_beta): (Vec<_>, Vec<_>) = partial.into_iter().unzip();
     (d_out, task_totals(&d_gamma), task_totals(&d_beta))
+}
+
+/// [`group_norm_backward`] on one sample: `d_out` and `x` `[hw, c]`, the sample's mean and
+/// 1/σ per channel; returns the f64 sums of `d·x̂` and `d` per channel and writes the input
+/// gradient over `d_out`. Index loops over equal-length slices, so that they vectorise.
+struct NormBackwardSample<'a> {
+    d_out: &'a mut [f32],
+    x: &'a [f32],
+    mean: &'a [f32],
+    rstd: &'a [f32],
+    gamma: &'a [f32],
+    groups: usize,
+    relu_input: bool,
+}
+
+impl WithSimd for NormBackwardSample<'_> {
+    type Output = (Vec<f64>, Vec<f64>);
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _: S) -> (Vec<f64>, Vec<f64>) {
+        let Self {
+            d_out,
+            x,
+            mean,
+            rstd,
+            gamma,
+            groups,
+            relu_input,
+        } = self;
+        let c = mean.len();
+        let per_group = c / groups;
+        let m = (x.len() / c * per_group) as f64;
+        // Per channel: Σ d·x̂ and Σ d (γ's and β's gradients), in f32 over blocks of rows.
+        let (mut d_gamma, mut d_beta) = (vec![0.0f64; c], vec![0.0f64; c]);
+        let (mut p_gamma, mut p_beta) = (vec![0.0f32; c], vec![0.0f32; c]);
+        for (block_d, block_x) in d_out
+            .chunks(ROWS_PER_TASK * c)
+            .zip(x.chunks(ROWS_PER_TASK * c))
+        {
+            for (d, x) in block_d.chunks_exact(c).zip(block_x.chunks_exact(c)) {
+                let (pg, pb) = (&mut p_gamma[..c], &mut p_beta[..c]);
+                let (mean, rstd) = (&mean[..c], &rstd[..c]);
+                for ch in 0..c {
+                    pg[ch] += d[ch] * (x[ch] - mean[ch]) * rstd[ch];
+                    pb[ch] += d[ch];
+                }
+            }
+            flush(&mut d_gamma, &mut p_gamma);
+            flush(&mut d_beta, &mut p_beta);
+        }
+        // With g = d·γ: Σ g = γ·Σ d and Σ g·x̂ = γ·Σ d·x̂, per group.
+        let mut mean_g = vec![0.0f64; groups];
+        let mut mean_gx = vec![0.0f64; groups];
+        for ch in 0..c {
+            mean_g[ch / per_group] += gamma[ch] as f64 * d_beta[ch] / m;
+            mean_gx[ch / per_group] += gamma[ch] as f64 * d_gamma[ch] / m;
+        }
+        let mg: Vec<f32> = (0..c).map(|ch| mean_g[ch / per_group] as f32).collect();
+        let mgx: Vec<f32> = (0..c).map(|ch| mean_gx[ch / per_group] as f32).collect();
+        let (gamma, mg, mgx) = (&gamma[..c], &mg[..c], &mgx[..c]);
+        let (mean, rstd) = (&mean[..c], &rstd[..c]);
+        for (o, x) in d_out.chunks_exact_mut(c).zip(x.chunks_exact(c)) {
+            for ch in 0..c {
+                let (d, x, r) = (o[ch], x[ch], rstd[ch]);
+                let grad = r * (d * gamma[ch] - mg[ch] - (x - mean[ch]) * r * mgx[ch]);
+                o[ch] = if relu_input && x <= 0.0 { 0.0 } else { grad };
+            }
+        }
+        (d_gamma, d_beta)
+    }
 }
 
 fn block_forward(
