@@ -23,10 +23,10 @@
 //! second pass (per-channel sums over positions, even in f64, moved the `lelan` parity fixture
 //! from 9.0e-5 to 1.7e-4: its error is dominated by the f32 conv sums, and this order happens
 //! to sit lower). EfficientNet sums per channel instead
-//! ([`PreparedNorm::add_bias_and_stats_by_channel`], which vectorises). Every host pass runs
-//! under [`vectorised`], compiled for AVX-512 or AVX2 at run time. Inference only: nothing
-//! here records a gradient (training on a CPU takes
-//! `film_tape.rs`, on a GPU the modules).
+//! ([`PreparedNorm::add_bias_and_stats_by_channel`], which vectorises). The statistics and
+//! normalising passes run under [`vectorised`], compiled for AVX-512 or AVX2 at run time (the
+//! row building keeps its own 4-lane transposes). Inference only: nothing here records a
+//! gradient (training on a CPU takes `film_tape.rs`, on a GPU the modules).
 //! It needs the matrix product on a CPU device (flex, ndarray). Batch samples run one after
 //! another.
 
