@@ -572,9 +572,7 @@ impl PreparedNorm {
             .collect();
         (mean_c, scale_c)
     }
-}
 
-impl PreparedNorm {
     /// [`PreparedNorm::add_bias_and_stats`] without ReLU, summed in another order so that
     /// every pass vectorises across the channels: per channel in f32 over one task's
     /// [`ROWS_PER_TASK`] positions, then in f64 over tasks and over a group's channels. The
@@ -613,14 +611,12 @@ impl PreparedNorm {
                 square: true,
             })
         }));
-        let scale_c = by_group(squares)
+        let inv_std: Vec<f64> = by_group(squares)
             .into_iter()
-            .enumerate()
-            .flat_map(|(g, v)| {
-                let inv_std = 1.0 / (v / n + self.epsilon).sqrt();
-                (g * per_group..(g + 1) * per_group).map(move |ch| (ch, inv_std))
-            })
-            .map(|(ch, inv_std)| self.gamma[ch] * inv_std as f32)
+            .map(|v| 1.0 / (v / n + self.epsilon).sqrt())
+            .collect();
+        let scale_c = (0..c)
+            .map(|ch| self.gamma[ch] * inv_std[ch / per_group] as f32)
             .collect();
         (mean_c, scale_c)
     }
@@ -937,11 +933,11 @@ fn bias_relu_group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm) {
 }
 
 /// On rows `[r, C]` in place: `(v − mean)·scale + beta` per channel.
-struct Affine<'a> {
-    rows: &'a mut [f32],
-    mean: &'a [f32],
-    scale: &'a [f32],
-    beta: &'a [f32],
+pub(super) struct Affine<'a> {
+    pub(super) rows: &'a mut [f32],
+    pub(super) mean: &'a [f32],
+    pub(super) scale: &'a [f32],
+    pub(super) beta: &'a [f32],
 }
 
 impl WithSimd for Affine<'_> {

@@ -15,8 +15,8 @@ use rayon::prelude::*;
 
 use super::efficientnet::{ConvNorm, EfficientNet, MbConv};
 use super::prepared::{
-    Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, bias_or_zeros, host,
-    padding, values, values_mut, vectorised,
+    Affine, Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, bias_or_zeros,
+    host, padding, values, values_mut, vectorised,
 };
 
 /// What follows a GroupNorm.
@@ -172,46 +172,41 @@ fn group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm, act: Activation)
     let c = bias.len();
     let (mean, scale) = norm.add_bias_and_stats_by_channel(y, bias);
     let beta = norm.beta();
-    y.par_chunks_mut(ROWS_PER_TASK * c).for_each(|rows| {
-        vectorised(Normalise {
-            rows,
-            mean: &mean,
-            scale: &scale,
-            beta,
-            act,
-        })
-    });
+    let (mean, scale) = (mean.as_slice(), scale.as_slice());
+    y.par_chunks_mut(ROWS_PER_TASK * c)
+        .for_each(|rows| match act {
+            Activation::Identity => vectorised(Affine {
+                rows,
+                mean,
+                scale,
+                beta,
+            }),
+            Activation::Swish => vectorised(AffineSwish {
+                rows,
+                mean,
+                scale,
+                beta,
+            }),
+        });
 }
 
-/// On rows `[r, C]` in place: `(v − mean)·scale + beta`, then the activation.
-struct Normalise<'a> {
+/// On rows `[r, C]` in place: `swish((v − mean)·scale + beta)` per channel ([`Affine`] and
+/// then swish, in one pass).
+struct AffineSwish<'a> {
     rows: &'a mut [f32],
     mean: &'a [f32],
     scale: &'a [f32],
     beta: &'a [f32],
-    act: Activation,
 }
 
-impl WithSimd for Normalise<'_> {
+impl WithSimd for AffineSwish<'_> {
     type Output = ();
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, _: S) {
-        let c = self.mean.len();
-        for row in self.rows.chunks_mut(c) {
-            let normalised = row.iter_mut().zip(self.mean).zip(self.scale).zip(self.beta);
-            // One loop per activation: a `match` per value keeps the loop from vectorising.
-            match self.act {
-                Activation::Identity => {
-                    for (((v, m), a), b) in normalised {
-                        *v = (*v - m) * a + b;
-                    }
-                }
-                Activation::Swish => {
-                    for (((v, m), a), b) in normalised {
-                        *v = swish((*v - m) * a + b);
-                    }
-                }
+        for row in self.rows.chunks_mut(self.mean.len()) {
+            for (((v, m), a), b) in row.iter_mut().zip(self.mean).zip(self.scale).zip(self.beta) {
+                *v = swish((*v - m) * a + b);
             }
         }
     }
@@ -612,12 +607,11 @@ mod tests {
         let [mean, scale, beta]: [Vec<f32>; 3] =
             [0.7f32, 1.3, 2.9].map(|f| (0..c).map(|ch| (ch as f32 * f).sin()).collect());
         let mut ours = x.clone();
-        vectorised(Normalise {
+        vectorised(AffineSwish {
             rows: &mut ours,
             mean: &mean,
             scale: &scale,
             beta: &beta,
-            act: Activation::Swish,
         });
         for (i, v) in x.iter().enumerate() {
             let ch = i % c;
