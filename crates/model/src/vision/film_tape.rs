@@ -10,9 +10,10 @@
 //! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`super::im2row`] (taps in
 //!   PyTorch's `(c, i, j)` order, so `W` is the OIHW weight read as `[c_out, c_in·k²]`, a view);
 //! * weight gradient `dW = dYᵀ · rows`, `[c_out, c_in·k²]`, which is OIHW again;
-//! * input gradient `d_rows = dY · W` in chunks of samples, folded back onto the input by the
-//!   adjoint of the row building ([`row2im_into`]: each input position gathers the taps that
-//!   read it, so the parallel tasks write disjoint rows).
+//! * input gradient `d_rows = dY · W` in chunks of samples (W's columns taps first where
+//!   `d_rows` is the larger, so each tap's channels are contiguous), folded back onto the input
+//!   by the adjoint of the row building ([`row2im_into`]: each input position gathers the taps
+//!   that read it, so the parallel tasks write disjoint rows).
 //!
 //! Bias, ReLU, GroupNorm, the FiLM scale and shift and the residual add run as host loops,
 //! forward and backward, their sums in f32 within a row and f64 across rows; the forward
@@ -364,7 +365,21 @@ fn conv_backward(
     // In chunks of samples, so the product's output (14 MB per 112² sample of the official
     // stem) is a buffer the allocator hands out again for the next chunk, not fresh pages
     // (freshly mapped memory costs ~1.6 ms/MB on the 2-core machines).
-    let weight = conv.weight.val().inner().reshape([g.c_out, g.width()]);
+    //
+    // Where `d_rows` outweighs the weight (more rows than output channels), the weight's
+    // columns go taps first, `(i, j, c)`, so that each tap's channels lie side by side in
+    // `d_rows` and the fold back adds contiguous vectors instead of gathering every k²-th
+    // value. Each value of `d_rows` is the same dot product either way.
+    let order = if n > g.c_out && g.k > 1 {
+        TapOrder::TapsFirst
+    } else {
+        TapOrder::ChannelsFirst
+    };
+    let weight = conv.weight.val().inner();
+    let weight = match order {
+        TapOrder::ChannelsFirst => weight.reshape([g.c_out, g.width()]),
+        TapOrder::TapsFirst => weight.permute([0, 2, 3, 1]).reshape([g.c_out, g.width()]),
+    };
     let (input, per_sample) = (g.h * g.w * g.c_in, g.ho * g.wo * g.width());
     let chunk = (CHUNK_FLOATS / per_sample).clamp(1, tape.batch);
     let mut d_x = Buf::zeros(tape.batch * input);
@@ -378,16 +393,26 @@ fn conv_backward(
         let d_rows = rows.matmul(weight.clone()).into_data();
         let d_rows = d_rows.as_slice::<f32>().expect("f32 products");
         for (d_x, d_rows) in d_x.chunks_mut(input).zip(d_rows.chunks(per_sample)) {
-            row2im_into(d_rows, &g, d_x);
+            row2im_into(d_rows, &g, order, d_x);
         }
     }
     Ok(Some(d_x))
 }
 
+/// How a row of `d_rows` orders its `c·k²` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TapOrder {
+    /// `(c, i, j)`, PyTorch's order, the row building's.
+    ChannelsFirst,
+    /// `(i, j, c)`: each tap's channels contiguous.
+    TapsFirst,
+}
+
 /// The adjoint of the row building (`im2row_into`) for one sample: `d_x[(y, x), c]` is the sum
-/// of `d_rows[(oy, ox), (c, i, j)]` over the taps with `s·oy + i − p = y`, `s·ox + j − p = x`.
-/// One task per input row, so the tasks write disjoint memory.
-fn row2im_into(d_rows: &[f32], g: &Geometry, d_x: &mut [f32]) {
+/// of `d_rows[(oy, ox), (c, i, j)]` (or `(i, j, c)`, by `order`) over the taps with
+/// `s·oy + i − p = y`, `s·ox + j − p = x`, added in the same order either way. One task per
+/// input row, so the tasks write disjoint memory.
+fn row2im_into(d_rows: &[f32], g: &Geometry, order: TapOrder, d_x: &mut [f32]) {
     let (k, s, p, c) = (g.k, g.s, g.p[0], g.c_in);
     let (kk, width) = (k * k, g.width());
     // The (tap, output index) pairs reading input index `y` along one axis.
@@ -408,8 +433,17 @@ fn row2im_into(d_rows: &[f32], g: &Geometry, d_x: &mut [f32]) {
                     for &(j, ox) in &columns[x] {
                         let row = &d_rows[(oy * g.wo + ox) * width..][..width];
                         let tap = i * k + j;
-                        for (ch, v) in d.iter_mut().enumerate() {
-                            *v += row[ch * kk + tap];
+                        match order {
+                            TapOrder::ChannelsFirst => {
+                                for (ch, v) in d.iter_mut().enumerate() {
+                                    *v += row[ch * kk + tap];
+                                }
+                            }
+                            TapOrder::TapsFirst => {
+                                for (v, r) in d.iter_mut().zip(&row[tap * c..][..c]) {
+                                    *v += r;
+                                }
+                            }
                         }
                     }
                 }
@@ -1311,12 +1345,29 @@ mod tests {
             let mut rows = vec![0.0f32; r.len()];
             im2row_into(&x, [h, w, c], k, s, p, &mut rows);
             let mut back = vec![0.0f32; x.len()];
-            row2im_into(&r, &g, &mut back);
+            row2im_into(&r, &g, TapOrder::ChannelsFirst, &mut back);
             let lhs: f64 = rows.iter().zip(&r).map(|(a, b)| (a * b) as f64).sum();
             let rhs: f64 = x.iter().zip(&back).map(|(a, b)| (a * b) as f64).sum();
             assert!(
                 (lhs - rhs).abs() < 1e-5 * lhs.abs().max(1.0),
                 "c{c} {h}×{w} k{k} s{s} p{p:?}: ⟨im2row x, r⟩ = {lhs}, ⟨x, row2im r⟩ = {rhs}"
+            );
+            // The same rows with their taps first fold back to the same bits.
+            let kk = k * k;
+            let taps_first: Vec<f32> = (0..r.len())
+                .map(|at| {
+                    let (row, rest) = (at / g.width(), at % g.width());
+                    let (tap, ch) = (rest / c, rest % c);
+                    r[row * g.width() + ch * kk + tap]
+                })
+                .collect();
+            let mut again = vec![0.0f32; x.len()];
+            row2im_into(&taps_first, &g, TapOrder::TapsFirst, &mut again);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&again),
+                bits(&back),
+                "c{c} {h}×{w} k{k} s{s}: taps first"
             );
         }
     }
