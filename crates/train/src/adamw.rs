@@ -44,6 +44,53 @@ impl std::fmt::Debug for FusedAdamW {
 /// Values per parallel task.
 const CHUNK: usize = 1 << 14;
 
+/// One step's scalars, as burn computes them and flex rounds them.
+#[derive(Debug, Clone, Copy)]
+struct Scalars {
+    factor_1: f32,
+    factor_2: f32,
+    beta_1: f32,
+    beta_2: f32,
+    correction_1: f32,
+    correction_2: f32,
+    epsilon: f32,
+    keep: f32,
+    lr: f32,
+    first: bool,
+}
+
+/// The update of one chunk, under `pulp`'s run-time dispatch so that its loop vectorises at
+/// the machine's width (AVX2: 8 lanes, where our baseline build has SSE2's 4). Division and
+/// square root round exactly at any width and nothing is contracted into an FMA, so the bits
+/// are the plain loop's.
+struct Update<'a> {
+    p: &'a mut [f32],
+    m: &'a mut [f32],
+    v: &'a mut [f32],
+    g: &'a [f32],
+    s: Scalars,
+}
+
+impl pulp::WithSimd for Update<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Self { p, m, v, g, s } = self;
+        for (((p, m), v), g) in p.iter_mut().zip(m).zip(v).zip(g) {
+            // burn: m·β1 + g·(1−β1), v·β2 + g²·(1−β2) (the first step: g·(1−β1), g²·(1−β2)).
+            let (gm, gv) = (*g * s.factor_1, (*g * *g) * s.factor_2);
+            if s.first {
+                (*m, *v) = (gm, gv);
+            } else {
+                (*m, *v) = (*m * s.beta_1 + gm, *v * s.beta_2 + gv);
+            }
+            let delta = (*m / s.correction_1) / ((*v / s.correction_2).sqrt() + s.epsilon);
+            *p = *p * s.keep - delta * s.lr;
+        }
+    }
+}
+
 impl FusedAdamW {
     /// PyTorch's and burn's moment decays (0.9, 0.999), `epsilon` (PyTorch's default 1e-8,
     /// burn's 1e-5) and decoupled `weight_decay`.
@@ -125,21 +172,30 @@ impl Optimizer for FusedAdamW {
         };
         let (p, g) = (values(&mut p_data), &*values(&mut g_data));
         let (m, v) = (values(&mut m_data), values(&mut v_data));
+        let scalars = Scalars {
+            factor_1,
+            factor_2,
+            beta_1,
+            beta_2,
+            correction_1,
+            correction_2,
+            epsilon,
+            keep,
+            lr,
+            first,
+        };
         p.par_chunks_mut(CHUNK)
             .zip(m.par_chunks_mut(CHUNK))
             .zip(v.par_chunks_mut(CHUNK).zip(g.par_chunks(CHUNK)))
             .for_each(|((p, m), (v, g))| {
-                for (((p, m), v), g) in p.iter_mut().zip(m).zip(v).zip(g) {
-                    // burn: m·β1 + g·(1−β1), v·β2 + g²·(1−β2) (the first step: g·(1−β1), g²·(1−β2)).
-                    let (gm, gv) = (*g * factor_1, (*g * *g) * factor_2);
-                    if first {
-                        (*m, *v) = (gm, gv);
-                    } else {
-                        (*m, *v) = (*m * beta_1 + gm, *v * beta_2 + gv);
-                    }
-                    let delta = (*m / correction_1) / ((*v / correction_2).sqrt() + epsilon);
-                    *p = *p * keep - delta * lr;
-                }
+                let n = p.len();
+                pulp::Arch::new().dispatch(Update {
+                    p,
+                    m: &mut m[..n],
+                    v: &mut v[..n],
+                    g: &g[..n],
+                    s: scalars,
+                })
             });
         let tensor = |data: TensorData| Tensor::<D>::from_data(data, &device);
         let state = AdamWState::new(AdaptiveMomentumState::new(
