@@ -329,7 +329,7 @@ fn conv_forward(conv: &Conv2d, x: &Maps, device: &Device) -> Result<(Buf, ConvTa
 
 /// The weight and bias gradients of `conv` from `d_y` `[n, c_out]` (into `grads`), and the
 /// input gradient `[batch·h·w, c_in]` when `input_grad`: for a stride-1 convolution with
-/// symmetric padding, the convolution of `d_y` with the flipped kernel (one product with
+/// "same" padding, the convolution of `d_y` with the flipped kernel (one product with
 /// `K = c_out·k²`); otherwise `d_rows = d_y · W` folded back by [`row2im_into`]. (flex
 /// allocates every product's output zero-filled and then copies it once more, so the residual
 /// convs' `d_rows`, 58 MB each for `official()` at batch 16, cost three passes before the fold
@@ -367,12 +367,12 @@ fn conv_backward(
     if !input_grad {
         return Ok(None);
     }
-    if g.s == 1 && g.k > 1 && g.p[0] == g.p[1] && g.p[0] < g.k {
-        // Stride 1, symmetric padding p < k: the input gradient is the convolution of `d_y`
-        // with the kernel flipped and its channel axes swapped, at padding k − 1 − p, so one
-        // product gives it channels last, `[n, c_in]`, with no `d_rows` nine times that size
-        // to allocate and fold back. `d_y`'s rows take the buffer the forward's rows just
-        // gave back (the same geometry).
+    if g.s == 1 && g.k > 1 && g.p == [g.k / 2; 2] && g.k % 2 == 1 {
+        // Stride 1, "same" padding (the residual blocks' 3×3, the only such convs the tests
+        // take): the input gradient is the convolution of `d_y` with the kernel flipped and
+        // its channel axes swapped, at the same padding, so one product gives it channels
+        // last, `[n, c_in]`, with no `d_rows` nine times that size to allocate and fold back.
+        // `d_y`'s rows take the buffer the forward's rows just gave back (the same geometry).
         let d_y = Buf::of(d_y)?;
         let q = g.k - 1 - g.p[0];
         let dims = [tape.batch, g.ho, g.wo, g.c_out];
