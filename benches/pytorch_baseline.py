@@ -124,7 +124,8 @@ def main():
     for variant in args.variants.split(","):
         torch.manual_seed(0)
         encoder, head = build(variant, official)
-        encoder.eval(), head.eval()
+        encoder.eval()
+        head.eval()
         for batch in [int(b) for b in args.batch.split(",")]:
             x = inputs(torch, variant, batch)
             with torch.inference_mode():
@@ -133,16 +134,17 @@ def main():
                   f"(median of {args.runs}; min {low / batch:.2f})")
         if args.train_batch == 0:
             continue
-        encoder.train(), head.train()
+        encoder.train()
+        head.train()
         params = list(encoder.parameters()) + list(head.parameters())
         optimizer = torch.optim.AdamW(params, lr=1e-4)
         x = inputs(torch, variant, args.train_batch)
         target = torch.randn(args.train_batch, 2)
 
         def step():
-            v, w = head(encoder(**x))
-            pose = torch.nn.functional.mse_loss(final_position(torch, v, w), target)
             mse = torch.nn.functional.mse_loss
+            v, w = head(encoder(**x))
+            pose = mse(final_position(torch, v, w), target)
             smooth = mse(v[:, :-1], v[:, 1:]) + mse(w[:, :-1], w[:, 1:])
             loss = pose + smooth
             optimizer.zero_grad()

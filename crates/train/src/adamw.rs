@@ -138,8 +138,6 @@ impl Optimizer for FusedAdamW {
             return self.fallback.step(lr, tensor, grad, state);
         }
         let (device, shape) = (tensor.device(), tensor.shape());
-        // The scalars as burn computes them and flex rounds them (`scalar as f32`).
-        let (factor_1, factor_2) = (1.0 - self.beta_1, 1.0 - self.beta_2);
         let (time, moments) = match state {
             Some(s) => (
                 s.momentum.time + 1,
@@ -151,13 +149,6 @@ impl Optimizer for FusedAdamW {
             None => (1, None),
         };
         let t = time as i32;
-        let correction_1 = 1f32 - self.beta_1.powi(t);
-        let correction_2 = 1f32 - self.beta_2.powi(t);
-        let decay_rate = lr * f64::from(self.weight_decay);
-        // burn skips the decay when its rate is 0; the factor is then exactly 1 and `p·1 = p`.
-        let keep = (1.0 - decay_rate) as f32;
-        let lr = lr as f32;
-        let (beta_1, beta_2, epsilon) = (self.beta_1, self.beta_2, self.epsilon);
 
         // Moved to the host without copies where the tensors are held once (flex).
         let mut p_data = tensor.into_data();
@@ -172,16 +163,18 @@ impl Optimizer for FusedAdamW {
         };
         let (p, g) = (values(&mut p_data), &*values(&mut g_data));
         let (m, v) = (values(&mut m_data), values(&mut v_data));
+        // The scalars as burn computes them and flex rounds them (`scalar as f32`).
         let scalars = Scalars {
-            factor_1,
-            factor_2,
-            beta_1,
-            beta_2,
-            correction_1,
-            correction_2,
-            epsilon,
-            keep,
-            lr,
+            factor_1: 1.0 - self.beta_1,
+            factor_2: 1.0 - self.beta_2,
+            beta_1: self.beta_1,
+            beta_2: self.beta_2,
+            correction_1: 1f32 - self.beta_1.powi(t),
+            correction_2: 1f32 - self.beta_2.powi(t),
+            epsilon: self.epsilon,
+            // burn skips the decay when its rate is 0; the factor is then exactly 1 and `p·1 = p`.
+            keep: (1.0 - lr * f64::from(self.weight_decay)) as f32,
+            lr: lr as f32,
             first,
         };
         p.par_chunks_mut(CHUNK)
