@@ -675,16 +675,19 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                     )
                     .map(|t| t.reshape([batch, h.context_frames, config.d_model]));
                 // Winograd touches only the FiLM network: both share the history encoder.
+                // As `lelan_infer::Policy` runs it: the new frame's token beside the FiLM
+                // network.
                 let tick = |encoders: &lelan_model::PreparedEncoders| {
-                    let new = policy
-                        .frame_tokens(Some(encoders), current.clone())
-                        .map(|t| t.unsqueeze_dim::<3>(1));
+                    let (film, new) = policy.film_features_beside(
+                        Some(encoders),
+                        x.image.clone(),
+                        x.text.clone(),
+                        || policy.frame_tokens(Some(encoders), current.clone()),
+                    );
                     let tokens = kept
                         .clone()
                         .zip(new)
-                        .map(|(k, n)| Tensor::cat(vec![k, n], 1));
-                    let film =
-                        policy.film_features(Some(encoders), x.image.clone(), x.text.clone());
+                        .map(|(k, n)| Tensor::cat(vec![k, n.unsqueeze_dim::<3>(1)], 1));
                     finish(policy.forward_from_tokens(film, tokens).v_mps)
                 };
                 let [full, kept_ms, kept_winograd] = interleaved(

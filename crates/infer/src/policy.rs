@@ -281,8 +281,13 @@ impl Policy {
                     .chain(std::iter::once(current))
                     .map(|f| resize_square(f, h.image_size_px))
                     .collect();
-                let tokens = self.history_tokens(&frames);
-                let film = self.network.film_features(prepared, image, encoded.feature);
+                // The history frames' tokens beside the FiLM network (side by side on the
+                // host).
+                let (film, tokens) =
+                    self.network
+                        .film_features_beside(prepared, image, encoded.feature, || {
+                            self.history_tokens(&frames)
+                        });
                 self.network.forward_from_tokens(film, Some(tokens))
             }
         };

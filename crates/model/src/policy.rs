@@ -236,12 +236,15 @@ impl LelanPolicy {
         if let Err(e) = self.check_input(&input) {
             panic!("{e}");
         }
-        let film_features = self.film_features(prepared, input.image, input.text);
-        let tokens = match (&self.history, input.history) {
+        let (film_features, tokens) = match (&self.history, input.history) {
             (Some(encoder), Some(frames)) => {
-                Some(encoder.forward_with(frames, |x| efficientnet(encoder, prepared, x)))
+                let (film, tokens) =
+                    self.film_features_beside(prepared, input.image, input.text, || {
+                        encoder.forward_with(frames, |x| efficientnet(encoder, prepared, x))
+                    });
+                (film, Some(tokens))
             }
-            _ => None,
+            _ => (self.film_features(prepared, input.image, input.text), None),
         };
         self.forward_from_tokens(film_features, tokens)
     }
@@ -257,6 +260,26 @@ impl LelanPolicy {
         match prepared {
             Some(p) => p.film.forward(image, text),
             None => self.film.forward(image, text),
+        }
+    }
+
+    /// [`LelanPolicy::film_features`], and `other` beside it (the history encoder's tokens,
+    /// which do not depend on the FiLM network): with `prepared`, on the host, the two run
+    /// side by side on rayon's threads, so the history branch's many small passes fill the
+    /// gaps the FiLM network's products leave (`official_col()` 1.10–1.26× faster in the same
+    /// rounds, README "Speed"); without, one after the other. The outputs are the same bits
+    /// either way.
+    pub fn film_features_beside<R: Send>(
+        &self,
+        prepared: Option<&PreparedEncoders>,
+        image: Tensor<4>,
+        text: Tensor<2>,
+        other: impl FnOnce() -> R + Send,
+    ) -> (Tensor<2>, R) {
+        let film = || self.film_features(prepared, image, text);
+        match prepared {
+            Some(_) => rayon::join(film, other),
+            None => (film(), other()),
         }
     }
 
@@ -379,5 +402,56 @@ impl TapedForward {
             film,
             before_film,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn encoders_side_by_side_give_the_bits_of_one_after_the_other() {
+        let device = Device::flex();
+        let config = LelanConfig::tiny_col();
+        let policy = config.init(&device);
+        let prepared = policy.prepare().expect("prepares");
+        let history = config.history.as_ref().expect("tiny_col has history");
+        let (s, hs, frames) = (
+            config.image_size_px,
+            history.image_size_px,
+            history.context_frames + 1,
+        );
+        let normal = Distribution::Normal(0.0, 1.0);
+        // Batch 3: each encoder sees several samples.
+        let input = PolicyInput {
+            image: Tensor::random([3, 3, s, s], normal, &device),
+            text: Tensor::random([3, config.text_dim], normal, &device),
+            history: Some(Tensor::random([3, 3 * frames, hs, hs], normal, &device)),
+        };
+        let encoder = policy.history.as_ref().expect("built with history");
+        let efficientnet = prepared.history.as_ref().expect("prepared with history");
+        // One after the other, by hand.
+        let film = policy.film_features(Some(&prepared), input.image.clone(), input.text.clone());
+        let tokens = encoder.forward_with(input.history.clone().expect("given"), |x| {
+            efficientnet.forward(x)
+        });
+        let sequential = policy.forward_from_tokens(film, Some(tokens));
+        let joined = policy.forward_prepared(&prepared, input);
+        for (a, b) in [
+            (sequential.v_mps, joined.v_mps),
+            (sequential.w_radps, joined.w_radps),
+            (sequential.embedding, joined.embedding),
+        ] {
+            let (a, b) = (a.into_data(), b.into_data());
+            let (a, b) = (
+                a.as_slice::<f32>().expect("f32"),
+                b.as_slice::<f32>().expect("f32"),
+            );
+            assert!(!a.is_empty());
+            for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                assert_eq!(x.to_bits(), y.to_bits(), "value {i}: {x} against {y}");
+            }
+        }
     }
 }
