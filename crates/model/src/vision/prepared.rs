@@ -410,6 +410,21 @@ impl PreparedConv {
         }
     }
 
+    /// This convolution keeping its matrix for [`ThinProduct`] whatever its size (taken for
+    /// at most [`PreparedConv::THIN_MAX_ROWS`] positions per frame): for EfficientNet's 1×1
+    /// convs, whose maps shrink to 6² and 3² positions per frame at 96² (a robot's tick
+    /// encodes one frame). There the general product's fixed costs outweigh the arithmetic; the thin
+    /// product made the prepared encoder 1.11–1.21× faster for one frame and 1.02–1.05× for
+    /// two, in the same runs (README "Speed"), for 12.6 MB more memory in `official_col()`.
+    pub(super) fn with_thin_product(mut self) -> Result<Self, String> {
+        if self.thin.is_none() {
+            let matrix = host(self.weight.clone())?;
+            let [k, n] = self.weight.dims();
+            self.thin = Some(ThinProduct::new(&matrix, [k, n])?);
+        }
+        Ok(self)
+    }
+
     /// Output side for an input side.
     pub fn output_side(&self, side: usize) -> usize {
         (side + self.padding[0] + self.padding[1] - self.kernel) / self.stride + 1
@@ -503,7 +518,25 @@ impl PreparedConv {
     /// `rows × weight` for `rows` `[n, c_in·k²]` (any shape of that length): the product
     /// `[n, c_out]`, and `rows` back for reuse.
     pub(super) fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
-        if let Some(thin) = self.thin.as_ref().filter(|_| n <= Self::THIN_MAX_ROWS) {
+        self.multiply_frames(rows, n, 1)
+    }
+
+    /// [`PreparedConv::multiply`] for `frames` maps stacked in `rows`, the thin product
+    /// chosen by the positions of one map: each row's sums run in the same order whatever
+    /// the number of rows in either product, so a frame's output then does not depend on
+    /// how many frames share the call (a kept history token equals a recomputed one).
+    pub(super) fn multiply_frames(
+        &self,
+        rows: TensorData,
+        n: usize,
+        frames: usize,
+    ) -> (TensorData, TensorData) {
+        let per_frame = n / frames.max(1);
+        if let Some(thin) = self
+            .thin
+            .as_ref()
+            .filter(|_| per_frame <= Self::THIN_MAX_ROWS)
+        {
             let y = thin.multiply(&values(&rows)[..n * thin.dims()[0]], n);
             return (TensorData::new(y, [n, self.c_out]), rows);
         }

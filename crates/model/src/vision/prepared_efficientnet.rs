@@ -116,8 +116,14 @@ pub struct PreparedEfficientNet {
 
 impl PreparedConvNorm {
     fn new(block: &ConvNorm) -> Result<Self, String> {
+        let conv = PreparedConv::new(&block.conv)?;
+        // The 1×1 convs take the thin product where their maps have few positions.
+        let conv = match block.conv.kernel_size {
+            [1, 1] => conv.with_thin_product()?,
+            _ => conv,
+        };
         Ok(Self {
-            conv: PreparedConv::new(&block.conv)?,
+            conv,
             norm: PreparedNorm::new(&block.norm)?,
         })
     }
@@ -137,7 +143,8 @@ impl PreparedConvNorm {
     }
 
     /// A 1×1 conv on `x` `[frames·n, c_in]` (its own row matrix, moved in and handed back
-    /// unchanged), then GroupNorm per frame and `act`.
+    /// unchanged; the thin product where one frame has few positions), then GroupNorm per
+    /// frame and `act`.
     fn forward_1x1(
         &self,
         x: TensorData,
@@ -146,7 +153,7 @@ impl PreparedConvNorm {
         pass: &mut Pass,
     ) -> (TensorData, TensorData) {
         let n = x.num_elements() / self.conv.c_in();
-        let (y, x) = self.conv.multiply(x, n);
+        let (y, x) = self.conv.multiply_frames(x, n, frames);
         pass.matmul();
         (self.norm_frames(y, frames, act, pass), x)
     }

@@ -5,7 +5,8 @@
 //! At such `m` the work is streaming the weight once, and the general product (gemm through
 //! burn) runs them at 55–100 GFLOP/s, below the rate at which these two cores read memory
 //! (`lelan bench --layers`). Here the weight is laid out once, at load, in column tiles of
-//! four SIMD vectors (`[n / tile, k, tile]`), so each tile is one contiguous stream, and the
+//! four SIMD vectors (`[⌈n / tile⌉, k, tile]`, the last one padded with zero columns), so
+//! each tile is one contiguous stream, and the
 //! product runs one task per tile: per block of [`ThinProduct::BLOCK_K`] values of `k`, an
 //! `m`-by-tile register block accumulates in f32 by fused multiply-adds, and each block's sums
 //! are added in f64. That is more accurate than the general product's f32 sums over whole
@@ -22,7 +23,7 @@ use rayon::prelude::*;
 /// `W[k, n]` laid out for [`ThinProduct::multiply`].
 #[derive(Debug, Clone)]
 pub struct ThinProduct {
-    /// `[n / tile, k, tile]`.
+    /// `[⌈n / tile⌉, k, tile]`, the last tile's columns past `n` zero.
     packed: Vec<f32>,
     k: usize,
     n: usize,
@@ -51,22 +52,24 @@ impl ThinProduct {
     /// Values of `k` summed in f32 before their sum is added in f64.
     pub const BLOCK_K: usize = 64;
 
-    /// `w`: `[k, n]` row-major. An error when `n` is not a multiple of the tile width (64 with
-    /// AVX-512, 32 with AVX2) or the sizes disagree.
+    /// `w`: `[k, n]` row-major. When `n` is not a multiple of the tile width (64 with
+    /// AVX-512, 32 with AVX2), the last tile is padded with zero columns, whose products are
+    /// computed and dropped. An error when the sizes disagree or one is zero.
     pub fn new(w: &[f32], [k, n]: [usize; 2]) -> Result<Self, String> {
         let tile = VECTORS * lanes();
         if w.len() != k * n {
             return Err(format!("weight holds {} values, not {k}·{n}", w.len()));
         }
-        if k == 0 || n == 0 || n % tile != 0 {
-            return Err(format!(
-                "[{k}, {n}]: the columns must be a non-zero multiple of {tile}"
-            ));
+        if k == 0 || n == 0 {
+            return Err(format!("[{k}, {n}]: an empty weight"));
         }
-        let mut packed = Vec::with_capacity(k * n);
-        for t in 0..n / tile {
+        let tiles = n.div_ceil(tile);
+        let mut packed = Vec::with_capacity(tiles * k * tile);
+        for t in 0..tiles {
+            let columns = tile.min(n - t * tile);
             for row in w.chunks_exact(n) {
-                packed.extend_from_slice(&row[t * tile..][..tile]);
+                packed.extend_from_slice(&row[t * tile..][..columns]);
+                packed.resize(packed.len() + tile - columns, 0.0);
             }
         }
         Ok(Self { packed, k, n, tile })
@@ -88,8 +91,9 @@ impl ThinProduct {
             .collect();
         let mut y = vec![0.0f32; m * self.n];
         for (t, out) in tiles.iter().enumerate() {
+            let columns = tile.min(self.n - t * tile);
             for (row, src) in y.chunks_exact_mut(self.n).zip(out.chunks_exact(tile)) {
-                row[t * tile..][..tile].copy_from_slice(src);
+                row[t * tile..][..columns].copy_from_slice(&src[..columns]);
             }
         }
         y
@@ -192,10 +196,14 @@ mod tests {
             (17, 300, tile),
             (1, 5, 3 * tile),
             (6, 64, tile),
+            // Ragged: a last tile of 1 and of tile − 1 columns, and a single partial tile.
+            (5, 130, 2 * tile + 1),
+            (3, 70, tile - 1),
+            (2, 9, 3),
         ] {
             let x = values(m * k, m as u64);
             let w = values(k * n, k as u64);
-            let p = ThinProduct::new(&w, [k, n]).expect("a tile multiple");
+            let p = ThinProduct::new(&w, [k, n]).expect("prepares");
             let y = p.multiply(&x, m);
             for i in 0..m {
                 for j in 0..n {
@@ -220,11 +228,16 @@ mod tests {
     #[test]
     fn thin_product_sums_in_the_documented_order() {
         let tile = VECTORS * lanes();
-        for &(m, k, n) in &[(5, 150, 2 * tile), (16, 4608, tile), (1, 64, tile)] {
+        for &(m, k, n) in &[
+            (5, 150, 2 * tile),
+            (16, 4608, tile),
+            (1, 64, tile),
+            (4, 100, tile + 7),
+        ] {
             let x = values(m * k, 7 + m as u64);
             let w = values(k * n, 11 + k as u64);
             let y = ThinProduct::new(&w, [k, n])
-                .expect("a tile multiple")
+                .expect("prepares")
                 .multiply(&x, m);
             for i in 0..m {
                 for j in 0..n {
@@ -245,11 +258,11 @@ mod tests {
     }
 
     #[test]
-    fn refuses_a_weight_it_cannot_tile() {
+    fn refuses_a_weight_of_the_wrong_size() {
         let tile = VECTORS * lanes();
-        let e = ThinProduct::new(&[0.0; 30], [3, 10]).expect_err("10 columns");
-        assert!(e.contains(&tile.to_string()), "{e}");
         let e = ThinProduct::new(&[0.0; 5], [2, tile]).expect_err("too short");
         assert!(e.contains("holds 5 values"), "{e}");
+        let e = ThinProduct::new(&[], [0, 4]).expect_err("empty");
+        assert!(e.contains("[0, 4]"), "{e}");
     }
 }
