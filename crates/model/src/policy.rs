@@ -265,9 +265,9 @@ impl LelanPolicy {
 
     /// [`LelanPolicy::film_features`], and `other` beside it (the history encoder's tokens,
     /// which do not depend on the FiLM network): with `prepared`, on the host, the two run
-    /// side by side on rayon's threads, so the history branch's many small passes fill the
-    /// gaps the FiLM network's products leave (`official_col()` 1.10–1.26× faster in the same
-    /// rounds, README "Speed"); without, one after the other. The outputs are the same bits
+    /// side by side on rayon's threads, so the FiLM network's products fill the gaps the
+    /// history branch's many small passes leave at their joins (`official_col()` 1.10–1.26×
+    /// faster in the same rounds, README "Speed"); without, one after the other. The outputs are the same bits
     /// either way.
     pub fn film_features_beside<R: Send>(
         &self,
