@@ -16,6 +16,15 @@
 //!   onto the input by the adjoint of the row building ([`row2im_into`]: each input position
 //!   gathers the taps that read it, so the parallel tasks write disjoint rows).
 //!
+//! The residual blocks' 3×3 convolutions, whose input (the identity map) the tape keeps
+//! anyway, drop their row matrix after the forward product and run both gradients by
+//! Winograd's F(2×2, 3×3) algebra backwards ([`winograd::conv3x3_backward`]): 2.25× fewer
+//! multiply-adds than the two row-matrix products, and no row matrix held from the forward
+//! to the backward. For `official()` at batch 16 that is 8 × 58 MB less kept; on a Zen 4
+//! EPYC, in four pairs of old and new binary run in turn, the step went 1826 → 1710,
+//! 1820 → 1588, 1870 → 1685 and 1793 → 1629 ms (1.07–1.15×; README "Speed"). The forward
+//! keeps its row-matrix product, so the parity fixtures see the same forward as before.
+//!
 //! Bias, ReLU, GroupNorm, the FiLM scale and shift and the residual add run as host loops,
 //! forward and backward, their sums in f32 within a row and f64 across rows; the forward
 //! rounds as the prepared inference path does, so it meets the official parity fixtures as
@@ -42,6 +51,7 @@ use super::prepared::{
     ROWS_PER_TASK, Scratch, add_bias_and_group_sums, add_group_squared_deviations, bias_or_zeros,
     channels_last, host, im2row_into, padding, vectorised,
 };
+use super::winograd;
 
 /// f32 values on the host held in a `TensorData`, so they move to and from flex tensors without
 /// a copy (`TensorData::into_vec` copies: flex's allocations are more aligned than a `Vec`'s).
@@ -149,16 +159,23 @@ impl Geometry {
     fn width(&self) -> usize {
         self.c_in * self.k * self.k
     }
+
+    /// Whether the backward may run by F(2×2, 3×3): 3×3, stride 1, the same padding on every
+    /// side.
+    fn winograd(&self) -> bool {
+        self.k == 3 && self.s == 1 && self.p[0] == self.p[1]
+    }
 }
 
-/// What a convolution's backward needs: its geometry and row matrix.
+/// What a convolution's backward needs: its geometry and row matrix, or for a 3×3 stride-1
+/// convolution whose caller keeps its input, nothing more (its backward runs by Winograd's
+/// algebra from that input, [`winograd::conv3x3_backward`]).
 #[derive(Debug)]
 struct ConvTape {
     geometry: Geometry,
     batch: usize,
-    rows: Tensor<2>,
-    /// `rows`' key in [`ROWS`].
-    key: [usize; 8],
+    /// The row matrix and its key in [`ROWS`].
+    rows: Option<(Tensor<2>, [usize; 8])>,
 }
 
 /// Per (sample, group) mean and `1/σ` of a GroupNorm's input.
@@ -310,25 +327,40 @@ fn recycle(rows: Tensor<2>, key: [usize; 8]) {
     ROWS.put(key, TensorData::from_bytes(bytes, [n], dtype));
 }
 
-/// `x` → `(rows · Wᵀ` without the bias, the tape`)`.
-fn conv_forward(conv: &Conv2d, x: &Maps, device: &Device) -> Result<(Buf, ConvTape), String> {
+/// `x` → `(rows · Wᵀ` without the bias, the tape`)`. `keeps_input`: the caller keeps `x` and
+/// hands it to [`conv_backward`], so a 3×3 stride-1 convolution gives its row matrix back at
+/// once (its backward needs only `x`).
+fn conv_forward(
+    conv: &Conv2d,
+    x: &Maps,
+    keeps_input: bool,
+    device: &Device,
+) -> Result<(Buf, ConvTape), String> {
     let g = Geometry::of(conv, x)?;
     let (rows, key) = rows_of(&x.data, [x.batch, x.h, x.w, x.c], g.k, g.s, g.p, device);
     let weight = conv.weight.val().inner().reshape([g.c_out, g.width()]);
     let y = Buf::of(rows.clone().matmul(weight.transpose()))?;
+    let rows = if keeps_input && g.winograd() {
+        recycle(rows, key);
+        None
+    } else {
+        Some((rows, key))
+    };
     Ok((
         y,
         ConvTape {
             geometry: g,
             batch: x.batch,
             rows,
-            key,
         },
     ))
 }
 
 /// The weight and bias gradients of `conv` from `d_y` `[n, c_out]` (into `grads`), and the
-/// input gradient `[batch·h·w, c_in]` when `input_grad`: for a stride-1 convolution with
+/// input gradient `[batch·h·w, c_in]` when `input_grad`. A tape without its row matrix (3×3
+/// stride 1, [`conv_forward`] with `keeps_input`) takes its forward's `input` and runs both
+/// by F(2×2, 3×3) ([`winograd::conv3x3_backward`]): 2.25× fewer multiply-adds than the two
+/// row-matrix products. Otherwise: for a stride-1 convolution with
 /// "same" padding, the convolution of `d_y` with the flipped kernel (one product with
 /// `K = c_out·k²`); otherwise `d_rows = d_y · W` folded back by [`row2im_into`]. (flex
 /// allocates every product's output zero-filled and then copies it once more, so the residual
@@ -340,6 +372,7 @@ fn conv_forward(conv: &Conv2d, x: &Maps, device: &Device) -> Result<(Buf, ConvTa
 fn conv_backward(
     conv: &Conv2d,
     tape: ConvTape,
+    input: Option<&[f32]>,
     d_y: Buf,
     input_grad: bool,
     grads: &mut FilmGradients,
@@ -350,19 +383,25 @@ fn conv_backward(
     if let Some(bias) = &conv.bias {
         grads.vector(bias, column_sums(&d_y, g.c_out), device);
     }
+    let Some((rows, key)) = tape.rows else {
+        let x = input.ok_or("a convolution's tape kept neither its rows nor its input")?;
+        let weight = host(conv.weight.val().inner())?;
+        let dims = [tape.batch, g.h, g.w, g.c_in];
+        let (d_w, d_x) =
+            winograd::conv3x3_backward(&weight, x, dims, g.c_out, g.p[0], &d_y, &ROWS, device);
+        let d_w = TensorData::new(d_w, [g.c_out, g.c_in, 3, 3]);
+        grads.weight(&conv.weight, Tensor::<4>::from_data(d_w, device));
+        return Ok(input_grad.then(|| d_x.into()));
+    };
     let d_y = matrix(d_y, n, g.c_out, device);
     // Oriented so the gemm's output is the wider side: for the RGB stem (75 columns against
     // 128 channels) `(rowsᵀ·dY)ᵀ` takes 57 ms at batch 16 where `dYᵀ·rows` takes 88.
     let d_w = if g.width() < g.c_out {
-        tape.rows
-            .clone()
-            .transpose()
-            .matmul(d_y.clone())
-            .transpose()
+        rows.clone().transpose().matmul(d_y.clone()).transpose()
     } else {
-        d_y.clone().transpose().matmul(tape.rows.clone())
+        d_y.clone().transpose().matmul(rows.clone())
     };
-    recycle(tape.rows, tape.key);
+    recycle(rows, key);
     grads.weight(&conv.weight, d_w.reshape([g.c_out, g.c_in, g.k, g.k]));
     if !input_grad {
         return Ok(None);
@@ -676,7 +715,7 @@ fn block_forward(
     x: &Maps,
     device: &Device,
 ) -> Result<(Maps, BlockTape), String> {
-    let (mut y, conv) = conv_forward(&block.conv, x, device)?;
+    let (mut y, conv) = conv_forward(&block.conv, x, false, device)?;
     let g = conv.geometry;
     let bias = bias_or_zeros(&block.conv)?;
     let norm = bias_and_group_stats(&mut y, &bias, true, x.batch, &block.norm);
@@ -720,7 +759,7 @@ fn block_backward(
     );
     grads.vector(&block.norm.gamma, d_gamma, device);
     grads.vector(&block.norm.beta, d_beta, device);
-    conv_backward(&block.conv, tape.conv, d_y, input_grad, grads, device)
+    conv_backward(&block.conv, tape.conv, None, d_y, input_grad, grads, device)
 }
 
 /// `coord_x`, `coord_y` of every position of an `h × w` map ([`coordinate_maps`]).
@@ -768,7 +807,8 @@ fn residual_forward(
         w: x.w,
         c,
     };
-    let (mut y2, conv2) = conv_forward(&block.conv2, &ids, device)?;
+    // The identity map stays on the tape, so conv2's backward runs from it.
+    let (mut y2, conv2) = conv_forward(&block.conv2, &ids, true, device)?;
     let b2 = bias_or_zeros(&block.conv2)?;
     let norm = bias_and_group_stats(&mut y2, &b2, false, x.batch, &block.norm2);
     let gamma = host(block.norm2.gamma.val().inner())?;
@@ -907,8 +947,17 @@ fn residual_backward(
         group_norm_backward(d_gn.into(), &tape.y2, batch, c, &tape.norm, &gamma, false);
     grads.vector(&block.norm2.gamma, d_gamma, device);
     grads.vector(&block.norm2.beta, d_beta, device);
-    let mut d_identity = conv_backward(&block.conv2, tape.conv2, d_y2, true, grads, device)?
-        .expect("input gradient asked for");
+    let conv2_input = Some(&*tape.identity);
+    let mut d_identity = conv_backward(
+        &block.conv2,
+        tape.conv2,
+        conv2_input,
+        d_y2,
+        true,
+        grads,
+        device,
+    )?
+    .expect("input gradient asked for");
     // identity = relu(a) feeds conv2 and the residual add.
     d_identity
         .par_iter_mut()
