@@ -5,7 +5,8 @@
 //! `official()` at batch 16 its convolutions took 3.3 s of a 4.9-s step, 40 GFLOP/s where the
 //! gemm underneath reaches 200 (`lelan bench --train`; README "Speed"). Here the network's
 //! forward keeps, channels last on the host (`[batch·h·w, C]`), what its backward needs, and
-//! every convolution is three products over the whole batch through burn's matmul:
+//! every convolution is three products over the whole batch through burn's matmul (the
+//! residual 3×3 convolutions' two gradients excepted, below):
 //!
 //! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`super::im2row`] (taps in
 //!   PyTorch's `(c, i, j)` order, so `W` is the OIHW weight read as `[c_out, c_in·k²]`, a view);
