@@ -304,6 +304,18 @@ pub(super) fn transform_weights_adjoint(du: &[f32], c_in: usize, c_out: usize) -
     dg
 }
 
+/// `v` `[16, rows·row]` (one slab per element of a transformed tile) cut into, per row of
+/// tiles, the 16 slices of `row` values it owns, one in each slab: what one task writes.
+fn per_tile_row(v: &mut [f32], rows: usize, row: usize) -> Vec<Vec<&mut [f32]>> {
+    let mut per_row: Vec<Vec<&mut [f32]>> = (0..rows).map(|_| Vec::with_capacity(TILE)).collect();
+    for slab in v.chunks_mut(rows * row) {
+        for (r, part) in slab.chunks_mut(row).enumerate() {
+            per_row[r].push(part);
+        }
+    }
+    per_row
+}
+
 /// `Bᵀ d B` of every tile: `x` `[batch·h·w, c]` channels last → `v` `[16, batch·th·tw, c]`
 /// (tiles sample by sample). Input outside the map reads as zero. One task per row of tiles;
 /// every channel vector is transformed whole, so the inner loops run over contiguous channels.
@@ -320,17 +332,8 @@ pub(super) fn transform_input(
         "input is not [{batch}·{h}·{w}, {c}]"
     );
     assert_eq!(v.len(), TILE * batch * th * tw * c);
-    let row = tw * c;
-    // Per row of tiles, the 16 slices it writes (one in each element's slab).
-    let mut per_row: Vec<Vec<&mut [f32]>> =
-        (0..batch * th).map(|_| Vec::with_capacity(TILE)).collect();
-    for slab in v.chunks_mut(batch * th * row) {
-        for (r, part) in slab.chunks_mut(row).enumerate() {
-            per_row[r].push(part);
-        }
-    }
     let zeros = vec![0.0f32; c];
-    per_row
+    per_tile_row(v, batch * th, tw * c)
         .into_par_iter()
         .enumerate()
         .for_each(|(r, mut out)| {
@@ -455,16 +458,8 @@ pub(super) fn transform_output_adjoint(
         "dY is not [{batch}·{ho}·{wo}, {c}]"
     );
     assert_eq!(dm.len(), TILE * batch * th * tw * c);
-    let row = tw * c;
-    let mut per_row: Vec<Vec<&mut [f32]>> =
-        (0..batch * th).map(|_| Vec::with_capacity(TILE)).collect();
-    for slab in dm.chunks_mut(batch * th * row) {
-        for (r, part) in slab.chunks_mut(row).enumerate() {
-            per_row[r].push(part);
-        }
-    }
     let zeros = vec![0.0f32; c];
-    per_row
+    per_tile_row(dm, batch * th, tw * c)
         .into_par_iter()
         .enumerate()
         .for_each(|(r, mut out)| {
