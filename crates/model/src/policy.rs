@@ -267,8 +267,8 @@ impl LelanPolicy {
     /// which do not depend on the FiLM network): with `prepared`, on the host, the two run
     /// side by side on rayon's threads, so the FiLM network's products fill the gaps the
     /// history branch's many small passes leave at their joins (`official_col()` 1.10–1.26×
-    /// faster in the same rounds, README "Speed"); without, one after the other. The outputs are the same bits
-    /// either way.
+    /// faster in the same rounds, README "Speed"); without, one after the other. The outputs
+    /// are the same bits either way.
     pub fn film_features_beside<R: Send>(
         &self,
         prepared: Option<&PreparedEncoders>,

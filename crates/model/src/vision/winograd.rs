@@ -19,8 +19,8 @@
 //! training the same algebra run backwards gives the residual convolutions' weight and input
 //! gradients ([`conv3x3_backward`], by default on the host path): their rounding differs
 //! from the row-matrix products' by the size of either's error on random data (tests below),
-//! and no parity fixture reads a gradient. The transforms are sums and differences (and halves in `G`, applied to the weights in f64);
-//! against a float64 convolution its error is of the direct product's size (test below, on
+//! and no parity fixture reads a gradient. The transforms are sums and differences (and
+//! halves in `G`, applied to the weights in f64); against a float64 convolution its error is of the direct product's size (test below, on
 //! random data). But it rounds differently, and the parity fixtures' sinusoidal weights
 //! cancel ~35× in every 3×3 sum, so rounding is amplified through the network: with it the
 //! `lelan` fixture's FiLM features land 1.82e-4 from the float64 reference (1.37e-4 with
@@ -240,12 +240,9 @@ pub(super) fn conv3x3_backward(
     let dv = dm.clone().matmul(u_t).into_data();
     let mut d_x = vec![0.0f32; batch * h * w * c_in];
     transform_input_adjoint(values(&dv), [batch, h, w, c_in], p, [th, tw], &mut d_x);
-    for (key, t) in [(key_v, v), (key_m, dm)] {
-        let data = t.into_data();
-        let n = data.num_elements();
-        let (bytes, _, dtype) = data.into_parts();
-        buffers.put(key, TensorData::from_bytes(bytes, [n], dtype));
-    }
+    // Their users read the buffers' values and give them their own shape.
+    buffers.put(key_v, v.into_data());
+    buffers.put(key_m, dm.into_data());
     (d_g, d_x)
 }
 
@@ -500,7 +497,8 @@ pub(super) fn transform_output_adjoint(
 }
 
 /// The adjoint of [`transform_input`], for the input gradient: `dv` `[16, batch·th·tw, c]` →
-/// `d_x` `[batch·h·w, c]` (overwritten), `d_x` at an input position being the sum of
+/// `d_x` `[batch·h·w, c]`, added into (the caller hands it zeroed), the addition at an input
+/// position being the sum of
 /// `(B dV Bᵀ)_ij` over the (up to four) tiles whose element `(i, j)` reads it. A row of tiles
 /// reads four input rows and the next one starts two rows further, so the even rows of tiles
 /// (one task each) add into disjoint input rows, and then the odd ones: the tasks never write
@@ -515,7 +513,6 @@ pub(super) fn transform_input_adjoint(
     let tiles = batch * th * tw;
     assert_eq!(dv.len(), TILE * tiles * c, "dV is not [16, {tiles}, {c}]");
     assert_eq!(d_x.len(), batch * h * w * c);
-    d_x.fill(0.0);
     let slab = tiles * c;
     // Input rows 2·ty − p … 2·ty + 3 − p of each sample, clipped to the map.
     let reach = |ty: usize| (2 * ty).saturating_sub(p)..(2 * ty + 4).saturating_sub(p).min(h);
@@ -691,7 +688,7 @@ mod tests {
             let dv = noise(TILE * tiles * c, 2);
             let mut v = vec![0.0f32; TILE * tiles * c];
             transform_input(&x, [batch, h, w, c], p, [th, tw], &mut v);
-            let mut d_x = vec![f32::NAN; x.len()];
+            let mut d_x = vec![0.0f32; x.len()];
             transform_input_adjoint(&dv, [batch, h, w, c], p, [th, tw], &mut d_x);
             close(dot(&v, &dv), dot(&x, &d_x), &format!("input, {what}"));
             // Output transform, sample by sample (the forward's is per sample).
