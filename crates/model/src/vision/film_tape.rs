@@ -11,9 +11,8 @@
 //! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`super::im2row`] (taps in
 //!   PyTorch's `(c, i, j)` order, so `W` is the OIHW weight read as `[c_out, c_in·k²]`, a view);
 //! * weight gradient `dW = dYᵀ · rows`, `[c_out, c_in·k²]`, which is OIHW again;
-//! * input gradient: for stride 1, the convolution of `dY` with the flipped kernel, rows of
-//!   `dY` times `W` flipped; otherwise `d_rows = dY · W` in chunks of samples (W's columns taps
-//!   first where `d_rows` is the larger, so each tap's channels are contiguous), folded back
+//! * input gradient: `d_rows = dY · W` in chunks of samples (W's columns taps first where
+//!   `d_rows` is the larger, so each tap's channels are contiguous), folded back
 //!   onto the input by the adjoint of the row building ([`row2im_into`]: each input position
 //!   gathers the taps that read it, so the parallel tasks write disjoint rows).
 //!
@@ -361,15 +360,10 @@ fn conv_forward(
 /// input gradient `[batch·h·w, c_in]` when `input_grad`. A tape without its row matrix (3×3
 /// stride 1, [`conv_forward`] with `keeps_input`) takes its forward's `input` and runs both
 /// by F(2×2, 3×3) ([`winograd::conv3x3_backward`]): 2.25× fewer multiply-adds than the two
-/// row-matrix products. Otherwise: for a stride-1 convolution with
-/// "same" padding, the convolution of `d_y` with the flipped kernel (one product with
-/// `K = c_out·k²`); otherwise `d_rows = d_y · W` folded back by [`row2im_into`]. (flex
-/// allocates every product's output zero-filled and then copies it once more, so the residual
-/// convs' `d_rows`, 58 MB each for `official()` at batch 16, cost three passes before the fold
-/// read them. In three runs of 10 interleaved steps of each route on an AVX2 EPYC, the flipped
-/// kernel made the 1.6–1.7-s step 15, 53 and 85 ms faster by the median. Earlier, before the
-/// fold took contiguous taps, six such runs on another machine had put it within that
-/// machine's noise.)
+/// row-matrix products. Otherwise `d_rows = d_y · W`, folded back by [`row2im_into`]. (Before
+/// Winograd, the residual convolutions took their input gradient as the convolution of `d_y`
+/// with the flipped kernel, which spared their 58-MB `d_rows` at batch 16; no other
+/// convolution of the network has stride 1 and more than one tap, so that route went.)
 fn conv_backward(
     conv: &Conv2d,
     tape: ConvTape,
@@ -406,27 +400,6 @@ fn conv_backward(
     grads.weight(&conv.weight, d_w.reshape([g.c_out, g.c_in, g.k, g.k]));
     if !input_grad {
         return Ok(None);
-    }
-    if g.s == 1 && g.k > 1 && g.p == [g.k / 2; 2] && g.k % 2 == 1 {
-        // Stride 1, "same" padding (the residual blocks' 3×3, the only such convs the tests
-        // take): the input gradient is the convolution of `d_y` with the kernel flipped and
-        // its channel axes swapped, at the same padding, so one product gives it channels
-        // last, `[n, c_in]`, with no `d_rows` nine times that size to allocate and fold back.
-        // `d_y`'s rows take the buffer the forward's rows just gave back (the same geometry).
-        let d_y = Buf::of(d_y)?;
-        let q = g.k - 1 - g.p[0];
-        let dims = [tape.batch, g.ho, g.wo, g.c_out];
-        let (rows, key) = rows_of(&d_y, dims, g.k, 1, [q, q], device);
-        let flipped = conv
-            .weight
-            .val()
-            .inner()
-            .flip([2, 3])
-            .swap_dims(0, 1)
-            .reshape([g.c_in, g.c_out * g.k * g.k]);
-        let d_x = Buf::of(rows.clone().matmul(flipped.transpose()))?;
-        recycle(rows, key);
-        return Ok(Some(d_x));
     }
     // In chunks of samples, so the product's output (14 MB per 112² sample of the official
     // stem) is a buffer the allocator hands out again for the next chunk, not fresh pages
