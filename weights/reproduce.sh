@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Rebuilds weights/tiny.safetensors the way it was made: film action-free walks in training
 # worlds, label them with `lelan label`, pre-train tiny() without J_col, fine-tune with J_col,
-# evaluate on held-out worlds. About 50 minutes on a 2-core CPU. Usage: weights/reproduce.sh [WORK]
+# evaluate on held-out worlds. About 50 minutes on a 2-core CPU (2026-12-20: 3 min filming,
+# 9 min labeling, 33 + 3 min training). Usage: weights/reproduce.sh [WORK]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-runs/default}
@@ -9,17 +10,28 @@ mkdir -p "$WORK/walks"
 cargo build --release -p lelan
 L=target/release/lelan
 scenes=(office entrance_hall home outside)
-# 288 walks, 60 frames 0.7 s apart: even seeds a robot (0.25–0.6 m, pinhole 75–100° or 30 %
-# fisheye 170–200°), odd seeds a walking person (1.45–1.75 m, 8–25° down, pinhole 60–80°).
-for s in $(seq 0 287); do
+# 720 walks of 60 frames, in three datasets labeled apart (each holds out its own last 10 %):
+# seeds 0–287 and 432–719 plain walks 0.7 s apart, seeds 288–383 walks among 6 floor obstacles
+# put in front of objects, seeds 384–431 approaches past such an obstacle to the object behind
+# it, 0.3 s apart (three worlds have no room for one: skipped). Even seeds a robot (0.25–0.6 m,
+# pinhole 75–100° or 30 % fisheye 170–200°), odd seeds a walking person (1.45–1.75 m, 8–25°
+# down, pinhole 60–80°).
+walk() { # seed extra-args...
+  local s=$1; shift
   if [ $((s % 2)) -eq 0 ]; then carrier=robot; else carrier=human; fi
   $L sim walk --seed "$s" --scene "${scenes[$((s % 4))]}" --carrier $carrier --frames 60 \
-    --interval-s 0.7 --size 224 --out "$WORK/walks/w$s" > /dev/null
-done
-$L label --walk "$(ls -d "$WORK"/walks/w* | paste -sd,)" --out "$WORK/labeled" --quality
+    --size 224 --out "$WORK/walks/w$s" "$@" > /dev/null
+}
+for s in $(seq 0 287) $(seq 432 719); do walk "$s" --interval-s 0.7; done
+for s in $(seq 288 383); do walk "$s" --interval-s 0.7 --clutter 6 2> /dev/null; done
+for s in $(seq 384 431); do walk "$s" --interval-s 0.3 --clutter 6 --approach 2> /dev/null || true; done
+walks() { for s in $(seq "$1" "$2"); do [ -d "$WORK/walks/w$s" ] && echo "$WORK/walks/w$s"; done | paste -sd,; }
+$L label --walk "$(walks 0 287)" --out "$WORK/labeled" --quality
+$L label --walk "$(walks 288 431)" --out "$WORK/labeled_clutter" --quality
+$L label --walk "$(walks 432 719)" --out "$WORK/labeled_more" --quality
 $L data stats "$WORK/labeled" --out "$WORK/nouns.png"
-sed "s#/tmp/runs#$WORK#g; s#/tmp/lelan_data/labeled#$WORK/labeled#g" weights/pretrain.toml > "$WORK/pretrain.toml"
-sed "s#/tmp/runs#$WORK#g; s#/tmp/lelan_data/labeled#$WORK/labeled#g" weights/finetune.toml > "$WORK/finetune.toml"
+sed "s#/tmp/runs#$WORK#g; s#/tmp/lelan_data/#$WORK/#g" weights/pretrain.toml > "$WORK/pretrain.toml"
+sed "s#/tmp/runs#$WORK#g; s#/tmp/lelan_data/#$WORK/#g" weights/finetune.toml > "$WORK/finetune.toml"
 $L train --config "$WORK/pretrain.toml"
 $L train --config "$WORK/finetune.toml"
 cp "$WORK/finetune/policy.safetensors" weights/tiny.safetensors

@@ -12,10 +12,11 @@ use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::{HELD_OUT_VARIANT, Object, SceneKind, Split, World};
 
-/// Measured when the weights were committed (2026-12-18, pre-trained on targets within 4 m):
-/// 6 of these 12 episodes (0.50; the weights before them: 7). The floor leaves two episodes of
-/// margin, for other CPUs whose SIMD rounding steers a closed loop elsewhere.
-const FLOOR: f64 = 4.0 / 12.0;
+/// Measured when the weights were committed (2026-12-20, 720 walks with cluttered and approach
+/// ones, 12 000 pre-training steps): 8 of these 12 episodes (0.67; the weights before them: 6).
+/// The floor leaves two episodes of margin, for other CPUs whose SIMD rounding steers a closed
+/// loop elsewhere.
+const FLOOR: f64 = 6.0 / 12.0;
 
 /// The shipped weights, the default robot and the evaluation camera.
 fn shipped_policy() -> (PolicyDriver, RobotConfig, CameraRig) {
@@ -133,8 +134,8 @@ fn the_default_policy_steers_to_an_object_off_its_heading() {
         "default policy: reached {n}/{} off-heading objects",
         reached.len()
     );
-    // Measured: 12/12, as for the weights before them (those shipped before the augment fix,
-    // which drove straight on whatever they saw: 2/12). The floor leaves three episodes for
+    // Measured: 12/12, as for the two weights before them (those shipped before the augment
+    // fix, which drove straight on whatever they saw: 2/12). The floor leaves three episodes for
     // other CPUs' rounding.
     assert!(n >= 9, "reached {n}/{} off-heading objects", reached.len());
 }
