@@ -25,7 +25,7 @@ walk() { # seed extra-args...
 for s in $(seq 0 287) $(seq 432 719); do walk "$s" --interval-s 0.7; done
 for s in $(seq 288 383); do walk "$s" --interval-s 0.7 --clutter 6 2> /dev/null; done
 for s in $(seq 384 431); do walk "$s" --interval-s 0.3 --clutter 6 --approach 2> /dev/null || true; done
-walks() { for s in $(seq "$1" "$2"); do [ -d "$WORK/walks/w$s" ] && echo "$WORK/walks/w$s"; done | paste -sd,; }
+walks() { for s in $(seq "$1" "$2"); do if [ -d "$WORK/walks/w$s" ]; then echo "$WORK/walks/w$s"; fi; done | paste -sd,; }
 $L label --walk "$(walks 0 287)" --out "$WORK/labeled" --quality
 $L label --walk "$(walks 288 431)" --out "$WORK/labeled_clutter" --quality
 $L label --walk "$(walks 432 719)" --out "$WORK/labeled_more" --quality
