@@ -17,14 +17,16 @@ scenes=(office entrance_hall home outside)
 # pinhole 75–100° or 30 % fisheye 170–200°), odd seeds a walking person (1.45–1.75 m, 8–25°
 # down, pinhole 60–80°).
 walk() { # seed extra-args...
-  local s=$1; shift
-  if [ $((s % 2)) -eq 0 ]; then carrier=robot; else carrier=human; fi
+  local s=$1 carrier=human; shift
+  if [ $((s % 2)) -eq 0 ]; then carrier=robot; fi
   $L sim walk --seed "$s" --scene "${scenes[$((s % 4))]}" --carrier $carrier --frames 60 \
     --size 224 --out "$WORK/walks/w$s" "$@" > /dev/null
 }
 for s in $(seq 0 287) $(seq 432 719); do walk "$s" --interval-s 0.7; done
 for s in $(seq 288 383); do walk "$s" --interval-s 0.7 --clutter 6 2> /dev/null; done
-for s in $(seq 384 431); do walk "$s" --interval-s 0.3 --clutter 6 --approach 2> /dev/null || true; done
+for s in $(seq 384 431); do
+  walk "$s" --interval-s 0.3 --clutter 6 --approach 2> /dev/null || echo "w$s: no approach in this world, skipped" >&2
+done
 walks() { for s in $(seq "$1" "$2"); do if [ -d "$WORK/walks/w$s" ]; then echo "$WORK/walks/w$s"; fi; done | paste -sd,; }
 $L label --walk "$(walks 0 287)" --out "$WORK/labeled" --quality
 $L label --walk "$(walks 288 431)" --out "$WORK/labeled_clutter" --quality
