@@ -12,7 +12,7 @@ use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::{HELD_OUT_VARIANT, Object, SceneKind, Split, World};
 
-/// Measured when the weights were committed (2026-12-20, 720 walks with cluttered and approach
+/// Measured when the weights were committed (2026-12-20, 717 walks with cluttered and approach
 /// ones, 12 000 pre-training steps): 8 of these 12 episodes (0.67; the weights before them: 6).
 /// The floor leaves two episodes of margin, for other CPUs whose SIMD rounding steers a closed
 /// loop elsewhere.
