@@ -11,11 +11,11 @@ cargo build --release -p lelan
 L=target/release/lelan
 scenes=(office entrance_hall home outside)
 # 717 walks of 60 frames (seeds 0–719), in three datasets labeled apart (each holds out its
-# own last 10 %): seeds 0–287 and 432–719 plain walks 0.7 s apart, seeds 288–383 walks among 6 floor obstacles
-# put in front of objects, seeds 384–431 approaches past such an obstacle to the object behind
-# it, 0.3 s apart (three worlds have no room for one: skipped). Even seeds a robot (0.25–0.6 m,
-# pinhole 75–100° or 30 % fisheye 170–200°), odd seeds a walking person (1.45–1.75 m, 8–25°
-# down, pinhole 60–80°).
+# own last 10 %): seeds 0–287 and 432–719 plain walks 0.7 s apart, seeds 288–383 walks among 6
+# floor obstacles put in front of objects, seeds 384–431 approaches past such an obstacle to
+# the object behind it, 0.3 s apart (three worlds have no room for one: skipped). Even seeds a
+# robot (0.25–0.6 m, pinhole 75–100° or 30 % fisheye 170–200°), odd seeds a walking person
+# (1.45–1.75 m, 8–25° down, pinhole 60–80°).
 walk() { # seed extra-args...
   local s=$1 carrier=human; shift
   if [ $((s % 2)) -eq 0 ]; then carrier=robot; fi
