@@ -64,6 +64,20 @@ pub trait Controller {
     }
 }
 
+/// A borrowed controller is one too (so a wrapper such as [`crate::search::LookAround`] can
+/// drive a controller it does not own).
+impl<C: Controller + ?Sized> Controller for &mut C {
+    fn reset(&mut self, prompt: &str) {
+        (**self).reset(prompt)
+    }
+    fn act(&mut self, observation: &Observation) -> Command {
+        (**self).act(observation)
+    }
+    fn predicted_path(&self) -> Option<Vec<V2>> {
+        (**self).predicted_path()
+    }
+}
+
 /// The episode kinds of the paper's evaluation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
