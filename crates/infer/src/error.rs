@@ -70,4 +70,12 @@ pub enum InferError {
         /// Which layer, and why.
         reason: String,
     },
+    /// A safety-guard setting is not a finite positive number.
+    #[error("safety guard: {field} must be finite and positive, got {value}")]
+    SafetyConfig {
+        /// The setting.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
 }

@@ -25,6 +25,7 @@ mod error;
 mod frame_tokens;
 pub mod image;
 mod policy;
+pub mod safety;
 
 pub use controller::{
     Command, Controller, ControllerConfig, Prediction, StopReason, clamp_keep_radius,
@@ -34,3 +35,4 @@ pub use frame_tokens::HistoryCacheStats;
 pub use image::{ImageRef, PixelLayout};
 pub use lelan_model::vision::PrepareOptions;
 pub use policy::{Action, Observation, Policy};
+pub use safety::{Guarded, Odometry, SafetyConfig, SafetyGuard};
