@@ -28,6 +28,9 @@ pub enum Detector {
     /// that category, ignoring every other word — what a brittle detector does with
     /// synonyms, implicit descriptions and relations.
     Keyword,
+    /// Sees nothing itself: the goal is whatever [`ClassicalBaseline::set_goal`] last gave
+    /// (a learned policy's predicted end point, say).
+    External,
 }
 
 /// The planner's primitives.
@@ -122,7 +125,13 @@ impl ClassicalBaseline {
                     .max_by_key(|d| d.pixels)
                     .map(|d| d.instance)
             }
+            Detector::External => None,
         }
+    }
+
+    /// The goal, world frame, for [`Detector::External`].
+    pub fn set_goal(&mut self, goal_world: Option<V2>) {
+        self.goal = goal_world;
     }
 }
 
@@ -143,6 +152,28 @@ pub fn keyword_category(prompt: &str) -> Option<Category> {
         })
         .min()
         .map(|(_, _, c)| c)
+}
+
+/// The world-frame floor positions of the camera points (`point_cloud` of the observation's
+/// frame) the body can hit: above the floor (3 cm) and below the body's top, except the pixels
+/// `skip` names.
+pub fn obstacle_points(
+    o: &Observation,
+    points: &[Option<nalgebra::Point3<f64>>],
+    skip: impl Fn(usize) -> bool,
+) -> Vec<V2> {
+    let rotation = o.rig.rotation(&o.odometry);
+    let centre = o.rig.position(&o.odometry);
+    points
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !skip(*i))
+        .filter_map(|(_, p)| {
+            let p = p.as_ref()?;
+            let w = centre + rotation * V3::new(p.x as f32, p.y as f32, p.z as f32);
+            (w.z > 0.03 && w.z < BODY_TOP_M).then(|| V2::new(w.x, w.y))
+        })
+        .collect()
 }
 
 /// The pose after `k` steps of a primitive from the robot-frame origin.
@@ -202,16 +233,9 @@ impl Controller for ClassicalBaseline {
         }
         // Obstacle points: everything above the floor and below the robot's top that is not
         // the target, on a 5 cm world grid, remembered for a while.
-        for (p, &m) in points.iter().zip(&mask) {
-            let Some(p) = p else { continue };
-            if m {
-                continue;
-            }
-            let w = centre + rotation * V3::new(p.x as f32, p.y as f32, p.z as f32);
-            if w.z > 0.03 && w.z < BODY_TOP_M {
-                let cell = ((w.x / CELL_M).round() as i32, (w.y / CELL_M).round() as i32);
-                self.memory.insert(cell, o.time_s);
-            }
+        for w in obstacle_points(o, &points, |i| mask[i]) {
+            let cell = ((w.x / CELL_M).round() as i32, (w.y / CELL_M).round() as i32);
+            self.memory.insert(cell, o.time_s);
         }
         self.memory.retain(|_, seen| o.time_s - *seen <= MEMORY_S);
         let obstacles: Vec<V2> = self

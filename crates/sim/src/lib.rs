@@ -9,6 +9,8 @@
 //! - [`episode`]: the [`episode::Controller`] trait, the paper's episode kinds, sampling,
 //!   running and judging; [`scores`]: the tables; [`prompt`]: the prompt grammar;
 //! - [`baseline`]: the classical baseline (detector + masked depth median + state lattice);
+//!   [`search`]: a look-around front end for targets out of view (long distance);
+//!   [`goal_planner`]: a policy's predicted end point as that planner's goal;
 //! - [`walk`]: action-free walks for the labeling pipeline; [`draw`]: pictures.
 //!
 //! It uses `lelan-data`'s camera models (the same projection code the labeling pipeline uses
@@ -19,10 +21,12 @@ pub mod catalog;
 pub mod draw;
 pub mod episode;
 pub mod geometry;
+pub mod goal_planner;
 pub mod prompt;
 pub mod render;
 pub mod robot;
 pub mod scores;
+pub mod search;
 pub mod texture;
 pub mod walk;
 pub mod world;
