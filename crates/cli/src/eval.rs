@@ -7,16 +7,20 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use image::RgbImage;
+use lelan_data::camera::point_cloud;
 use lelan_infer::{Controller as RateController, ControllerConfig, Policy, PrepareOptions};
-use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead};
+use lelan_infer::{Odometry, SafetyConfig, SafetyGuard};
+use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead, obstacle_points};
 use lelan_sim::episode::{
     Controller, EpisodeKind, EpisodeResult, EpisodeSpec, Observation, run_episode,
 };
 use lelan_sim::geometry::V2;
+use lelan_sim::goal_planner::GoalPlanner;
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::{Command, RobotConfig};
 use lelan_sim::scores::{Paired, PairingError, ScoreRow, endings_markdown, paired, score};
+use lelan_sim::search::{LookAround, LookAroundConfig};
 use lelan_sim::world::SceneKind;
 use serde::Serialize;
 
@@ -30,6 +34,8 @@ pub struct PolicyDriver {
     /// Frames of the last second, for history presets (10 Hz → the frame 10 ticks back).
     past: VecDeque<RgbImage>,
     path: Vec<V2>,
+    /// The depth-camera collision guard, when it drives behind one.
+    guard: Option<SafetyGuard>,
 }
 
 impl PolicyDriver {
@@ -52,7 +58,13 @@ impl PolicyDriver {
             prompt: String::new(),
             past: VecDeque::new(),
             path: Vec::new(),
+            guard: None,
         })
+    }
+
+    /// Drives behind a [`SafetyGuard`] fed with the frame's depth (`None`: without one).
+    pub fn set_guard(&mut self, guard: Option<SafetyGuard>) {
+        self.guard = guard;
     }
 
     /// The network's input side, pixels.
@@ -67,6 +79,9 @@ impl Controller for PolicyDriver {
         self.prompt = prompt.to_string();
         self.past.clear();
         self.path.clear();
+        if let Some(g) = &mut self.guard {
+            g.reset();
+        }
     }
 
     fn act(&mut self, o: &Observation) -> Command {
@@ -90,9 +105,30 @@ impl Controller for PolicyDriver {
         let c = self
             .control
             .tick(o.time_s as f64, Some(&action.prediction(o.time_s as f64)));
+        let Some(guard) = &mut self.guard else {
+            return Command {
+                v_mps: c.v_mps as f32,
+                w_radps: c.w_radps as f32,
+            };
+        };
+        let odometry = Odometry {
+            x_m: o.odometry.x_m as f64,
+            y_m: o.odometry.y_m as f64,
+            yaw_rad: o.odometry.yaw_rad as f64,
+        };
+        let camera = point_cloud(o.rig.model(), &o.frame.depth_m, o.frame.depth_kind);
+        let seen: Vec<[f64; 2]> = obstacle_points(o, &camera, |_| false)
+            .into_iter()
+            .map(|w| {
+                let p = o.odometry.to_local(w);
+                [p.x as f64, p.y as f64]
+            })
+            .collect();
+        guard.observe(o.time_s as f64, &odometry, &seen);
+        let g = guard.guard(&odometry, c.v_mps, c.w_radps);
         Command {
-            v_mps: c.v_mps as f32,
-            w_radps: c.w_radps as f32,
+            v_mps: g.v_mps as f32,
+            w_radps: g.w_radps as f32,
         }
     }
 
@@ -149,6 +185,24 @@ pub struct EvalArgs {
     /// one that steers by the image alone scores the same.
     #[arg(long)]
     pub shuffled_prompts: bool,
+    /// Also run every policy behind a look-around front end (`lelan_sim::search`): turn on
+    /// the spot until the keyword detector sees the category the prompt names, then drive
+    /// with the policy — a stand-in for the paper's topological graph on long-distance
+    /// episodes, which start with the target out of view.
+    #[arg(long)]
+    pub look_around: bool,
+    /// Also run every policy behind the runtime's collision guard
+    /// (`lelan_infer::SafetyGuard`, default settings) fed with the camera's depth: it
+    /// replaces a command that would bring the body within 3 cm of a seen point in the
+    /// next 0.12 m by the nearest one that does not. With --look-around, a row with both.
+    #[arg(long)]
+    pub guard: bool,
+    /// Also run every policy as the goal source of the classical planner
+    /// (`lelan_sim::goal_planner`): each tick the policy's predicted end point becomes the
+    /// state-lattice planner's goal, planned around what the depth camera sees (the
+    /// baseline's planner without its detector). With --look-around, a row with both.
+    #[arg(long)]
+    pub planner: bool,
 }
 
 /// The language control of `lelan eval --shuffled-prompts`: the same episodes, each with the
@@ -374,6 +428,79 @@ pub fn run_all(
     Ok(results)
 }
 
+/// The rows `--guard`, `--look-around` and `--planner` add for one policy: the policy behind
+/// the depth guard, behind the look-around, behind both; its end point driven by the
+/// classical planner, alone and behind the look-around.
+fn front_ends(
+    a: &EvalArgs,
+    name: &str,
+    driver: &mut PolicyDriver,
+    specs: &[EpisodeSpec],
+    rig: &CameraRig,
+    robot: &RobotConfig,
+) -> anyhow::Result<Vec<(String, Vec<EpisodeResult>)>> {
+    let mut runs = Vec::new();
+    let shuffled = a.shuffled_prompts.then(|| shuffled_prompts(specs));
+    let mut run =
+        |method: String, on_shuffled: bool, c: &mut dyn Controller| -> anyhow::Result<()> {
+            let (specs, pictures) = match &shuffled {
+                Some(s) if on_shuffled => (s.as_slice(), 0),
+                _ => (specs, a.pictures),
+            };
+            let results = run_all(&method, specs, rig, robot, c, &a.out, pictures)?;
+            runs.push((method, results));
+            Ok(())
+        };
+    let search = LookAroundConfig::default();
+    if a.look_around {
+        run(
+            format!("{name} + look-around"),
+            false,
+            &mut LookAround::new(&mut *driver, search),
+        )?;
+    }
+    if a.guard {
+        let config = SafetyConfig {
+            radius_m: robot.radius_m as f64,
+            v_max_mps: robot.v_max_mps as f64,
+            w_max_radps: robot.w_max_radps as f64,
+            ..SafetyConfig::default()
+        };
+        driver.set_guard(Some(SafetyGuard::new(config)?));
+        run(format!("{name} + depth guard"), false, &mut *driver)?;
+        if a.look_around {
+            run(
+                format!("{name} + look-around + depth guard"),
+                false,
+                &mut LookAround::new(&mut *driver, search),
+            )?;
+        }
+        driver.set_guard(None);
+    }
+    if a.planner {
+        run(
+            format!("{name} → planner"),
+            false,
+            &mut GoalPlanner::new(&mut *driver, robot.radius_m),
+        )?;
+        if a.shuffled_prompts {
+            run(
+                format!("{name} → planner, prompts shuffled across episodes"),
+                true,
+                &mut GoalPlanner::new(&mut *driver, robot.radius_m),
+            )?;
+        }
+        if a.look_around {
+            run(
+                format!("{name} → planner + look-around"),
+                false,
+                &mut LookAround::new(GoalPlanner::new(&mut *driver, robot.radius_m), search),
+            )?;
+        }
+    }
+    Ok(runs)
+}
+
 /// Runs `lelan eval`.
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let robot = RobotConfig::default();
@@ -427,6 +554,9 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             let results = run_all(&control, shuffled, &rig, &robot, driver, &a.out, 0)?;
             runs.push((control, results));
         }
+        for (method, results) in front_ends(&a, name, driver, &specs, &rig, &robot)? {
+            runs.push((method, results));
+        }
     }
     for b in a.baselines.iter().filter(|b| b.as_str() != "none") {
         let (mut baseline, method): (Box<dyn Controller>, String) = match b.as_str() {
@@ -456,6 +586,18 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             a.pictures,
         )?;
         runs.push((method, results));
+        if a.planner && b == "straight" {
+            // The planner's blind floor: its goal always 0.8 m straight ahead.
+            let method = "blind, straight ahead → planner".to_string();
+            let mut c = GoalPlanner::new(
+                StraightAhead {
+                    v_mps: robot.v_max_mps,
+                },
+                robot.radius_m,
+            );
+            let results = run_all(&method, &specs, &rig, &robot, &mut c, &a.out, a.pictures)?;
+            runs.push((method, results));
+        }
     }
     let mut methods = Vec::with_capacity(runs.len());
     for (i, (method, results)) in runs.iter().enumerate() {
@@ -522,7 +664,7 @@ pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
         driver.image_px()
     );
     let mut rng = lelan_data::batch::SampleRng(0xde30);
-    let mut total = 0;
+    let mut totals = [0usize; 2];
     for (k, (kind, scene)) in [
         (PromptKind::Simple, SceneKind::Home),
         (PromptKind::Noisy, SceneKind::Office),
@@ -545,45 +687,68 @@ pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
                 )
             })
             .with_context(|| format!("no {} episode found", kind.name()))?;
-        let mut first = None;
-        let r = run_episode(&spec, &rig, &robot, &mut driver, Some(&mut first));
         let name = format!("{}_{}", k + 1, kind.name().replace(' ', "_"));
-        crate::sim::episode_pictures(&r, first.as_ref(), &rig, &robot, &a.out, &name)?;
-        total += r.success as usize;
-        let outcome = match (&r.time_to_goal_s, &r.collision) {
-            (Some(t), _) => format!("arrived in {t:.1} s"),
-            (None, Some(c)) => {
-                let what = match c {
-                    lelan_sim::robot::Contact::Structure => "a wall".to_string(),
-                    lelan_sim::robot::Contact::Object(id) => spec
-                        .world()
-                        .object(*id)
-                        .map_or(format!("object {id}"), |o| {
-                            format!("the {}", lelan_sim::prompt::colour_noun(o, false))
-                        }),
-                };
-                format!("did not arrive: touched {what} after {:.1} s", r.duration_s)
-            }
-            (None, None) if r.wrong_object => format!(
-                "did not arrive: stopped at another object after {:.1} s",
-                r.duration_s
-            ),
-            (None, None) => format!("did not arrive within {:.0} s", r.duration_s),
-        };
         println!(
-            "  {:<16} {:<13} \"{}\": {outcome} (path {:.1} m, shortest {:.1} m)",
+            "  {:<16} {:<13} \"{}\"",
             kind.name(),
             scene.name(),
-            spec.prompt.text,
-            r.path_length_m,
-            r.shortest_path_m
+            spec.prompt.text
         );
+        for planned in [false, true] {
+            let mut first = None;
+            let r = if planned {
+                let mut c = GoalPlanner::new(&mut driver, robot.radius_m);
+                run_episode(&spec, &rig, &robot, &mut c, Some(&mut first))
+            } else {
+                run_episode(&spec, &rig, &robot, &mut driver, Some(&mut first))
+            };
+            let (label, file) = if planned {
+                ("→ planner", format!("{name}_planner"))
+            } else {
+                ("the policy", name.clone())
+            };
+            crate::sim::episode_pictures(&r, first.as_ref(), &rig, &robot, &a.out, &file)?;
+            totals[planned as usize] += r.success as usize;
+            println!(
+                "    {label:<10} {} (path {:.1} m, shortest {:.1} m)",
+                outcome(&spec, &r),
+                r.path_length_m,
+                r.shortest_path_m
+            );
+        }
     }
     println!(
-        "{total}/3 arrived; pictures (first frame with the predicted path, top-down path) in {}",
+        "the policy alone arrived {}/3, → planner {}/3; pictures (first frame with the \
+         predicted path, top-down path; *_planner_*: → planner) in {}",
+        totals[0],
+        totals[1],
         a.out.display()
     );
     Ok(())
+}
+
+/// One line on how an episode ended, naming what it touched.
+fn outcome(spec: &EpisodeSpec, r: &EpisodeResult) -> String {
+    match (&r.time_to_goal_s, &r.collision) {
+        (Some(t), _) => format!("arrived in {t:.1} s"),
+        (None, Some(c)) => {
+            let what = match c {
+                lelan_sim::robot::Contact::Structure => "a wall".to_string(),
+                lelan_sim::robot::Contact::Object(id) => spec
+                    .world()
+                    .object(*id)
+                    .map_or(format!("object {id}"), |o| {
+                        format!("the {}", lelan_sim::prompt::colour_noun(o, false))
+                    }),
+            };
+            format!("did not arrive: touched {what} after {:.1} s", r.duration_s)
+        }
+        (None, None) if r.wrong_object => format!(
+            "did not arrive: stopped at another object after {:.1} s",
+            r.duration_s
+        ),
+        (None, None) => format!("did not arrive within {:.0} s", r.duration_s),
+    }
 }
 
 #[cfg(test)]
