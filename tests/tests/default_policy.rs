@@ -7,6 +7,7 @@ use lelan_sim::baseline::StraightAhead;
 use lelan_sim::catalog::Category;
 use lelan_sim::episode::{EpisodeKind, EpisodeSpec, run_episode, run_episode_in};
 use lelan_sim::geometry::{Pose2, V2};
+use lelan_sim::goal_planner::GoalPlanner;
 use lelan_sim::prompt::{Prompt, PromptKind};
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
@@ -138,4 +139,37 @@ fn the_default_policy_steers_to_an_object_off_its_heading() {
     // fix, which drove straight on whatever they saw: 2/12). The floor leaves three episodes for
     // other CPUs' rounding.
     assert!(n >= 9, "reached {n}/{} off-heading objects", reached.len());
+}
+
+/// Measured when the planner front end was added (2026-12-20): of the 11 obstacle episodes of
+/// held-out seed 0, the shipped policy alone reaches none and its end point driven by the
+/// classical planner (`lelan eval --planner`) 8. The floor leaves two episodes of margin, as
+/// above.
+const PLANNED_FLOOR: usize = 6;
+
+#[test]
+fn the_planner_takes_the_default_policy_around_obstacles() {
+    let (mut driver, robot, rig) = shipped_policy();
+    let specs: Vec<_> = eval_episodes(0..1, &rig, &robot)
+        .into_iter()
+        .filter(|s| s.kind == EpisodeKind::Obstacle)
+        .collect();
+    let alone = specs
+        .iter()
+        .filter(|s| run_episode(s, &rig, &robot, &mut driver, None).success)
+        .count();
+    let mut planned = GoalPlanner::new(&mut driver, robot.radius_m);
+    let with_planner = specs
+        .iter()
+        .filter(|s| run_episode(s, &rig, &robot, &mut planned, None).success)
+        .count();
+    eprintln!(
+        "obstacle episodes of held-out seed 0: policy alone {alone}/{n}, → planner {with_planner}/{n}",
+        n = specs.len()
+    );
+    assert!(
+        with_planner >= PLANNED_FLOOR && with_planner > alone,
+        "→ planner {with_planner}/{n} (floor {PLANNED_FLOOR}), alone {alone}/{n}",
+        n = specs.len()
+    );
 }
