@@ -61,8 +61,6 @@ impl<C: Controller> Controller for GoalPlanner<C> {
 mod tests {
     use super::*;
     use crate::geometry::Pose2;
-    use crate::render::{CameraRig, Frame};
-    use lelan_data::camera::DepthKind;
 
     /// Predicts a fixed path (robot frame) and drives `command`.
     struct Predicts(Vec<V2>, Command);
@@ -84,15 +82,7 @@ mod tests {
 
     /// One tick with an empty view (no depth points) from `odometry`.
     fn tick(c: &mut GoalPlanner<Predicts>, odometry: Pose2) -> Command {
-        let frame = Frame {
-            width: 1,
-            height: 1,
-            rgb: vec![0; 3],
-            depth_m: vec![f32::INFINITY],
-            instance: vec![0],
-            depth_kind: DepthKind::AxisZ,
-        };
-        let rig = CameraRig::pinhole(1, 1, 90.0, 0.5, 0.0);
+        let (frame, rig) = crate::render::empty_view();
         c.act(&Observation {
             frame: &frame,
             rig: &rig,

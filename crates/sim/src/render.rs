@@ -131,6 +131,21 @@ impl Frame {
     }
 }
 
+/// A 1×1 frame that sees nothing (no depth, no objects) and its camera: the view of
+/// controller tests that feed detections or odometry by hand.
+#[cfg(test)]
+pub(crate) fn empty_view() -> (Frame, CameraRig) {
+    let frame = Frame {
+        width: 1,
+        height: 1,
+        rgb: vec![0; 3],
+        depth_m: vec![f32::INFINITY],
+        instance: vec![0],
+        depth_kind: DepthKind::AxisZ,
+    };
+    (frame, CameraRig::pinhole(1, 1, 90.0, 0.5, 0.0))
+}
+
 /// A pinhole view rasterised into id buffers (the camera itself, or one face of a cube map).
 #[derive(Debug, Clone)]
 struct View {

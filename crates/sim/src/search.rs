@@ -118,8 +118,6 @@ mod tests {
     use super::*;
     use crate::episode::Detection;
     use crate::geometry::Pose2;
-    use crate::render::{CameraRig, Frame};
-    use lelan_data::camera::DepthKind;
 
     /// Drives at a fixed command and counts its ticks.
     struct Fixed(usize);
@@ -144,15 +142,7 @@ mod tests {
         from: usize,
         ticks: usize,
     ) -> (Vec<Command>, LookAround<Fixed>) {
-        let frame = Frame {
-            width: 1,
-            height: 1,
-            rgb: vec![0; 3],
-            depth_m: vec![f32::INFINITY],
-            instance: vec![0],
-            depth_kind: DepthKind::AxisZ,
-        };
-        let rig = CameraRig::pinhole(1, 1, 90.0, 0.5, 0.0);
+        let (frame, rig) = crate::render::empty_view();
         let mut c = LookAround::new(Fixed(0), LookAroundConfig::default());
         c.reset(prompt);
         let commands = (0..ticks)
