@@ -232,6 +232,9 @@ pub struct MethodScores {
     /// first method itself).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub against_first: Vec<PairedColumn>,
+    /// Success per episode, in episode order (the same for every method of a run): for
+    /// pairing any two methods, not only against the first.
+    pub successes: Vec<bool>,
 }
 
 /// A column of [`MethodScores::against_first`].
@@ -609,6 +612,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             } else {
                 paired_columns(&runs[0].1, results)?
             },
+            successes: results.iter().map(|r| r.success).collect(),
         });
     }
     let md = paper_markdown(&methods);
