@@ -32,7 +32,9 @@ pub struct Detection {
 
 /// What a controller receives every tick. A learned policy uses `frame.rgb` and `prompt`
 /// only; depth, masks, detections, odometry and `target` are privileged and exist for the
-/// classical baselines (the oracle alone may read `target`).
+/// classical baselines (the oracle alone may read `target`) and for the front ends that give
+/// a policy a depth camera or a detector ([`crate::goal_planner`], [`crate::search`]), which
+/// never read `target`.
 #[derive(Debug)]
 pub struct Observation<'a> {
     /// The egocentric frame.
