@@ -200,7 +200,9 @@ pub struct EvalArgs {
     /// Also run every policy as the goal source of the classical planner
     /// (`lelan_sim::goal_planner`): each tick the policy's predicted end point becomes the
     /// state-lattice planner's goal, planned around what the depth camera sees (the
-    /// baseline's planner without its detector). With --look-around, a row with both.
+    /// baseline's planner without its detector). With --look-around, a row with both; with
+    /// --shuffled-prompts, its language control; with the straight baseline, the planner
+    /// with a blind goal 0.8 m straight ahead (its floor).
     #[arg(long)]
     pub planner: bool,
 }
