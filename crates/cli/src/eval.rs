@@ -441,15 +441,15 @@ fn front_ends(
     name: &str,
     driver: &mut PolicyDriver,
     specs: &[EpisodeSpec],
+    shuffled: Option<&[EpisodeSpec]>,
     rig: &CameraRig,
     robot: &RobotConfig,
 ) -> anyhow::Result<Vec<(String, Vec<EpisodeResult>)>> {
     let mut runs = Vec::new();
-    let shuffled = a.shuffled_prompts.then(|| shuffled_prompts(specs));
     let mut run =
         |method: String, on_shuffled: bool, c: &mut dyn Controller| -> anyhow::Result<()> {
-            let (specs, pictures) = match &shuffled {
-                Some(s) if on_shuffled => (s.as_slice(), 0),
+            let (specs, pictures) = match shuffled {
+                Some(s) if on_shuffled => (s, 0),
                 _ => (specs, a.pictures),
             };
             let results = run_all(&method, specs, rig, robot, c, &a.out, pictures)?;
@@ -488,7 +488,7 @@ fn front_ends(
             false,
             &mut GoalPlanner::new(&mut *driver, robot.radius_m),
         )?;
-        if a.shuffled_prompts {
+        if shuffled.is_some() {
             run(
                 format!("{name} → planner, prompts shuffled across episodes"),
                 true,
@@ -559,7 +559,8 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             let results = run_all(&control, shuffled, &rig, &robot, driver, &a.out, 0)?;
             runs.push((control, results));
         }
-        for (method, results) in front_ends(&a, name, driver, &specs, &rig, &robot)? {
+        let shuffled = shuffled.as_deref();
+        for (method, results) in front_ends(&a, name, driver, &specs, shuffled, &rig, &robot)? {
             runs.push((method, results));
         }
     }
