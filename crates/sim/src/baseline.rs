@@ -89,6 +89,9 @@ pub struct ClassicalBaseline {
     /// Obstacle cells (world frame, 5 cm) with the time they were last seen: the camera sees
     /// 90°, so what the robot passes beside has left the image but not the room.
     memory: HashMap<(i32, i32), f32>,
+    /// When every primitive is blocked: turn on the spot towards the goal instead of driving
+    /// the blocked primitive that comes closest to it (the paper's planner, the default).
+    turn_when_blocked: bool,
 }
 
 /// How long an obstacle point is remembered after it leaves the image, seconds.
@@ -105,7 +108,18 @@ impl ClassicalBaseline {
             plan: Vec::new(),
             prompt: String::new(),
             memory: HashMap::new(),
+            turn_when_blocked: false,
         }
+    }
+
+    /// The same planner, turning on the spot towards the goal (at the primitives' 0.5 rad/s)
+    /// when every primitive would come within clearance of an obstacle point. A goal that lies
+    /// behind a wall then turns the robot along it instead of into it; the paper's planner,
+    /// whose goals come from a detector and so lie on a seen object, drives its best blocked
+    /// primitive.
+    pub fn turning_when_blocked(mut self) -> Self {
+        self.turn_when_blocked = true;
+        self
     }
 
     /// The instance the detector picks in this observation, if any.
@@ -269,6 +283,13 @@ impl Controller for ClassicalBaseline {
                 best = (cost, (v, w), poses);
             }
         }
+        if self.turn_when_blocked && best.0 >= 1000.0 {
+            self.plan.clear();
+            return Command {
+                v_mps: 0.0,
+                w_radps: if goal.y >= 0.0 { 0.5 } else { -0.5 },
+            };
+        }
         self.plan = best.2.iter().map(|p| p.position()).collect();
         Command {
             v_mps: best.1.0,
@@ -314,5 +335,41 @@ mod tests {
         let (r, theta) = (0.6f32, 0.5 * 8.0 * STEP_S);
         assert!((arc[7].x_m - r * theta.sin()).abs() < 1e-4);
         assert!((arc[7].y_m - r * (1.0 - theta.cos())).abs() < 1e-4);
+    }
+
+    #[test]
+    fn facing_a_wall_it_turns_towards_the_goal_only_when_told_to() {
+        // A wall 0.3 m ahead, across the whole view: every primitive moves at least 0.19 m
+        // forward in its 8 steps (the slowest arc, radius 0.2 m, ends at x = 0.2 sin 1.33), so
+        // each comes within 0.3 − 0.19 = 0.11 m of it, inside the 0.26 m clearance.
+        let world = crate::world::World::room(V2::new(-1.0, -2.0), V2::new(0.3, 2.0), None);
+        let rig = crate::render::CameraRig::pinhole(48, 48, 90.0, 0.5, 0.0);
+        let frame = crate::render::Renderer::new(rig).render(&world, &Pose2::default());
+        let o = Observation {
+            frame: &frame,
+            rig: &rig,
+            prompt: "go to the chair",
+            time_s: 0.0,
+            odometry: Pose2::default(),
+            detections: &[],
+            target: 1,
+        };
+        let goal = Some(V2::new(2.0, 1.0));
+        let mut paper = ClassicalBaseline::new(Detector::External, 0.18);
+        paper.set_goal(goal);
+        assert!(paper.act(&o).v_mps > 0.0);
+        let mut turning = ClassicalBaseline::new(Detector::External, 0.18).turning_when_blocked();
+        turning.set_goal(goal);
+        let turn = turning.act(&o);
+        assert_eq!((turn.v_mps, turn.w_radps), (0.0, 0.5));
+        assert_eq!(turning.predicted_path(), None);
+        // With the goal to the right it turns right; with the wall out of the way it drives.
+        turning.set_goal(Some(V2::new(2.0, -1.0)));
+        assert_eq!(turning.act(&o).w_radps, -0.5);
+        let open = crate::world::World::room(V2::new(-1.0, -2.0), V2::new(4.0, 2.0), None);
+        let frame = crate::render::Renderer::new(rig).render(&open, &Pose2::default());
+        let mut turning = ClassicalBaseline::new(Detector::External, 0.18).turning_when_blocked();
+        turning.set_goal(goal);
+        assert!(turning.act(&Observation { frame: &frame, ..o }).v_mps > 0.0);
     }
 }
