@@ -15,7 +15,7 @@ use lelan_sim::episode::{
     Controller, EpisodeKind, EpisodeResult, EpisodeSpec, Observation, run_episode,
 };
 use lelan_sim::geometry::V2;
-use lelan_sim::goal_planner::GoalPlanner;
+use lelan_sim::goal_planner::{GOAL_WINDOW_S, GoalPlanner};
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::{Command, RobotConfig};
@@ -205,6 +205,11 @@ pub struct EvalArgs {
     /// with a blind goal 0.8 m straight ahead (its floor).
     #[arg(long)]
     pub planner: bool,
+    /// With --planner: the planner's goal is the median of the policy's end points of the
+    /// last this many seconds (0: the newest alone; `lelan_sim::goal_planner::GOAL_WINDOW_S`).
+    /// The blind floor's goal is noise-free and always uses its newest.
+    #[arg(long, default_value_t = GOAL_WINDOW_S)]
+    pub goal_window_s: f32,
 }
 
 /// The language control of `lelan eval --shuffled-prompts`: the same episodes, each with the
@@ -457,6 +462,7 @@ fn front_ends(
             Ok(())
         };
     let search = LookAroundConfig::default();
+    let window_s = a.goal_window_s;
     if a.look_around {
         run(
             format!("{name} + look-around"),
@@ -486,20 +492,23 @@ fn front_ends(
         run(
             format!("{name} → planner"),
             false,
-            &mut GoalPlanner::new(&mut *driver, robot.radius_m),
+            &mut GoalPlanner::with_window(&mut *driver, robot.radius_m, window_s),
         )?;
         if shuffled.is_some() {
             run(
                 format!("{name} → planner, prompts shuffled across episodes"),
                 true,
-                &mut GoalPlanner::new(&mut *driver, robot.radius_m),
+                &mut GoalPlanner::with_window(&mut *driver, robot.radius_m, window_s),
             )?;
         }
         if a.look_around {
             run(
                 format!("{name} → planner + look-around"),
                 false,
-                &mut LookAround::new(GoalPlanner::new(&mut *driver, robot.radius_m), search),
+                &mut LookAround::new(
+                    GoalPlanner::with_window(&mut *driver, robot.radius_m, window_s),
+                    search,
+                ),
             )?;
         }
     }
@@ -593,13 +602,15 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         )?;
         runs.push((method, results));
         if a.planner && b == "straight" {
-            // The planner's blind floor: its goal always 0.8 m straight ahead.
+            // The planner's blind floor: its goal always 0.8 m straight ahead (the newest
+            // alone: a window's median would lag it behind the robot, towards a stop).
             let method = "blind, straight ahead → planner".to_string();
-            let mut c = GoalPlanner::new(
+            let mut c = GoalPlanner::with_window(
                 StraightAhead {
                     v_mps: robot.v_max_mps,
                 },
                 robot.radius_m,
+                0.0,
             );
             let results = run_all(&method, &specs, &rig, &robot, &mut c, &a.out, a.pictures)?;
             runs.push((method, results));

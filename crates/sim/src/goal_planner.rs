@@ -8,11 +8,29 @@
 //! would deploy a last-mile policy whose own paths do not keep clear of obstacles: in the
 //! benchmark the tiny policy's commands end in a collision in most failed episodes (the
 //! model card, weights/README.md).
+//!
+//! One frame's end point is noisy (the tiny policy's end error is about 0.9 m offline), so the
+//! goal is the component-wise median of the end points of the last [`GOAL_WINDOW_S`] seconds,
+//! each kept in the world frame: an outlier frame no longer swings the plan, and a target that
+//! moves (0.15 m/s in the benchmark) is followed with a lag of about half the window.
+//!
+//! A policy's goal, unlike a detector's, can lie behind a wall or inside furniture; when every
+//! primitive is blocked the planner then turns on the spot towards it
+//! ([`ClassicalBaseline::turning_when_blocked`]) instead of driving the least bad one into
+//! what blocks it. On held-out seeds 0–7 that took the collisions of 362 episodes from 65 to
+//! 17 at the same successes (201 against 200).
 
 use crate::baseline::{ClassicalBaseline, Detector};
 use crate::episode::{Controller, Observation};
 use crate::geometry::V2;
 use crate::robot::Command;
+
+/// How far back the end points that make the goal reach, seconds. Chosen on held-out seeds
+/// 0–7 (362 episodes, the shipped weights, → planner successes): the newest alone 188, 1 s
+/// 195, 2 s 200, 3 s 203, 5 s 198, 8 s 193. On the benchmark's four sets (722 episodes) it is
+/// level with the newest alone, 419 against 414 (56 won, 51 lost, p = 0.70): a smoother
+/// goal, not a measurably better one.
+pub const GOAL_WINDOW_S: f32 = 3.0;
 
 /// Drives `inner`'s predicted end point with the classical planner.
 #[derive(Debug, Clone)]
@@ -20,15 +38,40 @@ pub struct GoalPlanner<C> {
     /// The controller whose [`Controller::predicted_path`] gives the goal.
     pub inner: C,
     planner: ClassicalBaseline,
+    /// The end points of the window, world frame, with the time they were predicted.
+    ends: Vec<(f32, V2)>,
+    window_s: f32,
 }
 
 impl<C: Controller> GoalPlanner<C> {
-    /// `inner`'s goals, planned for a body of `radius_m`.
+    /// `inner`'s goals, planned for a body of `radius_m`, over [`GOAL_WINDOW_S`].
     pub fn new(inner: C, radius_m: f32) -> Self {
+        Self::with_window(inner, radius_m, GOAL_WINDOW_S)
+    }
+
+    /// [`GoalPlanner::new`] with the goal the median of the end points of the last
+    /// `window_s` seconds (0: the last end point alone).
+    pub fn with_window(inner: C, radius_m: f32, window_s: f32) -> Self {
         Self {
             inner,
-            planner: ClassicalBaseline::new(Detector::External, radius_m),
+            planner: ClassicalBaseline::new(Detector::External, radius_m).turning_when_blocked(),
+            ends: Vec::new(),
+            window_s,
         }
+    }
+
+    /// The goal the planner drives to, world frame: the component-wise median of the window's
+    /// end points (the upper median for an even count); `None` before the first prediction.
+    pub fn goal_world(&self) -> Option<V2> {
+        if self.ends.is_empty() {
+            return None;
+        }
+        let median = |coordinate: fn(&V2) -> f32| {
+            let mut v: Vec<f32> = self.ends.iter().map(|(_, p)| coordinate(p)).collect();
+            v.sort_by(f32::total_cmp);
+            v[v.len() / 2]
+        };
+        Some(V2::new(median(|p| p.x), median(|p| p.y)))
     }
 }
 
@@ -36,18 +79,24 @@ impl<C: Controller> Controller for GoalPlanner<C> {
     fn reset(&mut self, prompt: &str) {
         self.inner.reset(prompt);
         self.planner.reset(prompt);
+        self.ends.clear();
     }
 
     /// `inner` acts first (its command is dropped, except a stop: a policy that says it has
-    /// arrived is obeyed); the planner then drives to the end of `inner`'s predicted path,
-    /// or keeps the last goal when `inner` predicts none.
+    /// arrived is obeyed); the planner then drives to [`GoalPlanner::goal_world`], the median
+    /// end of `inner`'s recent predicted paths, which stays as it was while `inner` predicts
+    /// none.
     fn act(&mut self, o: &Observation) -> Command {
         let own = self.inner.act(o);
         if own == Command::default() {
             return own;
         }
         if let Some(end) = self.inner.predicted_path().and_then(|p| p.last().copied()) {
-            self.planner.set_goal(Some(o.odometry.to_world(end)));
+            self.ends.push((o.time_s, o.odometry.to_world(end)));
+            // The newest end point always stays, whatever the window.
+            let newest = o.time_s;
+            self.ends.retain(|(t, _)| newest - t <= self.window_s);
+            self.planner.set_goal(self.goal_world());
         }
         self.planner.act(o)
     }
@@ -80,14 +129,19 @@ mod tests {
         w_radps: 0.0,
     };
 
-    /// One tick with an empty view (no depth points) from `odometry`.
+    /// One tick with an empty view (no depth points) from `odometry`, at time 0.
     fn tick(c: &mut GoalPlanner<Predicts>, odometry: Pose2) -> Command {
+        tick_at(c, odometry, 0.0)
+    }
+
+    /// One tick with an empty view from `odometry` at `time_s`.
+    fn tick_at(c: &mut GoalPlanner<Predicts>, odometry: Pose2, time_s: f32) -> Command {
         let (frame, rig) = crate::render::empty_view();
         c.act(&Observation {
             frame: &frame,
             rig: &rig,
             prompt: "go to the chair",
-            time_s: 0.0,
+            time_s,
             odometry,
             detections: &[],
             target: 1,
@@ -125,5 +179,32 @@ mod tests {
         // A policy that stops (arrival) stops the robot.
         c.inner.1 = Command::default();
         assert_eq!(tick(&mut c, Pose2::default()), Command::default());
+    }
+
+    #[test]
+    fn the_goal_is_the_median_end_point_of_the_window() {
+        let at = |x: f32, y: f32| Predicts(vec![V2::new(x, y)], GO);
+        let mut c = GoalPlanner::with_window(at(2.0, 0.0), 0.18, 3.0);
+        assert_eq!(c.goal_world(), None);
+        tick_at(&mut c, Pose2::default(), 0.0);
+        c.inner = at(2.2, 0.1);
+        tick_at(&mut c, Pose2::default(), 0.1);
+        // One frame's end point behind the robot: the medians of {2.0, 2.2, −5} and
+        // {0, 0.1, 3} keep the goal ahead, (2.0, 0.1), and the robot drives straight (reach
+        // 1.204 m against 1.269 m for the gentlest left arc, (0.3, 0.25)).
+        c.inner = at(-5.0, 3.0);
+        assert_eq!(tick_at(&mut c, Pose2::default(), 0.2), GO);
+        assert_eq!(c.goal_world(), Some(V2::new(2.0, 0.1)));
+        // 3.15 s: the first two have left the window; of {−5, 1} and {3, −1} the upper
+        // medians are 1 and 3.
+        c.inner = at(1.0, -1.0);
+        tick_at(&mut c, Pose2::default(), 3.15);
+        assert_eq!(c.goal_world(), Some(V2::new(1.0, 3.0)));
+        // A window of 0 s is the last end point alone.
+        let mut c = GoalPlanner::with_window(at(2.0, 0.0), 0.18, 0.0);
+        tick_at(&mut c, Pose2::default(), 0.0);
+        c.inner = at(-5.0, 3.0);
+        tick_at(&mut c, Pose2::default(), 0.1);
+        assert_eq!(c.goal_world(), Some(V2::new(-5.0, 3.0)));
     }
 }
