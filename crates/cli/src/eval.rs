@@ -198,9 +198,10 @@ pub struct EvalArgs {
     #[arg(long)]
     pub guard: bool,
     /// Also run every policy as the goal source of the classical planner
-    /// (`lelan_sim::goal_planner`): each tick the policy's predicted end point becomes the
-    /// state-lattice planner's goal, planned around what the depth camera sees (the
-    /// baseline's planner without its detector). With --look-around, a row with both; with
+    /// (`lelan_sim::goal_planner`): each tick the median of the policy's predicted end points
+    /// of the last --goal-window-s becomes the state-lattice planner's goal, planned around
+    /// what the depth camera sees (the baseline's planner without its detector, turning on
+    /// the spot when every primitive is blocked). With --look-around, a row with both; with
     /// --shuffled-prompts, its language control; with the straight baseline, the planner
     /// with a blind goal 0.8 m straight ahead (its floor).
     #[arg(long)]
