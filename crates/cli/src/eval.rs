@@ -518,6 +518,12 @@ fn front_ends(
 
 /// Runs `lelan eval`.
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    if !(a.goal_window_s >= 0.0 && a.goal_window_s.is_finite()) {
+        bail!(
+            "--goal-window-s {}: the window must be a finite number of seconds, 0 or more",
+            a.goal_window_s
+        );
+    }
     let robot = RobotConfig::default();
     let mut drivers = Vec::new();
     for w in &a.weights {

@@ -262,7 +262,8 @@ impl Controller for ClassicalBaseline {
             .filter(|l| l.norm() < 4.0)
             .collect();
         let clearance = self.radius_m + 0.08;
-        let mut best = (f32::INFINITY, PRIMITIVES[0], Vec::new());
+        // (cost, primitive, poses, blocked)
+        let mut best = (f32::INFINITY, PRIMITIVES[0], Vec::new(), true);
         for &(v, w) in &PRIMITIVES {
             let poses = rollout(v, w);
             let reach = poses
@@ -280,10 +281,11 @@ impl Controller for ClassicalBaseline {
                 });
             let cost = reach + if blocked { 1000.0 } else { 0.0 };
             if cost < best.0 {
-                best = (cost, (v, w), poses);
+                best = (cost, (v, w), poses, blocked);
             }
         }
-        if self.turn_when_blocked && best.0 >= 1000.0 {
+        // The cheapest primitive is blocked only when all are (1000 dwarfs any reach).
+        if self.turn_when_blocked && best.3 {
             self.plan.clear();
             return Command {
                 v_mps: 0.0,

@@ -50,13 +50,14 @@ impl<C: Controller> GoalPlanner<C> {
     }
 
     /// [`GoalPlanner::new`] with the goal the median of the end points of the last
-    /// `window_s` seconds (0: the last end point alone).
+    /// `window_s` seconds (0, and a negative or NaN window: the last end point alone).
     pub fn with_window(inner: C, radius_m: f32, window_s: f32) -> Self {
         Self {
             inner,
             planner: ClassicalBaseline::new(Detector::External, radius_m).turning_when_blocked(),
             ends: Vec::new(),
-            window_s,
+            // f32::max returns the other operand for NaN.
+            window_s: window_s.max(0.0),
         }
     }
 
@@ -200,11 +201,14 @@ mod tests {
         c.inner = at(1.0, -1.0);
         tick_at(&mut c, Pose2::default(), 3.15);
         assert_eq!(c.goal_world(), Some(V2::new(1.0, 3.0)));
-        // A window of 0 s is the last end point alone.
-        let mut c = GoalPlanner::with_window(at(2.0, 0.0), 0.18, 0.0);
-        tick_at(&mut c, Pose2::default(), 0.0);
-        c.inner = at(-5.0, 3.0);
-        tick_at(&mut c, Pose2::default(), 0.1);
-        assert_eq!(c.goal_world(), Some(V2::new(-5.0, 3.0)));
+        // A window of 0 s is the last end point alone, and so is one below 0 or NaN (which
+        // would otherwise drop the newest end point too and leave no goal).
+        for window_s in [0.0, -1.0, f32::NAN] {
+            let mut c = GoalPlanner::with_window(at(2.0, 0.0), 0.18, window_s);
+            tick_at(&mut c, Pose2::default(), 0.0);
+            c.inner = at(-5.0, 3.0);
+            tick_at(&mut c, Pose2::default(), 0.1);
+            assert_eq!(c.goal_world(), Some(V2::new(-5.0, 3.0)), "{window_s}");
+        }
     }
 }
