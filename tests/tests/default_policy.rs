@@ -156,6 +156,7 @@ fn the_planner_takes_the_default_policy_around_obstacles() {
         .into_iter()
         .filter(|s| s.kind == EpisodeKind::Obstacle)
         .collect();
+    assert_eq!(specs.len(), 23);
     let alone = specs
         .iter()
         .filter(|s| run_episode(s, &rig, &robot, &mut driver, None).success)
