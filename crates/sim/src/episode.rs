@@ -64,7 +64,16 @@ pub trait Controller {
     fn predicted_path(&self) -> Option<Vec<V2>> {
         None
     }
+    /// The error that made the controller unable to act, taken once: a controller that
+    /// cannot compute a command (a policy whose network failed) sends a stop and reports
+    /// why here, so that a benchmark fails loudly instead of scoring it as standing still.
+    fn take_error(&mut self) -> Option<ControllerError> {
+        None
+    }
 }
+
+/// Why a controller could not act ([`Controller::take_error`]).
+pub type ControllerError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 /// A borrowed controller is one too (so a wrapper such as [`crate::search::LookAround`] can
 /// drive a controller it does not own).
@@ -77,6 +86,9 @@ impl<C: Controller + ?Sized> Controller for &mut C {
     }
     fn predicted_path(&self) -> Option<Vec<V2>> {
         (**self).predicted_path()
+    }
+    fn take_error(&mut self) -> Option<ControllerError> {
+        (**self).take_error()
     }
 }
 

@@ -21,7 +21,7 @@
 //! 17 at the same successes (201 against 200).
 
 use crate::baseline::{ClassicalBaseline, Detector};
-use crate::episode::{Controller, Observation};
+use crate::episode::{Controller, ControllerError, Observation};
 use crate::geometry::V2;
 use crate::robot::Command;
 
@@ -104,6 +104,10 @@ impl<C: Controller> Controller for GoalPlanner<C> {
 
     fn predicted_path(&self) -> Option<Vec<V2>> {
         self.planner.predicted_path()
+    }
+
+    fn take_error(&mut self) -> Option<ControllerError> {
+        self.inner.take_error()
     }
 }
 

@@ -15,7 +15,7 @@
 
 use crate::baseline::keyword_category;
 use crate::catalog::Category;
-use crate::episode::{Controller, Observation};
+use crate::episode::{Controller, ControllerError, Observation};
 use crate::geometry::V2;
 use crate::robot::Command;
 
@@ -110,6 +110,10 @@ impl<C: Controller> Controller for LookAround<C> {
 
     fn predicted_path(&self) -> Option<Vec<V2>> {
         self.handed_over_s.and(self.inner.predicted_path())
+    }
+
+    fn take_error(&mut self) -> Option<ControllerError> {
+        self.inner.take_error()
     }
 }
 
