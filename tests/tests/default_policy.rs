@@ -1,8 +1,7 @@
 //! The shipped default policy in closed loop: on a small fixed set of held-out episodes it
 //! must reach at least the floor set from its measured score (weights/README.md).
 
-use lelan::eval::{PolicyDriver, eval_rig};
-use lelan::sim::eval_episodes;
+use lelan_eval::{PolicyDriver, eval_episodes, eval_rig};
 use lelan_sim::baseline::StraightAhead;
 use lelan_sim::catalog::Category;
 use lelan_sim::episode::{EpisodeKind, EpisodeSpec, run_episode, run_episode_in};
@@ -23,8 +22,10 @@ const FLOOR: f64 = 6.0 / 12.0;
 fn shipped_policy() -> (PolicyDriver, RobotConfig, CameraRig) {
     let weights =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/tiny.safetensors");
-    let driver =
-        PolicyDriver::load(&weights, None, "flex").expect("weights/tiny.safetensors loads");
+    let policy = lelan_infer::Policy::load(&weights, None, &burn::tensor::Device::flex())
+        .and_then(lelan_infer::Policy::prepare_for_cpu)
+        .expect("weights/tiny.safetensors loads");
+    let driver = PolicyDriver::new(policy);
     let rig = eval_rig(driver.image_px());
     (driver, RobotConfig::default(), rig)
 }

@@ -8,11 +8,10 @@ use anyhow::{Context, bail};
 use image::{Luma, Rgb, RgbImage};
 use lelan_data::batch::SampleRng;
 use lelan_sim::baseline::{ClassicalBaseline, Detector};
-use lelan_sim::draw::{self, TopDown, palette};
-use lelan_sim::episode::{EpisodeKind, EpisodeResult, EpisodeSpec, run_episode, sample_episode};
+use lelan_sim::draw::{TopDown, palette};
+use lelan_sim::episode::{EpisodeResult, run_episode};
 use lelan_sim::geometry::Pose2;
-use lelan_sim::prompt::PromptKind;
-use lelan_sim::render::{CameraRig, Frame, Renderer};
+use lelan_sim::render::{CameraRig, Renderer};
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::scores;
 use lelan_sim::walk::{self, Carrier};
@@ -285,74 +284,11 @@ fn walk_cmd(a: WalkArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Held-out episodes: for each world seed in `seeds` and each scene kind, one episode per
-/// episode kind × prompt kind where the world offers one. Starts, targets and prompts are
-/// drawn from one generator in that order, so a seed's episodes depend on where the range
-/// starts: `0..4` is the benchmark of the tables, `100..104` a second set drawn the same way.
-pub fn eval_episodes(
-    seeds: std::ops::Range<u64>,
-    rig: &CameraRig,
-    robot: &RobotConfig,
-) -> Vec<EpisodeSpec> {
-    let mut rng = SampleRng(0x6576_616c);
-    let mut specs = Vec::new();
-    for seed in seeds {
-        for scene in SceneKind::ALL {
-            for kind in EpisodeKind::ALL {
-                for pk in PromptKind::ALL {
-                    if let Some(s) =
-                        sample_episode(seed, Split::Eval, scene, kind, pk, rig, robot, &mut rng)
-                    {
-                        specs.push(s);
-                    }
-                }
-            }
-        }
-    }
-    specs
-}
-
-/// Writes the top-down map and the first frame (with the first predicted path) of an episode.
-pub fn episode_pictures(
-    result: &EpisodeResult,
-    first: Option<&Frame>,
-    rig: &CameraRig,
-    robot: &RobotConfig,
-    dir: &Path,
-    name: &str,
-) -> anyhow::Result<()> {
-    save(
-        &draw::episode_map(result, robot.radius_m, 40.0),
-        &dir.join(format!("{name}_map.png")),
-    )?;
-    if let Some(frame) = first {
-        let path: Vec<_> = result
-            .predicted
-            .first()
-            .map(|(_, p)| {
-                p.iter()
-                    .map(|q| {
-                        result
-                            .spec
-                            .start
-                            .to_local(lelan_sim::geometry::V2::from(*q))
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
-        save(
-            &draw::frame_with_path(frame, rig, &path, palette::PREDICTED),
-            &dir.join(format!("{name}_frame.png")),
-        )?;
-    }
-    Ok(())
-}
-
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let robot = RobotConfig::default();
     let rig = CameraRig::pinhole(a.size, a.size, 90.0, 0.5, 0.0);
     let t = Instant::now();
-    let specs = eval_episodes(a.first_seed..a.first_seed + a.seeds, &rig, &robot);
+    let specs = lelan_eval::eval_episodes(a.first_seed..a.first_seed + a.seeds, &rig, &robot);
     println!(
         "{} held-out episodes from {} seeds (from {}) × 4 scene kinds ({:.1} s)",
         specs.len(),
@@ -376,7 +312,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
             let mut first = None;
             let r = run_episode(spec, &rig, &robot, &mut controller, Some(&mut first));
             if i < a.pictures {
-                episode_pictures(
+                lelan_eval::episode_pictures(
                     &r,
                     first.as_ref(),
                     &rig,

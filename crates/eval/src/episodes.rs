@@ -1,0 +1,125 @@
+//! The benchmark's episodes, the prompt-shuffled control, and pictures of episodes.
+
+use std::path::Path;
+
+use lelan_data::batch::SampleRng;
+use lelan_sim::draw::{self, palette};
+use lelan_sim::episode::{EpisodeKind, EpisodeResult, EpisodeSpec, sample_episode};
+use lelan_sim::geometry::V2;
+use lelan_sim::prompt::PromptKind;
+use lelan_sim::render::{CameraRig, Frame};
+use lelan_sim::robot::{Contact, RobotConfig};
+use lelan_sim::world::{SceneKind, Split};
+
+use crate::EvalError;
+
+/// The evaluation camera: the robot's pinhole 90° at 0.5 m, at the policy's input size.
+pub fn eval_rig(size: usize) -> CameraRig {
+    CameraRig::pinhole(size, size, 90.0, 0.5, 0.0)
+}
+
+/// Held-out episodes: for each world seed in `seeds` and each scene kind, one episode per
+/// episode kind × prompt kind where the world offers one. Starts, targets and prompts are
+/// drawn from one generator in that order, so a seed's episodes depend on where the range
+/// starts: `0..4` is the benchmark of the tables, `100..104` a second set drawn the same way.
+pub fn eval_episodes(
+    seeds: std::ops::Range<u64>,
+    rig: &CameraRig,
+    robot: &RobotConfig,
+) -> Vec<EpisodeSpec> {
+    let mut rng = SampleRng(0x6576_616c);
+    let mut specs = Vec::new();
+    for seed in seeds {
+        for scene in SceneKind::ALL {
+            for kind in EpisodeKind::ALL {
+                for pk in PromptKind::ALL {
+                    if let Some(s) =
+                        sample_episode(seed, Split::Eval, scene, kind, pk, rig, robot, &mut rng)
+                    {
+                        specs.push(s);
+                    }
+                }
+            }
+        }
+    }
+    specs
+}
+
+/// The language control of `lelan eval --shuffled-prompts`: the same episodes, each with the
+/// words of the episode half the list further on (a rotation by `n/2`, so for `n ≥ 2` no
+/// episode keeps its own prompt), while target, start and success rule stay the episode's.
+pub fn shuffled_prompts(specs: &[EpisodeSpec]) -> Vec<EpisodeSpec> {
+    let n = specs.len();
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let mut s = s.clone();
+            s.prompt.text = specs[(i + n / 2) % n].prompt.text.clone();
+            s
+        })
+        .collect()
+}
+
+fn save(img: &image::RgbImage, path: &Path) -> Result<(), EvalError> {
+    img.save(path).map_err(|source| EvalError::Picture {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Writes `<name>_map.png`, the top-down map of an episode, and, given its first frame,
+/// `<name>_frame.png` with the first predicted path drawn on it, into `dir`.
+pub fn episode_pictures(
+    result: &EpisodeResult,
+    first: Option<&Frame>,
+    rig: &CameraRig,
+    robot: &RobotConfig,
+    dir: &Path,
+    name: &str,
+) -> Result<(), EvalError> {
+    save(
+        &draw::episode_map(result, robot.radius_m, 40.0),
+        &dir.join(format!("{name}_map.png")),
+    )?;
+    if let Some(frame) = first {
+        let path: Vec<_> = result
+            .predicted
+            .first()
+            .map(|(_, p)| {
+                p.iter()
+                    .map(|q| result.spec.start.to_local(V2::from(*q)))
+                    .collect()
+            })
+            .unwrap_or_default();
+        save(
+            &draw::frame_with_path(frame, rig, &path, palette::PREDICTED),
+            &dir.join(format!("{name}_frame.png")),
+        )?;
+    }
+    Ok(())
+}
+
+/// One line on how an episode ended, naming what it touched.
+pub fn describe_ending(spec: &EpisodeSpec, r: &EpisodeResult) -> String {
+    match (&r.time_to_goal_s, &r.collision) {
+        (Some(t), _) => format!("arrived in {t:.1} s"),
+        (None, Some(c)) => {
+            let what = match c {
+                Contact::Structure => "a wall".to_string(),
+                Contact::Object(id) => spec
+                    .world()
+                    .object(*id)
+                    .map_or(format!("object {id}"), |o| {
+                        format!("the {}", lelan_sim::prompt::colour_noun(o, false))
+                    }),
+            };
+            format!("did not arrive: touched {what} after {:.1} s", r.duration_s)
+        }
+        (None, None) if r.wrong_object => format!(
+            "did not arrive: stopped at another object after {:.1} s",
+            r.duration_s
+        ),
+        (None, None) => format!("did not arrive within {:.0} s", r.duration_s),
+    }
+}

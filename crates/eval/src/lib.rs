@@ -1,0 +1,36 @@
+//! lelan-eval: the closed-loop benchmark. It drives learned policies (through the runtime a
+//! robot embeds), their front ends and the classical baselines through the simulator's
+//! held-out episodes, and scores them in the paper's table layout with paired tests: what
+//! `lelan eval` and `lelan demo` print.
+//!
+//! ```no_run
+//! use burn::tensor::Device;
+//! use lelan_eval::{PolicyDriver, Runner, eval_episodes, eval_rig, paper_columns};
+//! use lelan_infer::Policy;
+//! use lelan_sim::robot::RobotConfig;
+//!
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let policy = Policy::load("weights/tiny.safetensors".as_ref(), None, &Device::flex())?
+//!     .prepare_for_cpu()?;
+//! let mut driver = PolicyDriver::new(policy);
+//! let (robot, rig) = (RobotConfig::default(), eval_rig(driver.image_px()));
+//! let specs = eval_episodes(0..1, &rig, &robot);
+//! let results = Runner::new(&rig, &robot).run("policy", &specs, &mut driver)?;
+//! println!("total success {:.2}", paper_columns(&results)[0].success);
+//! # Ok(()) }
+//! ```
+
+mod driver;
+mod episodes;
+mod error;
+mod run;
+mod table;
+
+pub use driver::{HISTORY_TICKS, PolicyDriver};
+pub use episodes::{describe_ending, episode_pictures, eval_episodes, eval_rig, shuffled_prompts};
+pub use error::EvalError;
+pub use run::{Baseline, FrontEnds, Progress, Runner, front_ends};
+pub use table::{
+    MethodScores, PAIRED_GROUPS, PairedColumn, method_scores, paired_columns, paper_columns,
+    paper_markdown,
+};

@@ -1,0 +1,164 @@
+//! The benchmark's bookkeeping against closed forms: a blind controller pairs with its
+//! prompt-shuffled run without a discordant episode, the shuffle moves every prompt half the
+//! list on, and a policy that cannot act fails the run instead of scoring as standing still.
+
+use burn::tensor::Device;
+use lelan_eval::{
+    EvalError, PAIRED_GROUPS, PolicyDriver, Runner, eval_episodes, eval_rig, method_scores,
+    paired_columns, paper_columns, shuffled_prompts,
+};
+use lelan_infer::Policy;
+use lelan_model::LelanConfig;
+use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
+use lelan_sim::baseline::StraightAhead;
+use lelan_sim::episode::{EpisodeResult, EpisodeSpec, run_episode};
+use lelan_sim::robot::RobotConfig;
+
+#[test]
+fn a_blind_controller_pairs_with_its_shuffled_prompt_run_without_a_discordant_episode() {
+    // Driving straight ahead ignores the words, so with every prompt moved half the list
+    // on each episode ends exactly as before: no episode where only one run succeeded,
+    // p = 1 in every column, and the successes agree with the score table's.
+    let robot = RobotConfig::default();
+    let rig = eval_rig(32);
+    let specs = eval_episodes(0..1, &rig, &robot);
+    let mut straight = StraightAhead {
+        v_mps: robot.v_max_mps,
+    };
+    let run = |specs: &[EpisodeSpec], c: &mut StraightAhead| -> Vec<EpisodeResult> {
+        specs
+            .iter()
+            .map(|s| run_episode(s, &rig, &robot, c, None))
+            .collect()
+    };
+    let own = run(&specs, &mut straight);
+    let shuffled = run(&shuffled_prompts(&specs), &mut straight);
+    let cols = paired_columns(&own, &shuffled).expect("the same episodes, reworded");
+    let names: Vec<&str> = cols.iter().map(|c| c.group.as_str()).collect();
+    assert_eq!(names, PAIRED_GROUPS);
+    let table = paper_columns(&own);
+    for c in &cols {
+        let row = table
+            .iter()
+            .find(|r| r.group == c.group)
+            .expect("every paired column is a table column");
+        let p = c.paired;
+        assert_eq!(p.episodes, row.episodes, "{}", c.group);
+        assert_eq!(
+            (p.only_first, p.only_second, p.mcnemar_p),
+            (0, 0, 1.0),
+            "{}",
+            c.group
+        );
+        assert_eq!(
+            p.both,
+            (row.success * row.episodes as f64).round() as usize,
+            "{}",
+            c.group
+        );
+    }
+    assert!(
+        cols[0].paired.both > 0,
+        "straight ahead reaches some targets"
+    );
+    // Runs of other episodes do not pair.
+    let other = run(&eval_episodes(1..2, &rig, &robot), &mut straight);
+    assert!(paired_columns(&own, &other).is_err());
+}
+
+#[test]
+fn shuffled_prompts_move_every_prompt_half_the_list_on_and_keep_the_episodes() {
+    let robot = RobotConfig::default();
+    let rig = eval_rig(32);
+    let specs = eval_episodes(0..1, &rig, &robot);
+    let n = specs.len();
+    assert!(n >= 2, "{n} episodes");
+    let shuffled = shuffled_prompts(&specs);
+    assert_eq!(shuffled.len(), n);
+    for (i, (s, t)) in specs.iter().zip(&shuffled).enumerate() {
+        // The words a policy hears are another episode's: on these 45 episodes no two
+        // episodes n/2 apart share their text, so every episode hears something else.
+        assert_ne!(t.prompt.text, s.prompt.text, "episode {i} keeps its words");
+        let source = &specs[(i + n / 2) % n];
+        assert_eq!(t.prompt.text, source.prompt.text, "episode {i}");
+        assert_ne!(
+            (
+                source.scene_seed,
+                source.scene,
+                source.kind,
+                source.prompt.target
+            ),
+            (s.scene_seed, s.scene, s.kind, s.prompt.target),
+            "episode {i} takes its words from another episode"
+        );
+        assert_eq!(
+            (
+                t.prompt.target,
+                t.prompt.kind,
+                t.kind,
+                t.start,
+                t.scene_seed,
+                t.scene
+            ),
+            (
+                s.prompt.target,
+                s.prompt.kind,
+                s.kind,
+                s.start,
+                s.scene_seed,
+                s.scene
+            ),
+            "episode {i} keeps its target, start and world"
+        );
+    }
+    let words = |v: &[EpisodeSpec]| {
+        let mut w: Vec<String> = v.iter().map(|s| s.prompt.text.clone()).collect();
+        w.sort();
+        w
+    };
+    assert_eq!(words(&shuffled), words(&specs), "the same prompts, moved");
+}
+
+#[test]
+fn a_policy_that_cannot_act_fails_the_run_naming_the_episode_and_the_error() {
+    // An empty prompt cannot be encoded, so the network never acts. Scored as a robot that
+    // stood still, the run would print a table; it must stop with the prompt error instead.
+    let device = Device::flex();
+    let config = LelanConfig::tiny();
+    let text = PromptEncoder::new(
+        ClipTokenizer::openai(),
+        ClipTextConfig::tiny().init(&device),
+        device.clone(),
+    );
+    let policy = Policy::from_parts(config.clone(), config.init(&device), text, &device)
+        .expect("tiny parts fit together");
+    let mut driver = PolicyDriver::new(policy);
+    let robot = RobotConfig::default();
+    let rig = eval_rig(driver.image_px());
+    let mut specs = eval_episodes(0..1, &rig, &robot);
+    specs.truncate(3);
+    specs[1].prompt.text = "  ".into();
+    let mut runner = Runner::new(&rig, &robot);
+    let err = runner
+        .run("broken", &specs, &mut driver)
+        .expect_err("the second episode's prompt cannot be encoded");
+    match &err {
+        EvalError::ControllerFailed {
+            method, episode, ..
+        } => assert_eq!((method.as_str(), *episode), ("broken", 1)),
+        other => panic!("expected ControllerFailed, got {other}"),
+    }
+    let message = err.to_string();
+    assert!(
+        message.contains("empty after cleaning") && message.contains("\"  \""),
+        "{message}"
+    );
+    // The same driver on the good episodes runs to the end: the error was not kept.
+    specs.remove(1);
+    let results = runner
+        .run("ok", &specs, &mut driver)
+        .expect("prompts that encode");
+    assert_eq!(results.len(), 2);
+    let scores = method_scores(&[("ok".into(), results)]).expect("one run pairs with nothing");
+    assert_eq!(scores[0].columns[0].episodes, 2);
+}
