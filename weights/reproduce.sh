@@ -32,9 +32,7 @@ $L label --walk "$(walks 0 287)" --out "$WORK/labeled" --quality
 $L label --walk "$(walks 288 431)" --out "$WORK/labeled_clutter" --quality
 $L label --walk "$(walks 432 719)" --out "$WORK/labeled_more" --quality
 $L data stats "$WORK/labeled" --out "$WORK/nouns.png"
-sed "s#/tmp/runs#$WORK#g; s#/tmp/lelan_data/#$WORK/#g" weights/pretrain.toml > "$WORK/pretrain.toml"
-sed "s#/tmp/runs#$WORK#g; s#/tmp/lelan_data/#$WORK/#g" weights/finetune.toml > "$WORK/finetune.toml"
-$L train --config "$WORK/pretrain.toml"
-$L train --config "$WORK/finetune.toml"
+$L train --config weights/pretrain.toml --root "$WORK"
+$L train --config weights/finetune.toml --root "$WORK"
 cp "$WORK/finetune/policy.safetensors" weights/tiny.safetensors
 $L eval --weights weights/tiny.safetensors --seeds 4 --out "$WORK/eval"

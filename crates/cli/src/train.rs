@@ -7,18 +7,22 @@ use std::time::Instant;
 
 use anyhow::Context;
 use lelan_data::batch::{Sampler, SamplerConfig};
-use lelan_data::format::official::{Frame, scan};
-use lelan_data::format::official_split::{OfficialDataset, Split, split_frames};
+use lelan_data::format::official::Frame;
+use lelan_data::format::official_split::Split;
 use lelan_model::LelanConfig;
 use lelan_model::text::ClipTextConfig;
-use lelan_train::{GroundingConfig, Trainer, TrainerConfig};
+use lelan_train::{GroundingConfig, RunFile, SplitFrames, Trainer};
 
 /// Arguments of `lelan train`.
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// TOML run file (see `RunFile`; every field has a default but the datasets).
+    /// TOML run file (`lelan_train::RunFile`; every field has a default but the datasets).
     #[arg(long)]
     pub config: PathBuf,
+    /// Folder the run file's relative paths (datasets, out_dir, init_from, frozen_clip)
+    /// resolve against (default: the run file's own folder).
+    #[arg(long)]
+    pub root: Option<PathBuf>,
     /// Continue from `<out_dir>/checkpoint.safetensors`.
     #[arg(long)]
     pub resume: bool,
@@ -27,152 +31,37 @@ pub struct TrainArgs {
     /// learning rate; no `--resume`, no frozen CLIP). 1 = our single-device trainer.
     #[arg(long, default_value_t = 1)]
     pub devices: usize,
-    /// Backend of the devices for `--devices` (flex: N CPU workers; wgpu: discrete GPUs 0..N).
+    /// Backend to train on (flex: the CPU; wgpu: a GPU, through the modules' autodiff; with
+    /// `--devices`: N CPU workers or discrete GPUs 0..N).
     #[arg(long, default_value = "flex")]
     pub backend: String,
 }
 
-/// One dataset: ours (`kind = "ours"`) or the official layout (the official kind).
-#[derive(Debug, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DatasetEntry {
-    /// `ours`, or which official split rules apply: go_stanford4, sacson, go_stanford2,
-    /// humanw, youtube.
-    pub kind: String,
-    /// Its folder.
-    pub path: PathBuf,
-    /// Share of the samples drawn from this dataset, relative to the others' (default: all
-    /// datasets weighted by their frame counts, i.e. uniform over frames as the official
-    /// loader draws).
-    pub weight: Option<f64>,
-    /// Our format: the fraction of sequences (the last, sorted by name) held out (0.1).
-    #[serde(default = "default_held_out")]
-    pub held_out: f64,
-}
-
-fn default_held_out() -> f64 {
-    0.1
-}
-
-fn default_out() -> PathBuf {
-    PathBuf::from("runs/lelan")
-}
-fn default_every() -> usize {
-    100
-}
-fn default_val_batches() -> usize {
-    4
-}
-fn default_grounding_frames() -> usize {
-    64
-}
-
-/// The run file.
-#[derive(Debug, serde::Deserialize)]
-pub struct RunFile {
-    /// Trainer settings (preset, batch_size, learning_rate, weight_decay, warmup_steps,
-    /// total_steps, seed); defaults as `TrainerConfig::default()`.
-    #[serde(default)]
-    pub trainer: TrainerConfig,
-    /// Datasets, concatenated and sampled uniformly over frames as the official loader does.
-    pub dataset: Vec<DatasetEntry>,
-    /// Where checkpoints, metrics.csv and loss.png go (default runs/lelan).
-    #[serde(default = "default_out")]
-    pub out_dir: PathBuf,
-    /// Steps between checkpoints and validations (default 100).
-    #[serde(default = "default_every")]
-    pub every: usize,
-    /// Validation batches per validation (default 4).
-    #[serde(default = "default_val_batches")]
-    pub validation_batches: usize,
-    /// Held-out frames of the grounding metric at each validation (default 64; 0 = off):
-    /// frames with two or more objects the prompt tells apart, each object asked for by its
-    /// first prompt; the share of prompts whose end point lies nearest the named object,
-    /// beside the most a prompt-blind policy reaches (`lelan_train::GroundingStats`).
-    #[serde(default = "default_grounding_frames")]
-    pub grounding_frames: usize,
-    /// Start from the weights of this checkpoint or native policy bundle (fine-tuning, e.g.
-    /// with `collision_weight = 10`); the optimiser and schedule start afresh. A bundle brings
-    /// its own policy and text configs.
-    pub init_from: Option<PathBuf>,
-    /// Objects farther than this are not drawn as targets, metres (default 10, the official
-    /// loader's limit; the 24 commands reach about 4 m).
-    #[serde(default = "default_max_target_distance_m")]
-    pub max_target_distance_m: f64,
-}
-
-fn default_max_target_distance_m() -> f64 {
-    SamplerConfig::default().max_distance_m
-}
-
-/// Frames of one dataset in one split.
-fn dataset_frames(d: &DatasetEntry, split: Split) -> anyhow::Result<Vec<Frame>> {
-    if d.kind == "ours" {
-        let report = lelan_data::format::ours::read_dataset(&d.path, false, false)
-            .with_context(|| format!("reading {}", d.path.display()))?;
-        if !report.bad_lines.is_empty() {
-            eprintln!(
-                "warning: {}: {} unreadable label lines skipped (first: {})",
-                d.path.display(),
-                report.bad_lines.len(),
-                report.bad_lines[0]
-            );
-        }
-        let mut sequences: Vec<&str> = report.frames.iter().map(|f| f.sequence.as_str()).collect();
-        sequences.sort_unstable();
-        sequences.dedup();
-        let held = ((sequences.len() as f64 * d.held_out).round() as usize)
-            .min(sequences.len().saturating_sub(1));
-        let test: std::collections::HashSet<&str> = sequences[sequences.len() - held..]
-            .iter()
-            .copied()
-            .collect();
-        let keep = |f: &&Frame| test.contains(f.sequence.as_str()) == (split == Split::Test);
-        return Ok(report.frames.iter().filter(keep).cloned().collect());
-    }
-    let kind = OfficialDataset::from_key(&d.kind).with_context(|| {
-        format!(
-            "unknown dataset kind `{}` (ours, go_stanford4, sacson, go_stanford2, humanw, youtube)",
-            d.kind
-        )
-    })?;
-    let report = scan(&d.path, false).with_context(|| format!("scanning {}", d.path.display()))?;
-    if !report.corrupt.is_empty() {
-        eprintln!(
-            "warning: {}: {} corrupt pickles skipped (first: {})",
-            d.path.display(),
-            report.corrupt.len(),
-            report.corrupt[0]
-        );
-    }
-    Ok(split_frames(kind, &d.path, &report.frames, split)
-        .into_iter()
-        .cloned()
-        .collect())
-}
-
-/// All datasets' frames in `split` with per-frame sampling weights (`None` when every dataset
-/// keeps the default: uniform over frames).
+/// The frames of `split`, printing what was skipped.
 fn load_frames(run: &RunFile, split: Split) -> anyhow::Result<(Vec<Frame>, Option<Vec<f64>>)> {
-    let (mut frames, mut weights) = (Vec::new(), Vec::new());
-    for d in &run.dataset {
-        let part = dataset_frames(d, split)?;
-        let w = d.weight.unwrap_or(part.len() as f64);
-        anyhow::ensure!(
-            w.is_finite() && w >= 0.0,
-            "{}: weight {w} must be ≥ 0",
-            d.path.display()
-        );
-        let per_frame = if part.is_empty() {
-            0.0
-        } else {
-            w / part.len() as f64
-        };
-        weights.extend(std::iter::repeat_n(per_frame, part.len()));
-        frames.extend(part);
+    let SplitFrames {
+        frames,
+        weights,
+        warnings,
+    } = run.frames(split)?;
+    for w in warnings {
+        eprintln!("warning: {w}");
     }
-    let mixed = run.dataset.iter().any(|d| d.weight.is_some());
-    Ok((frames, mixed.then_some(weights)))
+    Ok((frames, weights))
+}
+
+/// The autodiff device of `backend` for single-device training. Off a CPU backend the FiLM
+/// network runs through the modules' autodiff: the host path would copy every activation to
+/// the host and back.
+pub fn training_device(backend: &str, run: &mut RunFile) -> anyhow::Result<burn::tensor::Device> {
+    let device = crate::backend::device(backend)?.autodiff();
+    if !crate::backend::is_cpu(backend) && run.trainer.host_film {
+        eprintln!(
+            "lelan: training on {backend}: the FiLM network runs on the device (host_film = false)"
+        );
+        run.trainer.host_film = false;
+    }
+    Ok(device)
 }
 
 /// Draws the loss curves (train J_pose per step in blue, validation J_pose in red).
@@ -258,27 +147,14 @@ fn plot(
 
 /// Runs the command.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(&args.config)
-        .with_context(|| format!("reading {}", args.config.display()))?;
-    let run: RunFile =
-        toml::from_str(&text).with_context(|| format!("parsing {}", args.config.display()))?;
-    anyhow::ensure!(
-        !run.dataset.is_empty(),
-        "{}: no [[dataset]] given",
-        args.config.display()
-    );
+    let mut run = RunFile::read(&args.config, args.root.as_deref())?;
+    let device = training_device(&args.backend, &mut run)?;
     let policy_config = LelanConfig::preset(&run.trainer.preset)
         .with_context(|| format!("unknown preset `{}`", run.trainer.preset))?;
     let policy_config = LelanConfig {
         image_size_px: run.trainer.image_px.unwrap_or(policy_config.image_size_px),
         ..policy_config
     };
-    anyhow::ensure!(
-        run.max_target_distance_m.is_finite() && run.max_target_distance_m > 0.0,
-        "{}: max_target_distance_m = {} must be a positive number of metres",
-        args.config.display(),
-        run.max_target_distance_m
-    );
     let sampler_config = SamplerConfig {
         output_px: Some(policy_config.image_size_px),
         max_distance_m: run.max_target_distance_m,
@@ -329,7 +205,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     );
     let checkpoint = run.out_dir.join("checkpoint.safetensors");
     let input_px = policy_config.image_size_px;
-    let device = burn::tensor::Device::flex().autodiff();
     let mut trainer = if args.resume {
         let t = Trainer::resume(&checkpoint, device)?;
         if t.config != run.trainer {
@@ -547,39 +422,27 @@ fn multi_device(
 mod tests {
     use super::*;
 
+    fn run_file() -> RunFile {
+        RunFile::parse("[[dataset]]\nkind = \"ours\"\npath = \"x\"\n").expect("minimal run file")
+    }
+
     #[test]
-    fn run_files_take_defaults_and_reject_typos() {
-        let run: RunFile = toml::from_str("[[dataset]]\nkind = \"youtube\"\npath = \"/data/yt\"\n")
-            .expect("minimal run file");
-        assert_eq!(run.trainer, TrainerConfig::default());
-        assert_eq!(
-            (
-                run.every,
-                run.validation_batches,
-                run.grounding_frames,
-                run.out_dir
-            ),
-            (100, 4, 64, PathBuf::from("runs/lelan"))
-        );
-        assert_eq!(run.trainer.batch_size, 256);
-        // The official loader's 10 m target limit unless the run file says otherwise.
-        assert_eq!(run.max_target_distance_m, 10.0);
-        let near: RunFile = toml::from_str(
-            "max_target_distance_m = 4.0\n[[dataset]]\nkind = \"ours\"\npath = \"x\"\n",
-        )
-        .expect("run file with a target limit");
-        assert_eq!(near.max_target_distance_m, 4.0);
-        assert!(
-            (run.trainer.learning_rate - 1e-4).abs() < 1e-20
-                && (run.trainer.weight_decay - 0.01).abs() < 1e-20
-        );
-        let typo = toml::from_str::<RunFile>(
-            "[trainer]\nbatchsize = 8\n[[dataset]]\nkind = \"youtube\"\npath = \"x\"\n",
-        );
-        assert!(
-            typo.expect_err("unknown field")
-                .to_string()
-                .contains("batchsize")
-        );
+    fn train_takes_the_backend_it_is_given_or_refuses_one_it_lacks() {
+        // flex keeps the host FiLM path.
+        let mut run = run_file();
+        assert!(run.trainer.host_film);
+        training_device("flex", &mut run).expect("flex is in every build");
+        assert!(run.trainer.host_film);
+        // A backend this build lacks is refused by name, not replaced by flex.
+        if !crate::backend::available().contains(&"wgpu") {
+            let err = training_device("wgpu", &mut run_file()).expect_err("no wgpu in this build");
+            assert!(
+                err.to_string()
+                    .contains("backend `wgpu` is not in this build"),
+                "{err}"
+            );
+        }
+        let err = training_device("cuda9", &mut run_file()).expect_err("no such backend");
+        assert!(err.to_string().contains("`cuda9`"), "{err}");
     }
 }

@@ -9,6 +9,7 @@ mod adamw;
 mod checkpoint;
 mod grounding;
 mod multi_device;
+pub mod run_file;
 mod schedule;
 mod trainer;
 
@@ -18,6 +19,7 @@ pub use grounding::{
     GroundingConfig, GroundingFrame, GroundingStats, grounding_frames, grounding_score,
 };
 pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device};
+pub use run_file::{DatasetEntry, RunFile, RunFileError, SplitFrames};
 pub use schedule::learning_rate;
 pub use trainer::{
     StepStats, TrainModel, Trainer, TrainerConfig, ValidationStats, gradients_params,
