@@ -469,3 +469,108 @@ fn coco_rle_files_become_masks() {
         "{err}"
     );
 }
+
+#[test]
+fn a_label_job_over_a_walk_labels_as_the_stages_do_and_resumes_with_nothing_twice() {
+    use lelan_data::label::job::{
+        JobError, LabelInput, LabelJob, StageChoice, build_stages, walk_items,
+    };
+    let dir = scratch_dir("label_job");
+    let w = walk(&dir.join("w7"), 7, false, 6);
+    // The frames by hand, with the walk's own stages: what the job must write.
+    let (_, by_hand) = label_walk(&w, Degradation::default());
+    let inputs = vec![LabelInput {
+        camera: w.record.camera.clone(),
+        walk: Some(w.clone()),
+    }];
+    let mut items = walk_items(&w, 0);
+    assert_eq!(items.len(), 6);
+    assert_eq!(
+        (
+            items[4].sequence.as_str(),
+            items[4].index,
+            items[4].stem.as_str()
+        ),
+        ("w7", 4, "000004")
+    );
+    let config = LabelConfig::default();
+    let stages = || vec![build_stages(&StageChoice::default(), &inputs[0]).expect("walk stages")];
+    let out = dir.join("out");
+    // A corrupt frame 2: skipped and named, the others written.
+    let bad = dir.join("bad.png");
+    std::fs::write(&bad, b"not a png").expect("bad frame");
+    let good = items[2].image.clone();
+    items[2].image = bad.clone();
+    let job = LabelJob {
+        inputs: &inputs,
+        items: &items,
+        config: &config,
+        teachers: None,
+        strict: false,
+        quality: true,
+    };
+    let mut writer = ShardWriter::open(&out, Shard::ALL, ImageFormat::Png).expect("open");
+    let mut positions = Vec::new();
+    let report = job
+        .run(&mut stages(), &mut writer, Shard::ALL, |p| {
+            positions.push(p.position)
+        })
+        .expect("labels");
+    assert_eq!(report.labeled, 5);
+    assert_eq!(positions, [1, 2, 4, 5, 6]);
+    assert_eq!(report.skipped.len(), 1);
+    assert!(
+        report.skipped[0].contains("bad.png"),
+        "{:?}",
+        report.skipped
+    );
+    assert_eq!(report.quality.frames, 5);
+    let kept: usize = by_hand
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i != 2)
+        .map(|(_, p)| p.len())
+        .sum();
+    assert_eq!(report.objects, kept);
+    // Under strict the same frame stops the run, naming it.
+    let strict = LabelJob {
+        strict: true,
+        ..job
+    };
+    let mut other =
+        ShardWriter::open(&dir.join("strict"), Shard::ALL, ImageFormat::Png).expect("open");
+    match strict.run(&mut stages(), &mut other, Shard::ALL, |_| {}) {
+        Err(JobError::Image { path, .. }) => assert_eq!(path, bad),
+        other => panic!("expected the bad frame's error, got {other:?}"),
+    }
+    // The frame mended, a second run writes it alone; a third writes nothing.
+    items[2].image = good;
+    let job = LabelJob {
+        inputs: &inputs,
+        items: &items,
+        config: &config,
+        teachers: None,
+        strict: false,
+        quality: false,
+    };
+    drop(writer);
+    let mut writer = ShardWriter::open(&out, Shard::ALL, ImageFormat::Png).expect("reopen");
+    let again = job
+        .run(&mut stages(), &mut writer, Shard::ALL, |_| {})
+        .expect("labels");
+    assert_eq!((again.labeled, again.objects), (1, by_hand[2].len()));
+    let none = job
+        .run(&mut stages(), &mut writer, Shard::ALL, |_| {})
+        .expect("labels");
+    assert_eq!(none.labeled, 0);
+    drop(writer);
+    // What was written is what the stages give, frame by frame.
+    let report = read_dataset(&out, true, true).expect("dataset");
+    let mut records = report.records.clone();
+    records.sort_by_key(|r| r.index);
+    assert_eq!(records.len(), 6);
+    for (r, poses) in records.iter().zip(&by_hand) {
+        let written: Vec<[f64; 3]> = r.objects.iter().map(|o| o.pose_median).collect();
+        assert_eq!(&written, poses, "frame {}", r.index);
+    }
+}

@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
@@ -11,14 +11,14 @@ use indicatif::{ProgressBar, ProgressStyle};
 use lelan_data::camera::CameraSpec;
 use lelan_data::format::ours::{ImageFormat, Shard, ShardWriter, read_dataset};
 use lelan_data::format::walk::Walk;
-use lelan_data::label::chat::ChatEndpoint;
-use lelan_data::label::degrade::{Degradation, DegradedSegments, NoisyDepth, WrongAttributes};
-use lelan_data::label::depth::{DepthFiles, DepthFormat, DepthSource, read_png_millimetres};
-use lelan_data::label::describe::{AttributeDescriber, ChatDescriber, Describer};
-use lelan_data::label::instruct::{COLOUR_WORDS, ChatInstructor, Instructor, TemplateInstructor};
-use lelan_data::label::quality::Quality;
-use lelan_data::label::segment::{CocoRleFiles, InstanceMasks, Segmenter, read_png16};
-use lelan_data::label::{FrameInput, LabelConfig, LabelError, Stages, label_frame};
+use lelan_data::label::LabelConfig;
+use lelan_data::label::degrade::Degradation;
+use lelan_data::label::depth::DepthFormat;
+use lelan_data::label::instruct::COLOUR_WORDS;
+use lelan_data::label::job::{
+    DescribeChoice, InstructChoice, LabelInput, LabelJob, StageChoice, build_stages, folder_items,
+    label_walks_quality, walk_items,
+};
 
 /// Which implementation each stage uses, and the degradations (walk defaults: the walk's own
 /// masks, depth and attributes, the offline templates, nothing degraded).
@@ -115,166 +115,46 @@ pub struct LabelArgs {
     pub strict: bool,
 }
 
-/// One frame to label and where its side files are.
-struct Item {
-    sequence: String,
-    index: usize,
-    stem: String,
-    image: PathBuf,
-    source: usize,
-}
-
-/// One input (a walk or a folder) with its camera and stage configuration.
-struct Input {
-    camera: CameraSpec,
-    walk: Option<Walk>,
-}
-
-fn degradation(a: &StageArgs) -> Degradation {
-    Degradation {
-        depth_noise: a.depth_noise,
-        depth_scale: a.depth_scale,
-        erode_px: a.erode_px,
-        merge_probability: a.merge,
-        wrong_attribute_probability: a.wrong_attributes,
-        seed: 0,
-    }
-}
-
-fn stages(a: &StageArgs, input: &Input) -> anyhow::Result<Stages> {
-    let d = degradation(a);
-    let kind = input.camera.depth_kind()?;
-    let segment: Box<dyn Segmenter> = match (&a.segments, &input.walk) {
-        (Some(dir), _) => Box::new(DegradedSegments::new(
-            CocoRleFiles { dir: dir.clone() },
-            d.clone(),
-        )),
-        (None, Some(w)) => Box::new(DegradedSegments::new(
-            InstanceMasks {
-                dir: w.root.join("truth/instance"),
-                min_pixels: 1,
-            },
-            d.clone(),
-        )),
-        (None, None) => bail!("--frames needs --segments (a folder of COCO RLE JSON per frame)"),
-    };
-    let depth: Box<dyn DepthSource> = match (&a.depth, &input.walk) {
-        (Some(dir), _) => {
-            let format = match a.depth_format.as_str() {
-                "png-mm" => DepthFormat::PngMillimetres,
-                "npy" => DepthFormat::NpyMetres,
-                other => bail!("unknown --depth-format {other:?}; png-mm or npy"),
-            };
-            Box::new(NoisyDepth::new(
-                DepthFiles {
-                    dir: dir.clone(),
-                    format,
-                    kind,
+impl StageArgs {
+    /// The stages these arguments choose.
+    fn choice(&self) -> anyhow::Result<StageChoice> {
+        let depth = match &self.depth {
+            None => None,
+            Some(dir) => Some((
+                dir.clone(),
+                match self.depth_format.as_str() {
+                    "png-mm" => DepthFormat::PngMillimetres,
+                    "npy" => DepthFormat::NpyMetres,
+                    other => bail!("unknown --depth-format {other:?}; png-mm or npy"),
                 },
-                d.clone(),
-            ))
-        }
-        (None, Some(w)) => Box::new(NoisyDepth::new(
-            DepthFiles {
-                dir: w.root.join("truth/depth"),
-                format: DepthFormat::PngMillimetres,
-                kind,
+            )),
+        };
+        let describe = match self.describe.as_deref() {
+            None => None,
+            Some("attributes") => Some(DescribeChoice::Attributes),
+            Some("vlm") => Some(DescribeChoice::Vlm),
+            Some(other) => bail!("unknown --describe {other:?}; attributes or vlm"),
+        };
+        let instruct = match self.instruct.as_str() {
+            "templates" => InstructChoice::Templates,
+            "llm" => InstructChoice::Llm,
+            other => bail!("unknown --instruct {other:?}; templates or llm"),
+        };
+        Ok(StageChoice {
+            segments: self.segments.clone(),
+            depth,
+            describe,
+            instruct,
+            degradation: Degradation {
+                depth_noise: self.depth_noise,
+                depth_scale: self.depth_scale,
+                erode_px: self.erode_px,
+                merge_probability: self.merge,
+                wrong_attribute_probability: self.wrong_attributes,
+                seed: 0,
             },
-            d.clone(),
-        )),
-        (None, None) => bail!("--frames needs --depth (a folder of depth images per frame)"),
-    };
-    let describe_kind = a.describe.clone().unwrap_or_else(|| {
-        if input.walk.is_some() {
-            "attributes".into()
-        } else {
-            "vlm".into()
-        }
-    });
-    let describe: Box<dyn Describer> = match describe_kind.as_str() {
-        "attributes" => {
-            let truth = input
-                .walk
-                .as_ref()
-                .map(|w| w.truth())
-                .transpose()?
-                .flatten()
-                .context("--describe attributes needs a walk with truth/objects.json")?;
-            Box::new(WrongAttributes::new(
-                AttributeDescriber::new(&truth.objects),
-                d.clone(),
-            ))
-        }
-        "vlm" => Box::new(WrongAttributes::new(
-            ChatDescriber {
-                endpoint: ChatEndpoint::from_env("VLM")?,
-            },
-            d.clone(),
-        )),
-        other => bail!("unknown --describe {other:?}; attributes or vlm"),
-    };
-    let instruct: Box<dyn Instructor> = match a.instruct.as_str() {
-        "templates" => Box::new(TemplateInstructor),
-        "llm" => Box::new(ChatInstructor {
-            endpoint: ChatEndpoint::from_env("LLM")?,
-            count: 6,
-        }),
-        other => bail!("unknown --instruct {other:?}; templates or llm"),
-    };
-    Ok(Stages {
-        segment,
-        describe,
-        instruct,
-        depth,
-    })
-}
-
-fn is_image(p: &Path) -> bool {
-    matches!(
-        p.extension()
-            .and_then(|e| e.to_str())
-            .map(str::to_lowercase)
-            .as_deref(),
-        Some("png" | "jpg" | "jpeg")
-    )
-}
-
-fn folder_items(root: &Path, source: usize) -> anyhow::Result<Vec<Item>> {
-    let mut items = Vec::new();
-    let mut dirs = vec![root.to_path_buf()];
-    while let Some(dir) = dirs.pop() {
-        let mut entries: Vec<PathBuf> = std::fs::read_dir(&dir)
-            .with_context(|| format!("reading {}", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .collect();
-        entries.sort();
-        let sequence = dir
-            .strip_prefix(root)
-            .unwrap_or(&dir)
-            .to_string_lossy()
-            .to_string();
-        let mut k = 0;
-        for p in &entries {
-            if p.is_dir() {
-                dirs.push(p.clone());
-            } else if is_image(p) {
-                let stem = p
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().to_string())
-                    .unwrap_or_default();
-                items.push(Item {
-                    sequence: sequence.clone(),
-                    index: stem.parse().unwrap_or(k),
-                    stem,
-                    image: p.clone(),
-                    source,
-                });
-                k += 1;
-            }
-        }
+        })
     }
-    items.sort_by(|a, b| (&a.sequence, a.index).cmp(&(&b.sequence, b.index)));
-    Ok(items)
 }
 
 /// Runs `lelan label`.
@@ -287,24 +167,13 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
         .with_context(|| format!("parsing {}", p.display()))?,
         None => LabelConfig::default(),
     };
+    let choice = a.stages.choice()?;
     let mut inputs = Vec::new();
     let mut items = Vec::new();
     for root in &a.walk {
         let walk = Walk::open(root)?;
-        let sequence = root
-            .file_name()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_default();
-        for (i, path) in walk.frames.iter().enumerate() {
-            items.push(Item {
-                sequence: sequence.clone(),
-                index: i,
-                stem: format!("{i:06}"),
-                image: path.clone(),
-                source: inputs.len(),
-            });
-        }
-        inputs.push(Input {
+        items.extend(walk_items(&walk, inputs.len()));
+        inputs.push(LabelInput {
             camera: walk.record.camera.clone(),
             walk: Some(walk),
         });
@@ -321,7 +190,7 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
         .with_context(|| format!("parsing {}", path.display()))?;
         camera.camera_model()?;
         items.extend(folder_items(root, inputs.len())?);
-        inputs.push(Input { camera, walk: None });
+        inputs.push(LabelInput { camera, walk: None });
     }
     if items.is_empty() {
         bail!("nothing to label: give --walk DIR or --frames DIR --camera FILE");
@@ -338,12 +207,15 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
             writer.truncated_bytes
         );
     }
-    let mine: Vec<&Item> = items
-        .iter()
-        .enumerate()
-        .filter(|(k, _)| shard.contains(*k))
-        .map(|(_, i)| i)
-        .collect();
+    let job = LabelJob {
+        inputs: &inputs,
+        items: &items,
+        config: &config,
+        teachers: a.teachers.as_deref(),
+        strict: a.strict,
+        quality: a.quality,
+    };
+    let mine = job.shard_items(shard);
     let already = mine
         .iter()
         .filter(|i| writer.is_done(&i.sequence, i.index))
@@ -355,14 +227,10 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
         shard.count,
         a.out.display()
     );
-    let mut stage_sets: Vec<Stages> = inputs
+    let mut stage_sets = inputs
         .iter()
-        .map(|i| stages(&a.stages, i))
-        .collect::<anyhow::Result<_>>()?;
-    let truths: Vec<_> = inputs
-        .iter()
-        .map(|i| i.walk.as_ref().and_then(|w| w.truth().ok().flatten()))
-        .collect();
+        .map(|i| build_stages(&choice, i))
+        .collect::<Result<Vec<_>, _>>()?;
     let bar = if std::io::stderr().is_terminal() {
         ProgressBar::new(mine.len() as u64)
     } else {
@@ -373,126 +241,40 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_position(already as u64);
-    let (t, mut labeled, mut objects, mut dropped) = (
-        Instant::now(),
-        0usize,
-        0usize,
-        BTreeMap::<&str, usize>::new(),
-    );
-    let mut quality = Quality::default();
-    let mut skipped: Vec<String> = Vec::new();
-    for (n, item) in mine.iter().enumerate() {
-        if writer.is_done(&item.sequence, item.index) {
-            continue;
-        }
-        let image = match image::open(&item.image) {
-            Ok(i) => i.to_rgb8(),
-            Err(e) if !a.strict => {
-                skipped.push(format!("{}: {e}", item.image.display()));
-                continue;
-            }
-            Err(e) => return Err(e).with_context(|| format!("reading {}", item.image.display())),
-        };
-        let input = &inputs[item.source];
-        let frame = FrameInput {
-            sequence: &item.sequence,
-            index: item.index,
-            stem: &item.stem,
-            image: &image,
-            camera: &input.camera,
-        };
-        let labels = match label_frame(&frame, &mut stage_sets[item.source], &config) {
-            Ok(l) => l,
-            // A missing or corrupt side file (mask, depth) skips the frame; a broken endpoint
-            // or configuration stops the run, since every later frame would fail the same way.
-            Err(e @ (LabelError::Bad { .. } | LabelError::Io { .. })) if !a.strict => {
-                skipped.push(format!("{}: {e}", item.image.display()));
-                continue;
-            }
-            Err(e) => return Err(e).with_context(|| format!("labeling {}", item.image.display())),
-        };
-        let mut labels = labels;
-        if let Some(dir) = &a.teachers {
-            let path = dir.join(format!("{}.json", item.stem));
-            if path.exists() {
-                let text = std::fs::read_to_string(&path)
-                    .with_context(|| format!("reading {}", path.display()))?;
-                let imported: Vec<lelan_data::label::teacher::ImportedTeacher> =
-                    serde_json::from_str(&text)
-                        .with_context(|| format!("parsing {}", path.display()))?;
-                if lelan_data::label::teacher::import(&mut labels.objects, &imported) > 0 {
-                    labels.sources.teacher = format!("imported:{}", dir.display());
-                }
-            }
-        }
-        objects += labels.objects.len();
-        for d in &labels.dropped {
-            *dropped.entry(d).or_default() += 1;
-        }
-        if let (true, Some(truth), Some(walk)) = (a.quality, &truths[item.source], &input.walk) {
-            score_against_truth(&mut quality, walk, truth, item.index, &labels, &config)?;
-        }
-        writer.append(
-            &image,
-            &item.sequence,
-            item.index,
-            &input.camera,
-            labels.objects,
-            labels.sources,
-        )?;
-        labeled += 1;
+    let t = Instant::now();
+    let report = job.run(&mut stage_sets, &mut writer, shard, |p| {
         bar.inc(1);
-        if bar.is_hidden() && ((n + 1) % 100 == 0 || n + 1 == mine.len()) {
+        if bar.is_hidden() && (p.position % 100 == 0 || p.position == p.total) {
             eprintln!(
-                "  {}/{} frames, {objects} objects, {:.1} frames/s",
-                n + 1,
-                mine.len(),
-                labeled as f64 / t.elapsed().as_secs_f64()
+                "  {}/{} frames, {} objects, {:.1} frames/s",
+                p.position,
+                p.total,
+                p.objects,
+                p.labeled as f64 / t.elapsed().as_secs_f64()
             );
         }
-    }
+    });
     bar.finish_and_clear();
+    let report = report?;
     println!(
-        "labeled {labeled} frames ({objects} objects; dropped {dropped:?}) in {:.1} s; shard has {} frames",
+        "labeled {} frames ({} objects; dropped {:?}) in {:.1} s; shard has {} frames",
+        report.labeled,
+        report.objects,
+        report.dropped,
         t.elapsed().as_secs_f64(),
         writer.len()
     );
-    if !skipped.is_empty() {
+    if !report.skipped.is_empty() {
         println!(
             "skipped {} frames that could not be read or labeled (--strict stops at the first):",
-            skipped.len()
+            report.skipped.len()
         );
-        for s in skipped.iter().take(20) {
+        for s in report.skipped.iter().take(20) {
             println!("  {s}");
         }
     }
     if a.quality {
-        println!("quality: {}", quality.summary());
-    }
-    Ok(())
-}
-
-/// Adds frame `index`'s labels to `quality`, scored against the walk's true depth and masks.
-fn score_against_truth(
-    quality: &mut Quality,
-    walk: &Walk,
-    truth: &lelan_data::format::walk::WalkTruth,
-    index: usize,
-    labels: &lelan_data::label::FrameLabels,
-    config: &LabelConfig,
-) -> anyhow::Result<()> {
-    if let Some(ft) = truth.poses.iter().find(|p| p.index == index) {
-        let (_, _, depth) = read_png_millimetres(&walk.truth_depth(index))?;
-        let (_, _, inst) = read_png16(&walk.truth_instance(index))?;
-        quality.add(
-            labels,
-            ft,
-            &truth.objects,
-            &walk.record.camera,
-            &depth,
-            &inst,
-            config.min_pixels,
-        );
+        println!("quality: {}", report.quality.summary());
     }
     Ok(())
 }
@@ -588,7 +370,8 @@ pub fn quality_bench() -> anyhow::Result<()> {
         erode_px: 2,
         merge_probability: 0.2,
         wrong_attribute_probability: 0.2,
-        seed: 1,
+        // `lelan label`'s seed: the table's figures are those of what `lelan label` does.
+        seed: 0,
     };
     println!(
         "label quality on simulator walks (4 walks × 40 frames per camera, 224×224, training worlds)"
@@ -636,46 +419,4 @@ pub fn quality_bench() -> anyhow::Result<()> {
     }
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
-}
-
-/// Labels walks in memory (nothing written) and scores the labels against their truth.
-pub fn label_walks_quality(
-    walks: &[PathBuf],
-    degradation: &Degradation,
-) -> anyhow::Result<Quality> {
-    let config = LabelConfig::default();
-    let mut quality = Quality::default();
-    for root in walks {
-        let walk = Walk::open(root)?;
-        let truth = walk.truth()?.context("walk without truth/")?;
-        let input = Input {
-            camera: walk.record.camera.clone(),
-            walk: Some(walk.clone()),
-        };
-        let args = StageArgs {
-            depth_noise: degradation.depth_noise,
-            depth_scale: degradation.depth_scale,
-            erode_px: degradation.erode_px,
-            merge: degradation.merge_probability,
-            wrong_attributes: degradation.wrong_attribute_probability,
-            ..StageArgs::default()
-        };
-        let mut stages = stages(&args, &input)?;
-        for (i, path) in walk.frames.iter().enumerate() {
-            let image = image::open(path)
-                .with_context(|| format!("reading {}", path.display()))?
-                .to_rgb8();
-            let stem = format!("{i:06}");
-            let frame = FrameInput {
-                sequence: "walk",
-                index: i,
-                stem: &stem,
-                image: &image,
-                camera: &input.camera,
-            };
-            let labels = label_frame(&frame, &mut stages, &config)?;
-            score_against_truth(&mut quality, &walk, &truth, i, &labels, &config)?;
-        }
-    }
-    Ok(quality)
 }

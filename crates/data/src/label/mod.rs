@@ -11,6 +11,7 @@ pub mod degrade;
 pub mod depth;
 pub mod describe;
 pub mod instruct;
+pub mod job;
 pub mod quality;
 pub mod segment;
 pub mod teacher;
