@@ -382,3 +382,38 @@ fn missing_parts_are_errors() {
         })
     ));
 }
+
+#[test]
+fn the_runtime_crate_example_names_a_file_that_loads_and_acts() {
+    // The example in lelan-infer's crate docs, run from the repository root as a user would:
+    // the file it names exists and gives a finite first command for its black frame.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let docs = std::fs::read_to_string(root.join("crates/infer/src/lib.rs")).expect("lib.rs");
+    let named = docs
+        .split("Policy::load(\"")
+        .nth(1)
+        .and_then(|rest| rest.split('"').next())
+        .expect("the example loads a file by name");
+    let policy = Policy::load(&root.join(named), None, &device())
+        .and_then(Policy::prepare_for_cpu)
+        .unwrap_or_else(|e| panic!("the example's {named}: {e}"));
+    let frame = vec![0u8; 640 * 480 * 3];
+    let image = ImageRef::new(&frame, 640, 480, PixelLayout::Bgr8).expect("640×480 BGR");
+    let action = policy
+        .act(
+            &Observation {
+                current: image,
+                history: None,
+            },
+            "go to the red chair",
+        )
+        .expect("acts");
+    assert_eq!(action.v_mps.len(), 24);
+    assert!(
+        action
+            .v_mps
+            .iter()
+            .chain(&action.w_radps)
+            .all(|v| v.is_finite())
+    );
+}

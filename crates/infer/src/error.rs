@@ -78,4 +78,12 @@ pub enum InferError {
         /// Its value.
         value: f64,
     },
+    /// An output of the network could not be read back to the host.
+    #[error("cannot read the network's {output} output back: {reason}")]
+    ReadBack {
+        /// Which output (v, ω, x, z).
+        output: &'static str,
+        /// Why.
+        reason: String,
+    },
 }

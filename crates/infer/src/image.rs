@@ -33,17 +33,24 @@ impl PixelLayout {
     }
 }
 
-/// A borrowed camera frame.
+/// A borrowed camera frame, made by [`ImageRef::new`], which checks the buffer against its
+/// size and layout. Its fields are private, so no frame escapes that check:
+///
+/// ```compile_fail
+/// use lelan_infer::{ImageRef, PixelLayout};
+/// let frame = [0u8; 3];
+/// let image = ImageRef { data: &frame, width: 640, height: 480, layout: PixelLayout::Rgb8 };
+/// ```
 #[derive(Debug, Clone, Copy)]
 pub struct ImageRef<'a> {
     /// Pixel bytes, `height` rows of `width` pixels, no row padding.
-    pub data: &'a [u8],
+    data: &'a [u8],
     /// Width, pixels.
-    pub width: usize,
+    width: usize,
     /// Height, pixels.
-    pub height: usize,
+    height: usize,
     /// Channel order.
-    pub layout: PixelLayout,
+    layout: PixelLayout,
 }
 
 impl<'a> ImageRef<'a> {
@@ -73,6 +80,26 @@ impl<'a> ImageRef<'a> {
             height,
             layout,
         })
+    }
+
+    /// The pixel bytes, `height` rows of `width` pixels, no row padding.
+    pub fn data(&self) -> &'a [u8] {
+        self.data
+    }
+
+    /// Width, pixels.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// Height, pixels.
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// Channel order.
+    pub fn layout(&self) -> PixelLayout {
+        self.layout
     }
 
     /// The frame as RGB8.

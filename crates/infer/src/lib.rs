@@ -9,7 +9,7 @@
 //! # fn main() -> Result<(), lelan_infer::InferError> {
 //! let device = Device::flex();
 //! // On a CPU device, the prepared FiLM/EfficientNet path (same outputs, 1.5–1.9× faster).
-//! let policy = Policy::load("weights/default.safetensors".as_ref(), None, &device)?
+//! let policy = Policy::load("weights/tiny.safetensors".as_ref(), None, &device)?
 //!     .prepare_for_cpu()?;
 //! let mut controller = Controller::new(ControllerConfig::default());
 //! let frame = vec![0u8; 640 * 480 * 3]; // from the camera, BGR as OpenCV gives it

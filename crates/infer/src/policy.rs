@@ -9,9 +9,7 @@ use lelan_model::text::{
     ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
 };
 use lelan_model::vision::PrepareOptions;
-use lelan_model::weights::{
-    Naming, apply, is_pth, native_config, native_text, read_file, read_pth,
-};
+use lelan_model::weights::{load_any, native_text};
 use lelan_model::{LelanConfig, LelanPolicy, PolicyInput, PreparedEncoders};
 
 use crate::controller::Prediction;
@@ -96,59 +94,37 @@ impl Policy {
                 device.clone(),
             ))
         };
-        if !is_pth(path) {
-            let file = read_file(path)?;
-            if let Some(config) = native_config(&file, path)? {
-                let (network, _) = apply(&config, &file.tensors, Naming::Native, path, device)?;
-                let text = match (clip, native_text(&file, path, device)?) {
-                    (None, Some((_, tower))) => {
-                        PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone())
-                    }
-                    _ => text_from_clip()?,
-                };
-                return Self::from_parts(config, network, text, device);
+        let loaded = load_any(path, None, device)?;
+        let text = if loaded.native {
+            match (clip, native_text(&loaded.file, path, device)?) {
+                (None, Some((_, tower))) => {
+                    PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone())
+                }
+                _ => text_from_clip()?,
             }
-            return Self::from_official(path, &file.tensors, clip, device);
-        }
-        let tensors = read_pth(path)?;
-        Self::from_official(path, &tensors, clip, device)
-    }
-
-    fn from_official(
-        path: &Path,
-        tensors: &std::collections::BTreeMap<String, lelan_model::weights::HostTensor>,
-        clip: Option<&Path>,
-        device: &Device,
-    ) -> Result<Self, InferError> {
-        let config = if tensors
-            .keys()
-            .any(|k| k.starts_with("vision_encoder.obs_encoder."))
-        {
-            LelanConfig::official_col()
         } else {
-            LelanConfig::official()
+            let tower = match clip {
+                Some(clip) => load_clip(&ClipTextConfig::vit_b32(), clip, device)?.0,
+                None if loaded
+                    .file
+                    .tensors
+                    .contains_key("text_encoder.token_embedding.weight") =>
+                {
+                    let naming = ClipNaming::OpenAi {
+                        prefix: "text_encoder.".into(),
+                    };
+                    let tensors = &loaded.file.tensors;
+                    apply_clip(&ClipTextConfig::vit_b32(), tensors, &naming, path, device)?.0
+                }
+                None => {
+                    return Err(InferError::NoTextEncoder {
+                        path: path.to_owned(),
+                    });
+                }
+            };
+            PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone())
         };
-        let (network, _) = apply(&config, tensors, Naming::Official, path, device)?;
-        let text = match clip {
-            Some(clip) => load_clip(&ClipTextConfig::vit_b32(), clip, device)?.0,
-            None if tensors.contains_key("text_encoder.token_embedding.weight") => {
-                let naming = ClipNaming::OpenAi {
-                    prefix: "text_encoder.".into(),
-                };
-                apply_clip(&ClipTextConfig::vit_b32(), tensors, &naming, path, device)?.0
-            }
-            None => {
-                return Err(InferError::NoTextEncoder {
-                    path: path.to_owned(),
-                });
-            }
-        };
-        Self::from_parts(
-            config,
-            network,
-            PromptEncoder::new(ClipTokenizer::openai(), text, device.clone()),
-            device,
-        )
+        Self::from_parts(loaded.config, loaded.policy, text, device)
     }
 
     /// A policy from parts already built (e.g. just trained).
@@ -291,12 +267,11 @@ impl Policy {
                 self.network.forward_from_tokens(film, Some(tokens))
             }
         };
-        let host = |t: Tensor<2>| t.into_data().try_into_vec_as::<f32>().unwrap_or_default();
         Ok(Action {
-            v_mps: host(out.v_mps),
-            w_radps: host(out.w_radps),
-            x_m: host(out.trajectory.x_m),
-            z_m: host(out.trajectory.z_m),
+            v_mps: read_back("v", out.v_mps)?,
+            w_radps: read_back("ω", out.w_radps)?,
+            x_m: read_back("x", out.trajectory.x_m)?,
+            z_m: read_back("z", out.trajectory.z_m)?,
             dropped_tokens: encoded.dropped_tokens,
         })
     }
@@ -349,4 +324,23 @@ impl Policy {
             &self.device,
         )
     }
+}
+
+/// The values of one output of the network on the host, or an error naming it: never an empty
+/// vector that would read as a NaN command further on.
+fn read_back(output: &'static str, t: Tensor<2>) -> Result<Vec<f32>, InferError> {
+    let values = t
+        .into_data()
+        .try_into_vec_as::<f32>()
+        .map_err(|e| InferError::ReadBack {
+            output,
+            reason: format!("{e:?}"),
+        })?;
+    if values.is_empty() {
+        return Err(InferError::ReadBack {
+            output,
+            reason: "the network gave no values".into(),
+        });
+    }
+    Ok(values)
 }

@@ -522,6 +522,22 @@ pub fn load_native(
     Ok((config, policy))
 }
 
+/// A weight file loaded by [`load_any`]: the network, and the file it came from (for the
+/// text tower a native bundle or an official checkpoint also holds).
+#[derive(Debug)]
+pub struct LoadedWeights {
+    /// The network's config: the file's own (native), or the official one chosen.
+    pub config: LelanConfig,
+    /// The network.
+    pub policy: LelanPolicy,
+    /// What was loaded and ignored.
+    pub report: LoadReport,
+    /// The file's tensors and metadata (no metadata for `.pth`).
+    pub file: TensorFile,
+    /// Whether the file is a native one (our names, config in its metadata).
+    pub native: bool,
+}
+
 /// Loads any weight file: native files bring their config; official files (`.pth` or
 /// safetensors with PyTorch names) use `official_config`, or `official()` / `official_col()`
 /// chosen by whether the file has a history encoder.
@@ -529,20 +545,30 @@ pub fn load_any(
     path: &Path,
     official_config: Option<&LelanConfig>,
     device: &Device,
-) -> Result<(LelanConfig, LelanPolicy, LoadReport), WeightError> {
-    let tensors = if is_pth(path) {
-        read_pth(path)?
+) -> Result<LoadedWeights, WeightError> {
+    let file = if is_pth(path) {
+        TensorFile {
+            tensors: read_pth(path)?,
+            metadata: BTreeMap::new(),
+        }
     } else {
         let file = read_file(path)?;
         if let Some(config) = native_config(&file, path)? {
             let (policy, report) = apply(&config, &file.tensors, Naming::Native, path, device)?;
-            return Ok((config, policy, report));
+            return Ok(LoadedWeights {
+                config,
+                policy,
+                report,
+                file,
+                native: true,
+            });
         }
-        file.tensors
+        file
     };
     let config = match official_config {
         Some(c) => c.clone(),
-        None if tensors
+        None if file
+            .tensors
             .keys()
             .any(|k| k.starts_with("vision_encoder.obs_encoder.")) =>
         {
@@ -550,8 +576,14 @@ pub fn load_any(
         }
         None => LelanConfig::official(),
     };
-    let (policy, report) = apply(&config, &tensors, Naming::Official, path, device)?;
-    Ok((config, policy, report))
+    let (policy, report) = apply(&config, &file.tensors, Naming::Official, path, device)?;
+    Ok(LoadedWeights {
+        config,
+        policy,
+        report,
+        file,
+        native: false,
+    })
 }
 
 /// Converts a `.pth` checkpoint to safetensors with the same names, every tensor contiguous
