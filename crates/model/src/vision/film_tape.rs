@@ -3,7 +3,7 @@
 //! burn 0.22's autodiff runs a convolution's backward as flex's conv and transposed conv,
 //! which re-lay out the weight, run one small product per sample and scatter the result: for
 //! `official()` at batch 16 its convolutions took 3.3 s of a 4.9-s step, 40 GFLOP/s where the
-//! gemm underneath reaches 200 (`lelan bench --train`; README "Speed"). Here the network's
+//! gemm underneath reaches 200 (`lelan bench --train`; docs/speed.md). Here the network's
 //! forward keeps, channels last on the host (`[batch·h·w, C]`), what its backward needs, and
 //! every convolution is three products over the whole batch through burn's matmul (the
 //! residual 3×3 convolutions' two gradients excepted, below):
@@ -22,7 +22,7 @@
 //! multiply-adds than the two row-matrix products, and no row matrix held from the forward
 //! to the backward. For `official()` at batch 16 that is 8 × 58 MB less kept; on a Zen 4
 //! EPYC, in four pairs of old and new binary run in turn, the step went 1826 → 1710,
-//! 1820 → 1588, 1870 → 1685 and 1793 → 1629 ms (1.07–1.15×; README "Speed"). The forward
+//! 1820 → 1588, 1870 → 1685 and 1793 → 1629 ms (1.07–1.15×; docs/speed.md). The forward
 //! keeps its row-matrix product, so the parity fixtures see the same forward as before.
 //!
 //! Bias, ReLU, GroupNorm, the FiLM scale and shift and the residual add run as host loops,
@@ -223,6 +223,8 @@ pub struct FilmTape {
     /// The last map's `[h, w, c]`.
     out: [usize; 3],
     film_dims: [usize; 4],
+    /// Floats per product output of a strided convolution's input gradient.
+    chunk_floats: usize,
 }
 
 /// The FiLM network's gradients from [`FilmTape::backward`].
@@ -283,9 +285,9 @@ fn matrix(data: impl Into<Buf>, rows: usize, cols: usize, device: &Device) -> Te
     Tensor::from_data(TensorData::from_bytes(bytes, [rows, cols], dtype), device)
 }
 
-/// Floats per product output of a strided convolution's input gradient (16 MB; 16 KB in
-/// tests, so they run several chunks).
-const CHUNK_FLOATS: usize = if cfg!(test) { 1 << 12 } else { 1 << 22 };
+/// Floats per product output of a strided convolution's input gradient, by default (16 MB;
+/// [`FilmTape::with_chunk_floats`]).
+pub const CHUNK_FLOATS: usize = 1 << 22;
 
 /// Row matrices kept between training steps, by geometry `(c, h, w, k, s, p, q, batch)`: every
 /// step builds the same ones, so their pages are faulted in once and their padding zeros
@@ -357,7 +359,8 @@ fn conv_forward(
 }
 
 /// The weight and bias gradients of `conv` from `d_y` `[n, c_out]` (into `grads`), and the
-/// input gradient `[batch·h·w, c_in]` when `input_grad`. A tape without its row matrix (3×3
+/// input gradient `[batch·h·w, c_in]` when `input_grad` is `Some(chunk_floats)`, in chunks of
+/// samples whose product output holds at most that many floats. A tape without its row matrix (3×3
 /// stride 1, [`conv_forward`] with `keeps_input`) takes its forward's `input` and runs both
 /// by F(2×2, 3×3) ([`winograd::conv3x3_backward`]): 2.25× fewer multiply-adds than the two
 /// row-matrix products. Otherwise `d_rows = d_y · W`, folded back by [`row2im_into`]. (Before
@@ -369,7 +372,7 @@ fn conv_backward(
     tape: ConvTape,
     input: Option<&[f32]>,
     d_y: Buf,
-    input_grad: bool,
+    input_grad: Option<usize>,
     grads: &mut FilmGradients,
     device: &Device,
 ) -> Result<Option<Buf>, String> {
@@ -386,7 +389,7 @@ fn conv_backward(
             winograd::conv3x3_backward(&weight, x, dims, g.c_out, g.p[0], &d_y, &ROWS, device);
         let d_w = TensorData::new(d_w, [g.c_out, g.c_in, 3, 3]);
         grads.weight(&conv.weight, Tensor::<4>::from_data(d_w, device));
-        return Ok(input_grad.then(|| d_x.into()));
+        return Ok(input_grad.map(|_| d_x.into()));
     };
     let d_y = matrix(d_y, n, g.c_out, device);
     // Oriented so the gemm's output is the wider side: for the RGB stem (75 columns against
@@ -398,9 +401,9 @@ fn conv_backward(
     };
     recycle(rows, key);
     grads.weight(&conv.weight, d_w.reshape([g.c_out, g.c_in, g.k, g.k]));
-    if !input_grad {
+    let Some(chunk_floats) = input_grad else {
         return Ok(None);
-    }
+    };
     // In chunks of samples, so the product's output (14 MB per 112² sample of the official
     // stem) is a buffer the allocator hands out again for the next chunk, not fresh pages
     // (freshly mapped memory costs ~1.6 ms/MB on the 2-core machines).
@@ -420,7 +423,7 @@ fn conv_backward(
         TapOrder::TapsFirst => weight.permute([0, 2, 3, 1]).reshape([g.c_out, g.width()]),
     };
     let (input, per_sample) = (g.h * g.w * g.c_in, g.ho * g.wo * g.width());
-    let chunk = (CHUNK_FLOATS / per_sample).clamp(1, tape.batch);
+    let chunk = (chunk_floats / per_sample).clamp(1, tape.batch);
     let mut d_x = Buf::zeros(tape.batch * input);
     let positions = g.ho * g.wo;
     for (i, d_x) in d_x.chunks_mut(chunk * input).enumerate() {
@@ -716,7 +719,7 @@ fn block_backward(
     block: &ConvReluNorm,
     tape: BlockTape,
     d_out: Buf,
-    input_grad: bool,
+    input_grad: Option<usize>,
     grads: &mut FilmGradients,
     device: &Device,
 ) -> Result<Option<Buf>, String> {
@@ -850,6 +853,7 @@ fn residual_backward(
     tape: ResidualTape,
     coords: &[Vec<f32>; 2],
     d_out: Buf,
+    chunk_floats: usize,
     grads: &mut FilmGradients,
     device: &Device,
 ) -> Result<([Vec<f32>; 2], Buf), String> {
@@ -927,7 +931,7 @@ fn residual_backward(
         tape.conv2,
         conv2_input,
         d_y2,
-        true,
+        Some(chunk_floats),
         grads,
         device,
     )?
@@ -1069,12 +1073,21 @@ impl FilmNetwork {
                 deep,
                 out: [x.h, x.w, c_out],
                 film_dims,
+                chunk_floats: CHUNK_FLOATS,
             },
         ))
     }
 }
 
 impl FilmTape {
+    /// Runs the input gradients of the strided convolutions in chunks of samples whose
+    /// product output holds at most `floats` values (at least one sample a chunk; default
+    /// [`CHUNK_FLOATS`]). Smaller chunks use less memory; the gradients agree up to how the products round.
+    pub fn with_chunk_floats(mut self, floats: usize) -> Self {
+        self.chunk_floats = floats.max(1);
+        self
+    }
+
     /// The gradients of `net`'s convolutions and GroupNorms and of the FiLM parameters, from
     /// the gradient of the features `[batch, C_deep·h'·w']`. `net` must be the network
     /// [`FilmNetwork::forward_taped`] ran, with the same weights.
@@ -1093,6 +1106,7 @@ impl FilmTape {
             ));
         }
         let device = self.device;
+        let chunks = self.chunk_floats;
         let d_features = host(d_features.inner())?;
         let mut d: Buf = d_features
             .chunks(h * w * c)
@@ -1105,14 +1119,14 @@ impl FilmTape {
             vectors: Vec::new(),
         };
         for (block, tape) in net.deep.iter().zip(self.deep).rev() {
-            d = block_backward(block, tape, d, true, &mut grads, &device)?
+            d = block_backward(block, tape, d, Some(chunks), &mut grads, &device)?
                 .expect("input gradient asked for");
         }
         let [batch, blocks, _, channels] = self.film_dims;
         let mut d_film = vec![0.0f32; batch * blocks * 2 * channels];
         for (i, (block, tape)) in net.residual.iter().zip(self.residual).enumerate().rev() {
             let (parts, d_x) =
-                residual_backward(block, tape, &self.coords, d, &mut grads, &device)?;
+                residual_backward(block, tape, &self.coords, d, chunks, &mut grads, &device)?;
             for (k, part) in parts.iter().enumerate() {
                 for n in 0..batch {
                     d_film[((n * blocks + i) * 2 + k) * channels..][..channels]
@@ -1124,7 +1138,8 @@ impl FilmTape {
         let stages = net.stem.len();
         for (index, (block, tape)) in net.stem.iter().zip(self.stem).enumerate().rev() {
             // The image needs no gradient.
-            match block_backward(block, tape, d, index > 0, &mut grads, &device)? {
+            let wanted = (index > 0).then_some(chunks);
+            match block_backward(block, tape, d, wanted, &mut grads, &device)? {
                 Some(d_x) => d = d_x,
                 None => {
                     debug_assert_eq!(index, 0, "only the first of {stages} stem convs");
@@ -1267,7 +1282,9 @@ mod tests {
         let weights = Tensor::<2>::random(features.dims(), Distribution::Normal(0.0, 1.0), &device);
         let reference = (features * weights.clone()).sum().backward();
         let (image_again, film_again) = (image, film.clone());
+        // Small chunks, so the strided input gradients run several of them.
         let grads = tape
+            .with_chunk_floats(1 << 12)
             .backward(&net, weights.clone().inner())
             .expect("host backward");
         // The generator's gradient through the FiLM parameters' gradient.
@@ -1346,6 +1363,7 @@ mod tests {
             .forward_taped(image_again, film_again)
             .expect("host forward");
         let again = tape
+            .with_chunk_floats(1 << 12)
             .backward(&net, weights.clone().inner())
             .expect("host backward");
         let bits = |t: &Tensor<1>| t.clone().into_data().try_to_vec::<f32>().expect("f32");
