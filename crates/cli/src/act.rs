@@ -38,7 +38,7 @@ pub struct ActArgs {
     pub backend: String,
     /// On a CPU backend, run the FiLM residual convolutions by Winograd F(2×2, 3×3): ~1.08×
     /// faster for `official()`, rounding differently (one parity fixture lands at 1.8e-4
-    /// instead of 9e-5; README "Speed").
+    /// instead of 9e-5; docs/speed.md).
     #[arg(long)]
     pub winograd: bool,
 }
@@ -60,6 +60,18 @@ pub fn project_floor(
         width as f64 / 2.0 + f * x_m / z_m,
         height as f64 / 2.0 + f * camera_height_m / z_m,
     ))
+}
+
+/// The predicted end point in words: how far ahead, and how far to which side (camera frame
+/// in: `x` right, `z` forward, metres).
+pub fn describe_end_point(x_m: f32, z_m: f32) -> String {
+    let ahead = if z_m >= 0.0 { "ahead" } else { "behind" };
+    let side = if x_m >= 0.0 { "right" } else { "left" };
+    format!(
+        "{:.3} m {ahead}, {:.3} m to the {side} (camera frame: x = {x_m:.3}, z = {z_m:.3})",
+        z_m.abs(),
+        x_m.abs()
+    )
 }
 
 /// Runs the command.
@@ -105,7 +117,7 @@ pub fn run(args: ActArgs) -> anyhow::Result<()> {
         );
     }
     let (fx, fz) = action.final_position_m();
-    println!("predicted end point: x = {fx:.3} m (right), z = {fz:.3} m (forward)");
+    println!("predicted end point: {}", describe_end_point(fx, fz));
     let mut picture = current.clone();
     let (w, h) = (picture.width(), picture.height());
     let r = (w.max(h) as f64 / 150.0).max(2.0);
@@ -151,6 +163,19 @@ mod tests {
             project_floor(0.0, -1.0, 200, 150, 90.0, 0.5),
             None,
             "behind the camera"
+        );
+    }
+
+    #[test]
+    fn the_end_point_names_its_side_not_the_axis() {
+        // x is the camera's right: a negative x is to the left.
+        assert_eq!(
+            describe_end_point(-0.925, 2.1),
+            "2.100 m ahead, 0.925 m to the left (camera frame: x = -0.925, z = 2.100)"
+        );
+        assert_eq!(
+            describe_end_point(0.5, -0.25),
+            "0.250 m behind, 0.500 m to the right (camera frame: x = 0.500, z = -0.250)"
         );
     }
 }
