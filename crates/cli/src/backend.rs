@@ -40,7 +40,7 @@ pub fn is_cpu(name: &str) -> bool {
 
 /// Loads a policy file for a backend by name: on a CPU backend with its FiLM network and
 /// history encoder prepared for the host with `options` (same outputs within 1e-5, 1.5–1.9×
-/// faster; README "Speed").
+/// faster; docs/speed.md).
 pub fn load_policy(
     weights: &std::path::Path,
     clip: Option<&std::path::Path>,

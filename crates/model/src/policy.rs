@@ -267,7 +267,7 @@ impl LelanPolicy {
     /// which do not depend on the FiLM network): with `prepared`, on the host, the two run
     /// side by side on rayon's threads, so the FiLM network's products fill the gaps the
     /// history branch's many small passes leave at their joins (`official_col()` 1.10–1.26×
-    /// faster in the same rounds, README "Speed"); without, one after the other. The outputs
+    /// faster in the same rounds, docs/speed.md); without, one after the other. The outputs
     /// are the same bits either way.
     pub fn film_features_beside<R: Send>(
         &self,
@@ -304,7 +304,7 @@ impl LelanPolicy {
     /// autodiff device. The outputs equal [`LelanPolicy::forward`]'s within 1e-5, and
     /// [`TapedForward::backward`] gives the same gradients (tested within 1e-5); a training
     /// step of `official()` at batch 16 runs 2.1–2.5× faster than through the modules' autodiff,
-    /// `tiny()` at batch 32 1.4× (README "Speed"). Errors name a FiLM layer the host path
+    /// `tiny()` at batch 32 1.4× (docs/speed.md). Errors name a FiLM layer the host path
     /// cannot run, a wrong image size or missing history frames.
     pub fn forward_taped(&self, input: PolicyInput) -> Result<TapedForward, String> {
         self.check_input(&input)?;

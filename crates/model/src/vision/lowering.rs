@@ -117,7 +117,7 @@ pub fn conv2d_taps(
 /// Input maps at most this many pixels on a side go through [`conv_as_matmul`]: burn 0.22's
 /// flex conv re-lays the whole weight out on every call, which dominates when the map is small
 /// and the weight large (the FiLM net's 28×28 … 2×2 layers). Measured with
-/// `lelan bench --layers` (README): 1.7 vs 2.0 ms for the residual 3×3 at 28², 3.0–3.8 vs
+/// `lelan bench --layers`, docs/speed.md: 1.7 vs 2.0 ms for the residual 3×3 at 28², 3.0–3.8 vs
 /// 20 ms for the 1024→1024 conv at 4² → 2²; from 56² inputs up stock conv2d wins (2.4 vs 4.1 ms for the stem's
 /// 56² → 28² conv).
 pub const MATMUL_CONV_MAX_SIDE: usize = 28;
@@ -144,7 +144,7 @@ pub fn force_stock_conv(on: bool) {
 }
 
 /// The route [`conv2d_lowered`] takes for `conv` on an input shaped like `x` (measured per
-/// layer with `lelan bench --layers`; README): [`Route::Taps`] below
+/// layer with `lelan bench --layers`; docs/speed.md): [`Route::Taps`] below
 /// [`CONCAT_TAPS_BELOW_CHANNELS`] input channels, [`Route::Unfold`] for inputs at most
 /// [`MATMUL_CONV_MAX_SIDE`] on a side, [`Route::Stock`] otherwise — and always
 /// [`Route::Stock`] when a gradient is wanted (the input or the weight requires one): the

@@ -93,7 +93,7 @@ struct PreparedBlock {
 pub struct PrepareOptions {
     /// The residual blocks' 3×3 stride-1 convolutions by Winograd F(2×2, 3×3)
     /// ([`WinogradConv`]): 2.25× fewer multiply-adds, `official()` about 3 ms faster per
-    /// frame (README "Speed"). Off by default: it rounds differently, and on the `lelan`
+    /// frame (docs/speed.md). Off by default: it rounds differently, and on the `lelan`
     /// parity fixture the FiLM features land 1.8e-4 from the float64 reference, over the
     /// fixtures' 1e-4 (the row-matrix path: 9.0e-5).
     pub winograd: bool,
@@ -355,7 +355,7 @@ impl PreparedConv {
     /// Output positions up to which such a convolution takes [`ThinProduct`] instead of the
     /// general product: at 224×224 `official()`'s last three convs have 49, 16 and 4. In the
     /// whole forward the four deep convs took 7.1–7.4 ms with the general product, 5.1–5.4
-    /// with the last two thin, 4.8–5.3 with the last three (README "Speed").
+    /// with the last two thin, 4.8–5.3 with the last three (docs/speed.md).
     pub const THIN_MAX_ROWS: usize = 64;
 
     /// Prepares `conv`: square kernel, equal strides, explicit padding equal on both axes
@@ -415,7 +415,7 @@ impl PreparedConv {
     /// convs, whose maps shrink to 6² and 3² positions per frame at 96² (a robot's tick
     /// encodes one frame). There the general product's fixed costs outweigh the arithmetic; the thin
     /// product made the prepared encoder 1.11–1.21× faster for one frame and 1.02–1.05× for
-    /// two, in the same runs (README "Speed"), for 12.6 MB more memory in `official_col()`.
+    /// two, in the same runs (docs/speed.md), for 12.6 MB more memory in `official_col()`.
     pub(super) fn with_thin_product(mut self) -> Result<Self, String> {
         if self.thin.is_none() {
             let matrix = host(self.weight.clone())?;

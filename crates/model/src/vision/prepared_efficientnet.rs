@@ -6,7 +6,7 @@
 //! normalising pass, squeeze-excitation (pooled mean, two small linear maps, gate multiplied
 //! in place) and the skip add. The passes run under `vectorised` (AVX-512 or AVX2 chosen at
 //! run time, not the SSE2 our code is built for), GroupNorm's statistics summed per channel
-//! so that they vectorise too (README, Speed, has the figures). Inference only.
+//! so that they vectorise too (docs/speed.md has the figures). Inference only.
 
 use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor, TensorData};
