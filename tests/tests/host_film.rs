@@ -1,4 +1,4 @@
-//! The host FiLM path of training (`LelanPolicy::forward_taped`, the trainer's default on a CPU
+//! The host FiLM path of training (`lelan_cpu::CpuPolicy::forward_taped`, the trainer's default on a CPU
 //! device) gives the gradients burn's autodiff gives through the modules: every parameter of
 //! the policy *and* of the text tower feeding it (reached through the FiLM parameters'
 //! gradient, a second backward), within 1e-4 relative per tensor.
@@ -6,6 +6,7 @@
 use burn::module::{Module, ModuleVisitor, Param, list_param_ids};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Distribution, Tensor};
+use lelan_cpu::CpuPolicy;
 use lelan_model::text::{ClipTextConfig, ClipTokenizer, Padding};
 use lelan_model::{
     LelanConfig, PolicyInput, PolicyOutput, collision_objective_masked, pose_objective,
@@ -108,7 +109,11 @@ fn host_film_gradients_equal_autodiff_through_the_modules() {
     let modules_loss = loss_of(&out);
     let modules = GradientsParams::from_grads(modules_loss.clone().backward(), &model);
 
-    let taped = model.policy.forward_taped(input()).expect("host forward");
+    let rows = std::sync::Arc::new(lelan_cpu::Scratch::default());
+    let taped = model
+        .policy
+        .forward_taped(input(), &rows)
+        .expect("host forward");
     let host_loss = loss_of(&taped.output);
     let e = ((host_loss.clone().into_scalar::<f64>() - modules_loss.into_scalar::<f64>())
         / host_loss.clone().into_scalar::<f64>())
@@ -135,11 +140,14 @@ fn host_film_gradients_equal_autodiff_through_the_modules() {
         image: Tensor::<4>::zeros([3, 3, s + 1, s], &device),
         ..input()
     };
-    let Err(e) = model.policy.forward_taped(wrong) else {
+    let Err(e) = model.policy.forward_taped(wrong, &rows) else {
         panic!("a {}×{s} image was accepted", s + 1);
     };
     assert_eq!(
         e,
-        format!("current image is {}×{s}, the policy expects {s}×{s}", s + 1)
+        lelan_cpu::CpuError::Layer(format!(
+            "current image is {}×{s}, the policy expects {s}×{s}",
+            s + 1
+        ))
     );
 }

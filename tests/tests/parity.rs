@@ -2,8 +2,9 @@
 //! written to a safetensors file, loaded through the real loader, and run on the stored
 //! inputs; every stored output must match within relative error 1e-4 (fixtures/README.md),
 //! on each of three paths: the modules, the prepared CPU path of inference, and the host FiLM
-//! forward that training takes on a CPU (`LelanPolicy::forward_taped`).
+//! forward that training takes on a CPU (`lelan_cpu::CpuPolicy::forward_taped`).
 
+use lelan_cpu::CpuPolicy;
 use lelan_model::weights::{load_official, to_bytes, write_atomic};
 
 use lelan_model::{
@@ -71,14 +72,18 @@ fn check_variant(variant: &str, config: LelanConfig) {
     // The trainer's host FiLM path (`forward_taped`), on an autodiff device as in training.
     let training = device.clone().autodiff();
     let (trained, _) = load_official(&config, &file, &training).expect("official weights load");
+    let rows = std::sync::Arc::new(lelan_cpu::Scratch::default());
     let taped = trained
-        .forward_taped(PolicyInput {
-            image: to_device::<4>(&inputs["current_image"], &training),
-            text: to_device::<2>(&inputs["text_feature"], &training),
-            history: inputs
-                .get("history_images")
-                .map(|h| to_device(h, &training)),
-        })
+        .forward_taped(
+            PolicyInput {
+                image: to_device::<4>(&inputs["current_image"], &training),
+                text: to_device::<2>(&inputs["text_feature"], &training),
+                history: inputs
+                    .get("history_images")
+                    .map(|h| to_device(h, &training)),
+            },
+            &rows,
+        )
         .expect("host forward")
         .output;
     for (path, out) in [

@@ -3,6 +3,7 @@
 
 use burn::tensor::Tensor;
 use image::{ImageBuffer, Rgb};
+use lelan_cpu::CpuPolicy;
 use lelan_infer::image::{normalised_tensor, resize_square};
 use lelan_infer::{
     HistoryCacheStats, ImageRef, InferError, Observation, PixelLayout, Policy, PrepareOptions,

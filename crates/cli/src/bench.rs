@@ -4,8 +4,8 @@
 use std::time::Instant;
 
 use burn::tensor::{Device, Tensor};
+use lelan_cpu::{CpuPolicy, PrepareOptions};
 use lelan_model::flops::forward_flops;
-use lelan_model::vision::PrepareOptions;
 use lelan_model::{LelanConfig, LelanPolicy, PolicyInput};
 
 /// Arguments of `lelan bench`.
@@ -89,6 +89,8 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                         + smooth_objective(out.v_mps.clone(), out.w_radps.clone())
                 };
                 let mut times = [[Vec::new(), Vec::new()], [Vec::new(), Vec::new()]];
+                // The host path's row matrices, kept across rounds as the trainer keeps them.
+                let rows = std::sync::Arc::new(lelan_cpu::Scratch::default());
                 // The machine's own rate in the same rounds: one product of the shape that
                 // carries most of a step, the residual 3×3 convs' rows × weight at this batch.
                 let plain = crate::backend::device(backend)?;
@@ -115,9 +117,7 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                             let t1 = Instant::now();
                             (GradientsParams::from_grads(loss.backward(), &policy), t1)
                         } else {
-                            let taped = policy
-                                .forward_taped(x.clone())
-                                .map_err(|e| anyhow::anyhow!(e))?;
+                            let taped = policy.forward_taped(x.clone(), &rows)?;
                             let loss = loss(&taped.output);
                             let _ = loss.clone().into_scalar::<f32>();
                             let t1 = Instant::now();
@@ -409,7 +409,7 @@ fn interleaved<const N: usize>(
 
 /// The prepared path's stages: median ms per frame of each kind of work, and GFLOP/s.
 fn prepared_stages(
-    (prepared, policy): (&lelan_model::vision::PreparedFilm, &LelanPolicy),
+    (prepared, policy): (&lelan_cpu::PreparedFilm, &LelanPolicy),
     x: &PolicyInput,
     flops: &lelan_model::flops::StageFlops,
     (args, device): (&BenchArgs, &Device),
@@ -435,7 +435,7 @@ fn prepared_stages(
                 .v_mps,
         )
     });
-    let median = |f: &dyn Fn(&lelan_model::vision::FilmProfile) -> f64| {
+    let median = |f: &dyn Fn(&lelan_cpu::FilmProfile) -> f64| {
         let mut v: Vec<f64> = profiles.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
         v[v.len() / 2] * 1e3 / batch as f64
@@ -444,7 +444,7 @@ fn prepared_stages(
         "    prepared path, per frame: {:<22} {:>8} {:>8} {:>8} {:>8} {:>9} {:>9}",
         "stage", "rows ms", "matmul", "fused", "total", "GFLOP/s", "matmul GF"
     );
-    type Pick = fn(&lelan_model::vision::FilmProfile) -> lelan_model::vision::StageTimes;
+    type Pick = fn(&lelan_cpu::FilmProfile) -> lelan_cpu::StageTimes;
     let rows: [(&str, f64, Pick); 3] = [
         ("stem (3 convs)", flops.film_stem, |p| p.stem),
         (
@@ -603,10 +603,8 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     for backend in &args.backend {
         let device = crate::backend::device(backend)?;
         let policy = config.init(&device);
-        let prepared = policy.prepare().map_err(anyhow::Error::msg)?;
-        let winograd = policy
-            .prepare_with(PrepareOptions { winograd: true })
-            .map_err(anyhow::Error::msg)?;
+        let prepared = policy.prepare()?;
+        let winograd = policy.prepare_with(PrepareOptions { winograd: true })?;
         for &batch in &args.batch {
             let x = input(&config, batch, &device);
             let prepared_forward = || finish(policy.forward_prepared(&prepared, x.clone()).v_mps);
@@ -664,7 +662,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 let past = frames.clone().narrow(1, 0, 3 * h.context_frames);
                 let current = frames.clone().narrow(1, 3 * h.context_frames, 3);
                 let kept = policy
-                    .frame_tokens(
+                    .frame_tokens_with(
                         Some(&prepared),
                         past.reshape([
                             batch * h.context_frames,
@@ -677,12 +675,12 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 // Winograd touches only the FiLM network: both share the history encoder.
                 // As `lelan_infer::Policy` runs it: the new frame's token beside the FiLM
                 // network.
-                let tick = |encoders: &lelan_model::PreparedEncoders| {
+                let tick = |encoders: &lelan_cpu::PreparedEncoders| {
                     let (film, new) = policy.film_features_beside(
                         Some(encoders),
                         x.image.clone(),
                         x.text.clone(),
-                        || policy.frame_tokens(Some(encoders), current.clone()),
+                        || policy.frame_tokens_with(Some(encoders), current.clone()),
                     );
                     let tokens = kept
                         .clone()
@@ -839,11 +837,10 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
             let (ours, _) = median_ms(args.runs, args.warmup, &device, || {
                 finish(conv2d_lowered(&conv, x.clone()))
             });
-            let prepared =
-                lelan_model::vision::PreparedConv::new(&conv).map_err(anyhow::Error::msg)?;
+            let prepared = lelan_cpu::PreparedConv::new(&conv)?;
             let chw = x.clone().into_data().try_into_vec_as::<f32>()?;
-            let hwc = lelan_model::vision::channels_last(&chw, *ci);
-            let buffers = lelan_model::vision::Scratch::default();
+            let hwc = lelan_cpu::channels_last(&chw, *ci);
+            let buffers = lelan_cpu::Scratch::default();
             let (prep, _) = median_ms(args.runs, args.warmup, &device, || {
                 let _ = prepared.forward(&hwc, [*side, *side], &buffers);
             });
@@ -865,7 +862,7 @@ fn layers(args: &BenchArgs) -> anyhow::Result<()> {
                 rate(gemm),
                 gemm / prep,
             );
-            if let Ok(winograd) = lelan_model::vision::WinogradConv::new(&conv) {
+            if let Ok(winograd) = lelan_cpu::WinogradConv::new(&conv) {
                 let (wino, _) = median_ms(args.runs, args.warmup, &device, || {
                     let _ = winograd.forward(&hwc, [*side, *side], &buffers);
                 });

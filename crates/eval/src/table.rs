@@ -65,7 +65,8 @@ fn pick<'a>(
     results.iter().filter(|r| f(r)).collect()
 }
 
-/// The paper's columns of `results` (see [`columns`]).
+/// The paper's columns of `results`: total, the prompt kinds of static last-mile episodes,
+/// the episode kinds, the scene kinds (the columns of [`paper_markdown`]).
 pub fn paper_columns(results: &[EpisodeResult]) -> Vec<ScoreRow> {
     columns()
         .iter()

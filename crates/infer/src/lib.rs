@@ -21,6 +21,7 @@
 //! ```
 
 pub mod controller;
+mod cpu_path;
 mod error;
 mod frame_tokens;
 pub mod image;
@@ -33,6 +34,7 @@ pub use controller::{
 pub use error::InferError;
 pub use frame_tokens::HistoryCacheStats;
 pub use image::{ImageRef, PixelLayout};
-pub use lelan_model::vision::PrepareOptions;
+#[cfg(feature = "cpu")]
+pub use lelan_cpu::PrepareOptions;
 pub use policy::{Action, Observation, Policy};
 pub use safety::{Guarded, Odometry, SafetyConfig, SafetyGuard};

@@ -8,14 +8,16 @@ use image::{ImageBuffer, Rgb};
 use lelan_model::text::{
     ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
 };
-use lelan_model::vision::PrepareOptions;
 use lelan_model::weights::{load_any, native_text};
-use lelan_model::{LelanConfig, LelanPolicy, PolicyInput, PreparedEncoders};
+use lelan_model::{LelanConfig, LelanPolicy, PolicyInput};
 
 use crate::controller::Prediction;
+use crate::cpu_path::{self, Prepared};
 use crate::error::InferError;
 use crate::frame_tokens::{DEFAULT_FRAMES, FrameTokens, HistoryCacheStats};
 use crate::image::{ImageRef, normalised_tensor, resize_square};
+#[cfg(feature = "cpu")]
+use lelan_cpu::PrepareOptions;
 
 /// What the robot sees now, and (for `lelan_col`) about one second before.
 #[derive(Debug, Clone, Copy)]
@@ -71,7 +73,7 @@ pub struct Policy {
     config: LelanConfig,
     network: LelanPolicy,
     /// The image encoders prepared for a CPU device ([`Policy::prepare_for_cpu`]).
-    prepared: Option<PreparedEncoders>,
+    prepared: Option<Prepared>,
     text: PromptEncoder,
     device: Device,
     /// History tokens of the frames seen last (`lelan_col`; see [`Policy::with_history_cache`]).
@@ -184,10 +186,11 @@ impl Policy {
     }
 
     /// Runs the FiLM network and the history encoder through their prepared CPU paths from
-    /// now on ([`LelanPolicy::prepare`]: weights laid
+    /// now on (`lelan_cpu::CpuPolicy::prepare`: weights laid
     /// out once, one matrix product per dense convolution, GroupNorm/activations/FiLM fused;
     /// same outputs within 1e-5 relative). For CPU devices (flex, ndarray) only: their
     /// activations live on the host between layers.
+    #[cfg(feature = "cpu")]
     pub fn prepare_for_cpu(self) -> Result<Self, InferError> {
         self.prepare_for_cpu_with(PrepareOptions::default())
     }
@@ -195,11 +198,15 @@ impl Policy {
     /// [`Policy::prepare_for_cpu`] with `options`: `PrepareOptions { winograd: true }` runs
     /// the FiLM residual convolutions by Winograd F(2×2, 3×3), faster but outside the parity
     /// fixtures' tolerance on one of them ([`PrepareOptions`]).
+    #[cfg(feature = "cpu")]
     pub fn prepare_for_cpu_with(mut self, options: PrepareOptions) -> Result<Self, InferError> {
+        use lelan_cpu::CpuPolicy;
         let prepared = self
             .network
             .prepare_with(options)
-            .map_err(|reason| InferError::Prepare { reason })?;
+            .map_err(|e| InferError::Prepare {
+                reason: e.to_string(),
+            })?;
         self.prepared = Some(prepared);
         // Tokens of the other path differ in rounding: start afresh.
         let frames = self.history_cache_frames();
@@ -243,10 +250,7 @@ impl Policy {
                     text: encoded.feature,
                     history: None,
                 };
-                match prepared {
-                    Some(prepared) => self.network.forward_prepared(prepared, input),
-                    None => self.network.forward(input),
-                }
+                cpu_path::forward(&self.network, prepared, input)
             }
             Some(h) => {
                 let past = history.ok_or_else(|| InferError::NoHistory {
@@ -259,11 +263,13 @@ impl Policy {
                     .collect();
                 // The history frames' tokens beside the FiLM network (side by side on the
                 // host).
-                let (film, tokens) =
-                    self.network
-                        .film_features_beside(prepared, image, encoded.feature, || {
-                            self.history_tokens(&frames)
-                        });
+                let (film, tokens) = cpu_path::film_features_beside(
+                    &self.network,
+                    prepared,
+                    image,
+                    encoded.feature,
+                    || self.history_tokens(&frames),
+                );
                 self.network.forward_from_tokens(film, Some(tokens))
             }
         };
@@ -298,9 +304,7 @@ impl Policy {
                     .collect(),
                 0,
             );
-            let encoded = self
-                .network
-                .frame_tokens(self.prepared.as_ref(), batch)
+            let encoded = cpu_path::frame_tokens(&self.network, self.prepared.as_ref(), batch)
                 .expect("a config with history builds a history encoder");
             cache.stats.encoded += missing.len() as u64;
             let [_, d_model] = encoded.dims();

@@ -37,8 +37,5 @@ pub use kinematics::{CameraTrajectory, integrate};
 pub use objective::{
     Objectives, collision_objective, collision_objective_masked, pose_objective, smooth_objective,
 };
-pub use policy::{
-    HistoryEncoder, LelanPolicy, PolicyInput, PolicyOutput, PreparedEncoders, TapedForward,
-    TapedGradients,
-};
+pub use policy::{HistoryEncoder, LelanPolicy, PolicyInput, PolicyOutput};
 pub use weights::{LoadReport, WeightError};

@@ -9,10 +9,7 @@ use crate::config::LelanConfig;
 use crate::head::{VelocityHead, VelocityHeadConfig};
 use crate::kinematics::{CameraTrajectory, integrate};
 use crate::transformer::{EncoderLayer, EncoderLayerConfig, sinusoidal_positions};
-use crate::vision::{
-    EfficientNet, FilmGradients, FilmNetwork, FilmTape, PrepareOptions, PreparedEfficientNet,
-    PreparedFilm,
-};
+use crate::vision::{EfficientNet, FilmNetwork};
 
 /// What the policy sees at one instant.
 #[derive(Debug, Clone)]
@@ -50,15 +47,6 @@ pub struct HistoryEncoder {
     pub projection: Linear,
     /// Frames per sample (context + 1).
     pub frames: usize,
-}
-
-/// A policy's image encoders prepared for the CPU path, from [`LelanPolicy::prepare`].
-#[derive(Debug)]
-pub struct PreparedEncoders {
-    /// The FiLM network.
-    pub film: PreparedFilm,
-    /// The EfficientNet history encoder (`lelan_col`).
-    pub history: Option<PreparedEfficientNet>,
 }
 
 /// The whole policy network (text feature in, commands and poses out).
@@ -121,8 +109,8 @@ impl HistoryEncoder {
         self.forward_with(frames, |x| self.encoder.forward(x))
     }
 
-    /// [`HistoryEncoder::forward`] with another implementation of the encoder (e.g. a
-    /// [`crate::vision::PreparedEfficientNet`]): `encode` maps `[frames, 3, s, s]` to
+    /// [`HistoryEncoder::forward`] with another implementation of the encoder (e.g. the
+    /// prepared one of `lelan-cpu`): `encode` maps `[frames, 3, s, s]` to
     /// `[frames, features]`.
     pub fn forward_with(
         &self,
@@ -161,57 +149,23 @@ impl HistoryEncoder {
     }
 }
 
-/// `encoder`'s EfficientNet on `frames` `[n, 3, s, s]` → `[n, features]`: the prepared one
-/// when `prepared` has it, else the module.
-fn efficientnet(
-    encoder: &HistoryEncoder,
-    prepared: Option<&PreparedEncoders>,
-    frames: Tensor<4>,
-) -> Tensor<2> {
-    match prepared.and_then(|p| p.history.as_ref()) {
-        Some(efficientnet) => efficientnet.forward(frames),
-        None => encoder.encoder.forward(frames),
-    }
-}
-
 impl LelanPolicy {
     /// Runs the policy. Panics on shape mismatches with the offending shapes in the message
     /// (the runtime checks user input before it gets here).
     pub fn forward(&self, input: PolicyInput) -> PolicyOutput {
-        self.forward_with(input, None)
-    }
-
-    /// Both image encoders with their weights prepared for the CPU path
-    /// ([`crate::vision::PreparedFilm`], [`crate::vision::PreparedEfficientNet`]); errors name
-    /// a layer that cannot be prepared.
-    pub fn prepare(&self) -> Result<PreparedEncoders, String> {
-        self.prepare_with(PrepareOptions::default())
-    }
-
-    /// [`LelanPolicy::prepare`] with `options` for the FiLM network (opt-in Winograd).
-    pub fn prepare_with(&self, options: PrepareOptions) -> Result<PreparedEncoders, String> {
-        Ok(PreparedEncoders {
-            film: self.film.prepare_with(options)?,
-            history: self
-                .history
-                .as_ref()
-                .map(|h| h.encoder.prepare())
-                .transpose()?,
-        })
-    }
-
-    /// [`LelanPolicy::forward`] with the image encoders of [`LelanPolicy::prepare`] (made
-    /// from this policy): the same outputs within 1e-5, faster on a CPU device.
-    pub fn forward_prepared(
-        &self,
-        prepared: &PreparedEncoders,
-        input: PolicyInput,
-    ) -> PolicyOutput {
-        self.forward_with(input, Some(prepared))
+        if let Err(e) = self.check_input(&input) {
+            panic!("{e}");
+        }
+        let film_features = self.film_features(input.image, input.text);
+        let tokens = match (&self.history, input.history) {
+            (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
+            _ => None,
+        };
+        self.forward_from_tokens(film_features, tokens)
     }
 
     /// What is wrong with `input` for this policy: the image size, or missing history frames.
-    fn check_input(&self, input: &PolicyInput) -> Result<(), String> {
+    pub fn check_input(&self, input: &PolicyInput) -> Result<(), String> {
         let [_, _, h, w] = input.image.dims();
         if h != self.image_size_px || w != self.image_size_px {
             return Err(format!(
@@ -228,99 +182,21 @@ impl LelanPolicy {
         }
     }
 
-    fn forward_with(
-        &self,
-        input: PolicyInput,
-        prepared: Option<&PreparedEncoders>,
-    ) -> PolicyOutput {
-        if let Err(e) = self.check_input(&input) {
-            panic!("{e}");
-        }
-        let (film_features, tokens) = match (&self.history, input.history) {
-            (Some(encoder), Some(frames)) => {
-                let (film, tokens) =
-                    self.film_features_beside(prepared, input.image, input.text, || {
-                        encoder.forward_with(frames, |x| efficientnet(encoder, prepared, x))
-                    });
-                (film, Some(tokens))
-            }
-            _ => (self.film_features(prepared, input.image, input.text), None),
-        };
-        self.forward_from_tokens(film_features, tokens)
-    }
-
     /// The FiLM network's features `[batch, feature_dim]` of `image` `[batch, 3, S, S]` and
-    /// the prompt feature `text` `[batch, text_dim]`, through the prepared path when given.
-    pub fn film_features(
-        &self,
-        prepared: Option<&PreparedEncoders>,
-        image: Tensor<4>,
-        text: Tensor<2>,
-    ) -> Tensor<2> {
-        match prepared {
-            Some(p) => p.film.forward(image, text),
-            None => self.film.forward(image, text),
-        }
-    }
-
-    /// [`LelanPolicy::film_features`], and `other` beside it (the history encoder's tokens,
-    /// which do not depend on the FiLM network): with `prepared`, on the host, the two run
-    /// side by side on rayon's threads, so the FiLM network's products fill the gaps the
-    /// history branch's many small passes leave at their joins (`official_col()` 1.10–1.26×
-    /// faster in the same rounds, docs/speed.md); without, one after the other. The outputs
-    /// are the same bits either way.
-    pub fn film_features_beside<R: Send>(
-        &self,
-        prepared: Option<&PreparedEncoders>,
-        image: Tensor<4>,
-        text: Tensor<2>,
-        other: impl FnOnce() -> R + Send,
-    ) -> (Tensor<2>, R) {
-        let film = || self.film_features(prepared, image, text);
-        match prepared {
-            Some(_) => rayon::join(film, other),
-            None => (film(), other()),
-        }
+    /// the prompt feature `text` `[batch, text_dim]`.
+    pub fn film_features(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
+        self.film.forward(image, text)
     }
 
     /// The history encoder's token of each frame, `[n, 3, s, s]` (ImageNet-normalised) →
-    /// `[n, d_model]`, through the prepared path when given; `None` for a policy without a
-    /// history encoder. Stacked `[batch, frames, d_model]`, oldest first, they are the
-    /// history tokens of [`LelanPolicy::forward_from_tokens`], which with
-    /// [`LelanPolicy::film_features`] gives [`LelanPolicy::forward`]'s output. A robot sees
-    /// each frame first as the current one, so its token can be kept for the tick that uses
-    /// it as history (`lelan_infer::Policy` does).
-    pub fn frame_tokens(
-        &self,
-        prepared: Option<&PreparedEncoders>,
-        frames: Tensor<4>,
-    ) -> Option<Tensor<2>> {
+    /// `[n, d_model]`; `None` for a policy without a history encoder. Stacked
+    /// `[batch, frames, d_model]`, oldest first, they are the history tokens of
+    /// [`LelanPolicy::forward_from_tokens`], which with [`LelanPolicy::film_features`] gives
+    /// [`LelanPolicy::forward`]'s output. A robot sees each frame first as the current one, so
+    /// its token can be kept for the tick that uses it as history (`lelan_infer::Policy` does).
+    pub fn frame_tokens(&self, frames: Tensor<4>) -> Option<Tensor<2>> {
         let encoder = self.history.as_ref()?;
-        Some(encoder.frame_tokens(frames, |x| efficientnet(encoder, prepared, x)))
-    }
-
-    /// [`LelanPolicy::forward`] for training on a CPU device: the FiLM network runs on the
-    /// host ([`FilmNetwork::forward_taped`]) and everything else on the modules, on the
-    /// autodiff device. The outputs equal [`LelanPolicy::forward`]'s within 1e-5, and
-    /// [`TapedForward::backward`] gives the same gradients (tested within 1e-5); a training
-    /// step of `official()` at batch 16 runs 2.1–2.5× faster than through the modules' autodiff,
-    /// `tiny()` at batch 32 1.4× (docs/speed.md). Errors name a FiLM layer the host path
-    /// cannot run, a wrong image size or missing history frames.
-    pub fn forward_taped(&self, input: PolicyInput) -> Result<TapedForward, String> {
-        self.check_input(&input)?;
-        let film = self.film.film_parameters(input.text);
-        let (features, tape) = self.film.forward_taped(input.image, film.clone())?;
-        let features = Tensor::from_inner(features).require_grad();
-        let tokens = match (&self.history, input.history) {
-            (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
-            _ => None,
-        };
-        Ok(TapedForward {
-            output: self.forward_from_tokens(features.clone(), tokens),
-            features,
-            film,
-            tape,
-        })
+        Some(encoder.frame_tokens(frames, |x| encoder.encoder.forward(x)))
     }
 
     /// [`LelanPolicy::forward`] after both encoders: `film_features` `[batch, feature_dim]`
@@ -355,103 +231,6 @@ impl LelanPolicy {
             v_mps,
             w_radps,
             trajectory,
-        }
-    }
-}
-
-/// [`LelanPolicy::forward_taped`]'s outputs and what its backward needs.
-#[derive(Debug)]
-pub struct TapedForward {
-    /// The policy's outputs; `film_features` is a leaf of the autodiff graph.
-    pub output: PolicyOutput,
-    features: Tensor<2>,
-    film: Tensor<4>,
-    tape: FilmTape,
-}
-
-/// The gradients of a loss through [`TapedForward::backward`], in three parts that together
-/// cover every parameter the loss depends on.
-pub struct TapedGradients {
-    /// Autodiff of the loss through everything after the FiLM network (transformer, head,
-    /// history encoder, projections).
-    pub after_film: burn::tensor::Gradients,
-    /// The FiLM network's convolutions and GroupNorms, from its host backward.
-    pub film: FilmGradients,
-    /// Autodiff of the FiLM parameters' gradient through the generator and whatever made the
-    /// text feature (a trained text tower); `None` when nothing there is tracked.
-    pub before_film: Option<burn::tensor::Gradients>,
-}
-
-impl TapedForward {
-    /// Back-propagates `loss` (a scalar computed from [`TapedForward::output`]) through
-    /// `policy`, the policy that ran the forward.
-    pub fn backward(self, policy: &LelanPolicy, loss: Tensor<1>) -> Result<TapedGradients, String> {
-        let mut after_film = loss.backward();
-        let d_features = self
-            .features
-            .grad_remove(&mut after_film)
-            .ok_or("the loss does not depend on the FiLM features")?;
-        let film = self.tape.backward(&policy.film, d_features)?;
-        let before_film = self.film.is_tracked().then(|| {
-            (self.film * Tensor::from_inner(film.film.clone()))
-                .sum()
-                .backward()
-        });
-        Ok(TapedGradients {
-            after_film,
-            film,
-            before_film,
-        })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use burn::tensor::Distribution;
-
-    #[test]
-    fn encoders_side_by_side_give_the_bits_of_one_after_the_other() {
-        let device = Device::flex();
-        let config = LelanConfig::tiny_col();
-        let policy = config.init(&device);
-        let prepared = policy.prepare().expect("prepares");
-        let history = config.history.as_ref().expect("tiny_col has history");
-        let (s, hs, frames) = (
-            config.image_size_px,
-            history.image_size_px,
-            history.context_frames + 1,
-        );
-        let normal = Distribution::Normal(0.0, 1.0);
-        // Batch 3: each encoder sees several samples.
-        let input = PolicyInput {
-            image: Tensor::random([3, 3, s, s], normal, &device),
-            text: Tensor::random([3, config.text_dim], normal, &device),
-            history: Some(Tensor::random([3, 3 * frames, hs, hs], normal, &device)),
-        };
-        let encoder = policy.history.as_ref().expect("built with history");
-        let efficientnet = prepared.history.as_ref().expect("prepared with history");
-        // One after the other, by hand.
-        let film = policy.film_features(Some(&prepared), input.image.clone(), input.text.clone());
-        let tokens = encoder.forward_with(input.history.clone().expect("given"), |x| {
-            efficientnet.forward(x)
-        });
-        let sequential = policy.forward_from_tokens(film, Some(tokens));
-        let joined = policy.forward_prepared(&prepared, input);
-        for (a, b) in [
-            (sequential.v_mps, joined.v_mps),
-            (sequential.w_radps, joined.w_radps),
-            (sequential.embedding, joined.embedding),
-        ] {
-            let (a, b) = (a.into_data(), b.into_data());
-            let (a, b) = (
-                a.as_slice::<f32>().expect("f32"),
-                b.as_slice::<f32>().expect("f32"),
-            );
-            assert!(!a.is_empty());
-            for (i, (x, y)) in a.iter().zip(b).enumerate() {
-                assert_eq!(x.to_bits(), y.to_bits(), "value {i}: {x} against {y}");
-            }
         }
     }
 }

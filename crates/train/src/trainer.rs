@@ -3,14 +3,15 @@
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
+use lelan_cpu::{CpuPolicy, TapedGradients};
 use lelan_data::batch::{SampleRng, Sampler};
 use lelan_model::text::{
     ClipTextConfig, ClipTextTower, ClipTokenizer, Padding, PromptEncoder, load_clip,
 };
 use lelan_model::weights::WeightError;
 use lelan_model::{
-    LelanConfig, LelanPolicy, PolicyInput, TapedGradients, collision_objective_masked,
-    pose_objective, smooth_objective,
+    LelanConfig, LelanPolicy, PolicyInput, collision_objective_masked, pose_objective,
+    smooth_objective,
 };
 
 use crate::schedule::learning_rate;
@@ -54,7 +55,7 @@ pub struct TrainerConfig {
     /// 512.
     pub frozen_clip: Option<std::path::PathBuf>,
     /// Run the FiLM network's forward and backward on the host
-    /// ([`LelanPolicy::forward_taped`]: the same gradients; on a CPU device a step of
+    /// (`lelan_cpu::CpuPolicy::forward_taped`: the same gradients; on a CPU device a step of
     /// `official()` at batch 16 is 2.1–2.5× faster, `tiny()` at batch 32 1.4×) instead of through
     /// the modules' autodiff. Default true; set it false on a GPU device (wgpu), where the
     /// host path would copy every activation to the CPU.
@@ -134,6 +135,8 @@ pub struct Trainer {
     pub(crate) frozen: Option<PromptEncoder>,
     /// The autodiff device.
     pub device: Device,
+    /// The host FiLM path's row matrices, kept from one step to the next.
+    pub(crate) rows: std::sync::Arc<lelan_cpu::Scratch>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -186,6 +189,7 @@ impl Trainer {
             tokenizer: ClipTokenizer::openai(),
             frozen: None,
             device,
+            rows: Default::default(),
         }
     }
 
@@ -357,7 +361,7 @@ impl Trainer {
         let mut rng = self.rng.clone();
         let (input, batch) = self.draw_batch(sampler, &mut rng)?;
         let (out, taped) = if self.config.host_film {
-            let taped = self.model.policy.forward_taped(input)?;
+            let taped = self.model.policy.forward_taped(input, &self.rows)?;
             (taped.output.clone(), Some(taped))
         } else {
             (self.model.policy.forward(input), None)

@@ -151,7 +151,7 @@ pub fn force_stock_conv(on: bool) {
 /// backward of `unfold` + matmul is slower than burn's conv backward (`lelan bench --train`:
 /// official() at batch 16 trained at 2.1 samples/s with the routes, 3.7 with stock conv).
 /// The trainer's default on a CPU device does not run these convolutions at all: it trains
-/// through the host path of [`super::FilmNetwork::forward_taped`] (8.8 samples/s).
+/// through the host path of `lelan_cpu::TapedFilm::forward_taped` (8.8 samples/s).
 pub fn route(conv: &Conv2d, x: &Tensor<4>) -> Route {
     if x.is_require_grad() || conv.weight.val().is_require_grad() {
         return Route::Stock;

@@ -39,11 +39,13 @@ use std::sync::Mutex;
 use std::time::Instant;
 use wide::f32x4;
 
-use super::conv_block::ConvReluNorm;
-use super::film::FilmNetwork;
-use super::group_norm::GroupNorm;
-use super::thin_product::ThinProduct;
-use super::winograd::WinogradConv;
+use lelan_model::vision::ConvReluNorm;
+use lelan_model::vision::FilmNetwork;
+use lelan_model::vision::GroupNorm;
+
+use crate::CpuError;
+use crate::kernels::thin_product::ThinProduct;
+use crate::kernels::winograd::WinogradConv;
 
 /// A convolution with its OIHW weight held as the `[c_in·k², c_out]` matrix (rows ordered
 /// `(c, i, j)`, PyTorch's) on the device.
@@ -110,11 +112,11 @@ enum SpatialConv {
 impl SpatialConv {
     fn new(conv: &Conv2d, options: PrepareOptions) -> Result<Self, String> {
         if options.winograd
-            && let Ok(w) = WinogradConv::new(conv)
+            && let Ok(w) = WinogradConv::build(conv)
         {
             return Ok(Self::Winograd(w));
         }
-        PreparedConv::new(conv).map(Self::Rows)
+        PreparedConv::build(conv).map(Self::Rows)
     }
 
     fn bias(&self) -> &[f32] {
@@ -185,13 +187,13 @@ impl Scratch {
         self.kept.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub(super) fn take(&self, key: [usize; 8]) -> Option<TensorData> {
+    pub(crate) fn take(&self, key: [usize; 8]) -> Option<TensorData> {
         let mut kept = self.lock();
         let i = kept.iter().position(|(k, _)| *k == key)?;
         Some(kept.remove(i).1)
     }
 
-    pub(super) fn put(&self, key: [usize; 8], data: TensorData) {
+    pub(crate) fn put(&self, key: [usize; 8], data: TensorData) {
         let mut kept = self.lock();
         kept.push((key, data));
         let bytes = |kept: &[([usize; 8], TensorData)]| -> usize {
@@ -238,7 +240,7 @@ pub struct FilmProfile {
 }
 
 /// What a forward pass threads through its layers: the kept buffers and a stopwatch.
-pub(super) struct Pass<'a> {
+pub(crate) struct Pass<'a> {
     scratch: &'a Scratch,
     times: StageTimes,
     lap: Instant,
@@ -252,24 +254,24 @@ impl Pass<'_> {
         self.lap = now;
         s
     }
-    pub(super) fn rows(&mut self) {
+    pub(crate) fn rows(&mut self) {
         self.times.rows_s += self.lap();
     }
-    pub(super) fn matmul(&mut self) {
+    pub(crate) fn matmul(&mut self) {
         self.times.matmul_s += self.lap();
     }
 
     /// The buffers kept between calls.
-    pub(super) fn scratch(&self) -> &Scratch {
+    pub(crate) fn scratch(&self) -> &Scratch {
         self.scratch
     }
 
     /// The times so far.
-    pub(super) fn times(&self) -> StageTimes {
+    pub(crate) fn times(&self) -> StageTimes {
         self.times
     }
 
-    pub(super) fn fused(&mut self) {
+    pub(crate) fn fused(&mut self) {
         self.times.fused_s += self.lap();
     }
 }
@@ -286,28 +288,28 @@ pub struct PreparedFilm {
     scratch: Scratch,
 }
 
-pub(super) fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, String> {
+pub(crate) fn host<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, String> {
     t.into_data()
         .try_into_vec_as::<f32>()
         .map_err(|e| format!("reading weights to the host: {e:?}"))
 }
 
 /// The f32 values of host data (all data here is f32 by construction).
-pub(super) fn values(data: &TensorData) -> &[f32] {
+pub(crate) fn values(data: &TensorData) -> &[f32] {
     data.as_slice::<f32>().expect("host activations are f32")
 }
 
-pub(super) fn values_mut(data: &mut TensorData) -> &mut [f32] {
+pub(crate) fn values_mut(data: &mut TensorData) -> &mut [f32] {
     data.as_mut_slice::<f32>()
         .expect("host activations are f32")
 }
 
 /// Positions per parallel task of the per-position passes: fixed, so sums are taken in the
 /// same order on every run whatever the threads do.
-pub(super) const ROWS_PER_TASK: usize = 64;
+pub(crate) const ROWS_PER_TASK: usize = 64;
 
 /// `Ok` for a dense (one group), undilated convolution, else an error naming what it is.
-pub(super) fn dense_undilated(conv: &Conv2d) -> Result<(), String> {
+pub(crate) fn dense_undilated(conv: &Conv2d) -> Result<(), String> {
     if conv.dilation != [1, 1] || conv.groups != 1 {
         return Err(format!(
             "dilation {:?}, groups {}: only dense undilated convolutions",
@@ -318,7 +320,7 @@ pub(super) fn dense_undilated(conv: &Conv2d) -> Result<(), String> {
 }
 
 /// A convolution's bias on the host, zeros when it has none.
-pub(super) fn bias_or_zeros(conv: &Conv2d) -> Result<Vec<f32>, String> {
+pub(crate) fn bias_or_zeros(conv: &Conv2d) -> Result<Vec<f32>, String> {
     match &conv.bias {
         Some(b) => host(b.val()),
         None => Ok(vec![0.0; conv.weight.val().dims()[0]]),
@@ -326,7 +328,7 @@ pub(super) fn bias_or_zeros(conv: &Conv2d) -> Result<Vec<f32>, String> {
 }
 
 /// A convolution's zero padding `[before, after]`, equal on both axes.
-pub(super) fn padding(conv: &Conv2d) -> Result<[usize; 2], String> {
+pub(crate) fn padding(conv: &Conv2d) -> Result<[usize; 2], String> {
     match conv.padding {
         PaddingConfig2d::Explicit(t, l, b, r) if t == l && b == r => Ok([t, b]),
         PaddingConfig2d::Valid => Ok([0, 0]),
@@ -361,7 +363,12 @@ impl PreparedConv {
     /// Prepares `conv`: square kernel, equal strides, explicit padding equal on both axes
     /// (before may differ from after), no dilation or groups (every dense convolution of the
     /// FiLM network and of EfficientNet), else an error naming what differs.
-    pub fn new(conv: &Conv2d) -> Result<Self, String> {
+    pub fn new(conv: &Conv2d) -> Result<Self, crate::CpuError> {
+        Self::build(conv).map_err(crate::CpuError::Layer)
+    }
+
+    /// [`PreparedConv::new`] with the error as text, for the callers inside this crate.
+    pub(crate) fn build(conv: &Conv2d) -> Result<Self, String> {
         let [c_out, c_in, kh, kw] = conv.weight.val().dims();
         let padding = padding(conv)?;
         if kh != kw || conv.stride[0] != conv.stride[1] || conv.stride[0] == 0 {
@@ -386,7 +393,7 @@ impl PreparedConv {
     }
 
     /// From the `[c_in·k², c_out]` matrix (rows `(c, i, j)`) on the host.
-    pub(super) fn from_matrix(
+    pub(crate) fn from_matrix(
         matrix: Vec<f32>,
         bias: Vec<f32>,
         [c_in, c_out, kernel, stride]: [usize; 4],
@@ -395,7 +402,7 @@ impl PreparedConv {
     ) -> Self {
         let k = kernel * kernel * c_in;
         let thin = (matrix.len() >= Self::THIN_MIN_WEIGHTS)
-            .then(|| ThinProduct::new(&matrix, [k, c_out]).ok())
+            .then(|| ThinProduct::build(&matrix, [k, c_out]).ok())
             .flatten();
         let weight = Tensor::<2>::from_data(TensorData::new(matrix, [k, c_out]), device);
         Self {
@@ -416,11 +423,11 @@ impl PreparedConv {
     /// encodes one frame). There the general product's fixed costs outweigh the arithmetic; the thin
     /// product made the prepared encoder 1.11–1.21× faster for one frame and 1.02–1.05× for
     /// two, in the same runs (docs/speed.md), for 12.6 MB more memory in `official_col()`.
-    pub(super) fn with_thin_product(mut self) -> Result<Self, String> {
+    pub(crate) fn with_thin_product(mut self) -> Result<Self, String> {
         if self.thin.is_none() {
             let matrix = host(self.weight.clone())?;
             let [k, n] = self.weight.dims();
-            self.thin = Some(ThinProduct::new(&matrix, [k, n])?);
+            self.thin = Some(ThinProduct::build(&matrix, [k, n])?);
         }
         Ok(self)
     }
@@ -452,7 +459,7 @@ impl PreparedConv {
     }
 
     /// `x`: `frames` maps `[frames·h·w, c_in]` → `[frames·h_o·w_o, c_out]`, one product.
-    pub(super) fn forward_with(
+    pub(crate) fn forward_with(
         &self,
         x: &[f32],
         hw: [usize; 2],
@@ -465,7 +472,7 @@ impl PreparedConv {
     /// [`PreparedConv::forward_with`] for `frames` channel-major images `[frames, c_in, h,
     /// w]` (PyTorch's layout, as images arrive): the same rows, built without first moving
     /// the image channels last.
-    pub(super) fn forward_channel_major(
+    pub(crate) fn forward_channel_major(
         &self,
         x: &[f32],
         hw: [usize; 2],
@@ -517,7 +524,7 @@ impl PreparedConv {
 
     /// `rows × weight` for `rows` `[n, c_in·k²]` (any shape of that length): the product
     /// `[n, c_out]`, and `rows` back for reuse.
-    pub(super) fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
+    pub(crate) fn multiply(&self, rows: TensorData, n: usize) -> (TensorData, TensorData) {
         self.multiply_frames(rows, n, 1)
     }
 
@@ -525,7 +532,7 @@ impl PreparedConv {
     /// chosen by the positions of one map: each row's sums run in the same order whatever
     /// the number of rows in either product, so a frame's output then does not depend on
     /// how many frames share the call (a kept history token equals a recomputed one).
-    pub(super) fn multiply_frames(
+    pub(crate) fn multiply_frames(
         &self,
         rows: TensorData,
         n: usize,
@@ -550,16 +557,16 @@ impl PreparedConv {
 
 impl PreparedNorm {
     /// The per-channel shift.
-    pub(super) fn beta(&self) -> &[f32] {
+    pub(crate) fn beta(&self) -> &[f32] {
         &self.beta
     }
 
     /// Channels it normalises.
-    pub(super) fn channels(&self) -> usize {
+    pub(crate) fn channels(&self) -> usize {
         self.gamma.len()
     }
 
-    pub(super) fn new(norm: &GroupNorm) -> Result<Self, String> {
+    pub(crate) fn new(norm: &GroupNorm) -> Result<Self, String> {
         Ok(Self {
             gamma: host(norm.gamma.val())?,
             beta: host(norm.beta.val())?,
@@ -570,7 +577,7 @@ impl PreparedNorm {
 
     /// In place on `y` `[n, C]` (channels last), `v ← v + bias[c]` (then ReLU when `relu`),
     /// and per channel the `(mean, γ/σ)` of the result's group.
-    pub(super) fn add_bias_and_stats(
+    pub(crate) fn add_bias_and_stats(
         &self,
         y: &mut [f32],
         bias: &[f32],
@@ -612,7 +619,7 @@ impl PreparedNorm {
     /// FiLM network keeps the order of `add_bias_and_stats` (module docs: the `lelan` parity
     /// fixture sits lower with it); EfficientNet's share of the `lelan_col` outputs is at the
     /// 1e-6 level either way.
-    pub(super) fn add_bias_and_stats_by_channel(
+    pub(crate) fn add_bias_and_stats_by_channel(
         &self,
         y: &mut [f32],
         bias: &[f32],
@@ -732,7 +739,7 @@ impl WithSimd for GroupSquares<'_> {
 /// The bias pass and the sum are two loops over the group's channels, so that the first
 /// vectorises (the sum, one chain of adds in a fixed order, cannot); the same bits as one.
 #[inline(always)]
-pub(super) fn add_bias_and_group_sums(row: &mut [f32], bias: &[f32], relu: bool, sums: &mut [f64]) {
+pub(crate) fn add_bias_and_group_sums(row: &mut [f32], bias: &[f32], relu: bool, sums: &mut [f64]) {
     let per_group = row.len() / sums.len();
     for ((s, vs), bs) in sums
         .iter_mut()
@@ -759,7 +766,7 @@ pub(super) fn add_bias_and_group_sums(row: &mut [f32], bias: &[f32], relu: bool,
 /// Each group's `Σ (v − mean)²` over one channels-last row (f32 within the group) added to
 /// `sums`.
 #[inline(always)]
-pub(super) fn add_group_squared_deviations(row: &[f32], mean: &[f32], sums: &mut [f64]) {
+pub(crate) fn add_group_squared_deviations(row: &[f32], mean: &[f32], sums: &mut [f64]) {
     let per_group = row.len() / sums.len();
     for ((s, vs), m) in sums.iter_mut().zip(row.chunks(per_group)).zip(mean) {
         *s += vs.iter().map(|v| (v - m) * (v - m)).sum::<f32>() as f64;
@@ -775,12 +782,12 @@ pub(super) fn add_group_squared_deviations(row: &[f32], mean: &[f32], sums: &mut
 /// this (Rust contracts no `a·b + c` into an FMA), so the results are the same bits on every
 /// machine. Call it inside each parallel task: a rayon task is a function of its own.
 #[inline(always)]
-pub(super) fn vectorised<Op: WithSimd>(op: Op) -> Op::Output {
+pub(crate) fn vectorised<Op: WithSimd>(op: Op) -> Op::Output {
     pulp::Arch::new().dispatch(op)
 }
 
 /// The sums of fixed tasks, added in task order (so every run sums alike).
-pub(super) fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>) -> Vec<f64> {
+pub(crate) fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>) -> Vec<f64> {
     let partial: Vec<Vec<f64>> = tasks.collect();
     let groups = partial.first().map_or(0, Vec::len);
     (0..groups)
@@ -791,7 +798,8 @@ pub(super) fn per_task_sums(tasks: impl IndexedParallelIterator<Item = Vec<f64>>
 /// The row matrix of a convolution over a channels-last input `x` `[h·w, c]`: row
 /// `(oy, ox)` holds at `(c, i, j)` the input at `(s·oy + i − p, s·ox + j − p)` of channel `c`
 /// (0 outside). `[h_o·w_o, c·k²]`.
-pub fn im2row(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize) -> Vec<f32> {
+#[cfg(test)]
+pub(crate) fn im2row(x: &[f32], [h, w, c]: [usize; 3], k: usize, s: usize, p: usize) -> Vec<f32> {
     let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
     let mut rows = vec![0.0f32; ho * wo * k * k * c];
     im2row_into(x, [h, w, c], k, s, [p, p], &mut rows);
@@ -816,7 +824,7 @@ fn row_geometry(
 /// [`im2row`] into `rows`, writing only the taps inside the input: those outside must
 /// already hold zeros.
 /// `[p, q]`: zero padding before and after.
-pub(super) fn im2row_into(
+pub(crate) fn im2row_into(
     x: &[f32],
     [h, w, c]: [usize; 3],
     k: usize,
@@ -908,7 +916,7 @@ fn transpose_taps<const KK: usize>(taps: &[f32], row: &mut [f32], c: usize) {
 /// and kernel row the taps `j` are adjacent in `x`, so each row is `c·k` copies of `k` values
 /// (`official()`'s 5×5 stem conv over the image: 15 copies per position instead of 25 gathers
 /// of 3 values and a transpose).
-pub(super) fn im2row_channel_major_into(
+pub(crate) fn im2row_channel_major_into(
     x: &[f32],
     [c, h, w]: [usize; 3],
     k: usize,
@@ -966,11 +974,11 @@ fn bias_relu_group_norm(y: &mut [f32], bias: &[f32], norm: &PreparedNorm) {
 }
 
 /// On rows `[r, C]` in place: `(v − mean)·scale + beta` per channel.
-pub(super) struct Affine<'a> {
-    pub(super) rows: &'a mut [f32],
-    pub(super) mean: &'a [f32],
-    pub(super) scale: &'a [f32],
-    pub(super) beta: &'a [f32],
+pub(crate) struct Affine<'a> {
+    pub(crate) rows: &'a mut [f32],
+    pub(crate) mean: &'a [f32],
+    pub(crate) scale: &'a [f32],
+    pub(crate) beta: &'a [f32],
 }
 
 impl WithSimd for Affine<'_> {
@@ -1035,7 +1043,7 @@ impl WithSimd for FilmClose<'_> {
 impl PreparedBlock {
     fn new(block: &ConvReluNorm) -> Result<Self, String> {
         Ok(Self {
-            conv: PreparedConv::new(&block.conv)?,
+            conv: PreparedConv::build(&block.conv)?,
             norm: PreparedNorm::new(&block.norm)?,
         })
     }
@@ -1065,7 +1073,7 @@ impl PreparedBlock {
 
 impl PreparedResidual {
     fn new(
-        block: &super::film::FilmResidualBlock,
+        block: &lelan_model::vision::FilmResidualBlock,
         options: PrepareOptions,
     ) -> Result<Self, String> {
         let [c, c2, _, _] = block.conv1.weight.val().dims();
@@ -1092,7 +1100,8 @@ impl PreparedResidual {
     /// `b1[o] + W1[o, coord_x]·coord_x[p] + W1[o, coord_y]·coord_y[p]`, `[h·w, C]`.
     fn coordinate_bias(&self, [h, w]: [usize; 2]) -> Vec<f32> {
         let c = self.conv1.c_out;
-        let maps = super::film::coordinate_maps(1, h, w, &self.device, burn::tensor::DType::F32);
+        let maps =
+            lelan_model::vision::coordinate_maps(1, h, w, &self.device, burn::tensor::DType::F32);
         let cx = host(maps.0.flatten::<1>(0, 3)).expect("coordinates are f32");
         let cy = host(maps.1.flatten::<1>(0, 3)).expect("coordinates are f32");
         let mut map = Vec::with_capacity(h * w * c);
@@ -1159,17 +1168,24 @@ impl PreparedResidual {
     }
 }
 
-impl FilmNetwork {
-    /// This network with its weights prepared for fast inference on a CPU device (module
-    /// docs); errors name a layer that cannot be prepared.
-    pub fn prepare(&self) -> Result<PreparedFilm, String> {
+/// Prepares a [`FilmNetwork`] for inference on a CPU device (module docs).
+pub trait PrepareFilm {
+    /// This network with its weights prepared for fast inference on a CPU device; errors name
+    /// a layer that cannot be prepared.
+    fn prepare(&self) -> Result<PreparedFilm, CpuError> {
         self.prepare_with(PrepareOptions::default())
     }
 
-    /// [`FilmNetwork::prepare`] with `options`.
-    pub fn prepare_with(&self, options: PrepareOptions) -> Result<PreparedFilm, String> {
+    /// [`PrepareFilm::prepare`] with `options`.
+    fn prepare_with(&self, options: PrepareOptions) -> Result<PreparedFilm, CpuError>;
+}
+
+impl PrepareFilm for FilmNetwork {
+    fn prepare_with(&self, options: PrepareOptions) -> Result<PreparedFilm, CpuError> {
         if self.stem.is_empty() {
-            return Err("a FiLM network without stem convs: nothing takes the image".into());
+            return Err(CpuError::layer(
+                "a FiLM network without stem convs: nothing takes the image",
+            ));
         }
         let blocks = |bs: &[ConvReluNorm]| -> Result<Vec<PreparedBlock>, String> {
             bs.iter().map(PreparedBlock::new).collect()
@@ -1274,7 +1290,7 @@ impl PreparedFilm {
 }
 
 impl<'a> Pass<'a> {
-    pub(super) fn new(scratch: &'a Scratch) -> Self {
+    pub(crate) fn new(scratch: &'a Scratch) -> Self {
         Self {
             scratch,
             times: StageTimes::default(),
@@ -1284,10 +1300,10 @@ impl<'a> Pass<'a> {
 }
 
 #[cfg(test)]
-pub(super) mod tests {
+pub(crate) mod tests {
     use super::*;
-    use crate::vision::FilmNetworkConfig;
     use burn::tensor::Distribution;
+    use lelan_model::vision::FilmNetworkConfig;
 
     fn relative(a: &[f32], b: &[f32]) -> f64 {
         let (mut d, mut t) = (0.0f64, 0.0f64);
@@ -1316,7 +1332,7 @@ pub(super) mod tests {
         assert_eq!(scratch.bytes(), 0);
     }
 
-    pub(in crate::vision) fn randomise_affine(norm: &mut GroupNorm) {
+    pub(crate) fn randomise_affine(norm: &mut GroupNorm) {
         let device = norm.gamma.val().device();
         let [ch] = norm.gamma.val().dims();
         let random = |d| burn::module::Param::from_tensor(Tensor::random([ch], d, &device));
@@ -1501,7 +1517,7 @@ pub(super) mod tests {
             let x = Tensor::<4>::random([1, c_in, h, w], Distribution::Normal(0.0, 1.0), &device);
             let stock = host(conv.forward(x.clone()).flatten::<1>(0, 3)).expect("f32");
             let chw = host(x.flatten::<1>(0, 3)).expect("f32");
-            let prepared = PreparedConv::new(&conv).expect("prepares");
+            let prepared = PreparedConv::build(&conv).expect("prepares");
             let thin = c_in * k * k * c_out >= PreparedConv::THIN_MIN_WEIGHTS;
             assert_eq!(
                 prepared.thin.is_some(),

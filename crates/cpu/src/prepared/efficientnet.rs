@@ -13,8 +13,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
-use super::efficientnet::{ConvNorm, EfficientNet, MbConv};
-use super::prepared::{
+use lelan_model::vision::{ConvNorm, EfficientNet, MbConv};
+
+use crate::CpuError;
+use crate::prepared::film::{
     Affine, Pass, PreparedConv, PreparedNorm, ROWS_PER_TASK, Scratch, StageTimes, bias_or_zeros,
     host, padding, values, values_mut, vectorised,
 };
@@ -34,7 +36,7 @@ enum Activation {
 /// a float to an integer with `as` (a saturating cast, with a NaN check per lane that keeps
 /// the loop scalar): `n` is read from the bits of the rounded sum instead.
 #[inline(always)]
-pub(super) fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
@@ -116,7 +118,7 @@ pub struct PreparedEfficientNet {
 
 impl PreparedConvNorm {
     fn new(block: &ConvNorm) -> Result<Self, String> {
-        let conv = PreparedConv::new(&block.conv)?;
+        let conv = PreparedConv::build(&block.conv)?;
         // The 1×1 convs take the thin product where their maps have few positions.
         let conv = match block.conv.kernel_size {
             [1, 1] => conv.with_thin_product()?,
@@ -524,10 +526,15 @@ impl PreparedMbConv {
     }
 }
 
-impl EfficientNet {
+/// Prepares an [`EfficientNet`] for inference on a CPU device (module docs).
+pub trait PrepareEfficientNet {
     /// This encoder with its weights prepared for fast inference on a CPU device; errors name
     /// a layer that cannot be prepared.
-    pub fn prepare(&self) -> Result<PreparedEfficientNet, String> {
+    fn prepare(&self) -> Result<PreparedEfficientNet, CpuError>;
+}
+
+impl PrepareEfficientNet for EfficientNet {
+    fn prepare(&self) -> Result<PreparedEfficientNet, CpuError> {
         Ok(PreparedEfficientNet {
             stem: PreparedConvNorm::new(&self.stem)?,
             blocks: self
@@ -589,9 +596,9 @@ impl PreparedEfficientNet {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vision::EfficientNetConfig;
-    use crate::vision::prepared::tests::randomise_affine;
+    use crate::prepared::film::tests::randomise_affine;
     use burn::tensor::Distribution;
+    use lelan_model::vision::EfficientNetConfig;
 
     #[test]
     fn fast_exp_is_within_two_ulp_of_libm() {

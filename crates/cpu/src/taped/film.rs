@@ -8,7 +8,7 @@
 //! every convolution is three products over the whole batch through burn's matmul (the
 //! residual 3×3 convolutions' two gradients excepted, below):
 //!
-//! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`super::im2row`] (taps in
+//! * forward `Y = rows · Wᵀ`, `rows` `[n, c_in·k²]` built as in [`crate::prepared::film::im2row`] (taps in
 //!   PyTorch's `(c, i, j)` order, so `W` is the OIHW weight read as `[c_out, c_in·k²]`, a view);
 //! * weight gradient `dW = dYᵀ · rows`, `[c_out, c_in·k²]`, which is OIHW again;
 //! * input gradient: `d_rows = dY · W` in chunks of samples (W's columns taps first where
@@ -32,11 +32,13 @@
 //! and scalar, runs under `vectorised` (AVX-512 or AVX2 chosen at run time) with the same
 //! operations in the same order per value. The generator stays outside: its output (the FiLM parameters) comes in as
 //! values and its gradient goes out as a tensor, which the caller back-propagates through the
-//! generator and the text tower ([`crate::LelanPolicy::forward_taped`]). The gradients equal
+//! generator and the text tower ([`crate::CpuPolicy::forward_taped`]). The gradients equal
 //! the modules' autodiff within 1e-5 (tests, including batch 3 and odd non-square maps) where
 //! both forwards take the same side of every ReLU; an input within their rounding of 0 (about
 //! one draw in 40 of the test's) may not, and moves that input's gradient to the other branch.
 //! The modules are unchanged; a GPU device trains through them.
+
+use std::sync::Arc;
 
 use burn::module::{Param, ParamId};
 use burn::nn::conv::Conv2d;
@@ -44,14 +46,15 @@ use burn::tensor::{DType, Device, Tensor, TensorData};
 use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
-use super::conv_block::ConvReluNorm;
-use super::film::{FilmNetwork, FilmResidualBlock, coordinate_maps};
-use super::group_norm::GroupNorm;
-use super::prepared::{
+use crate::CpuError;
+use crate::kernels::winograd;
+use crate::prepared::film::{
     ROWS_PER_TASK, Scratch, add_bias_and_group_sums, add_group_squared_deviations, bias_or_zeros,
     channels_last, host, im2row_into, padding, vectorised,
 };
-use super::winograd;
+use lelan_model::vision::ConvReluNorm;
+use lelan_model::vision::GroupNorm;
+use lelan_model::vision::{FilmNetwork, FilmResidualBlock, coordinate_maps};
 
 /// f32 values on the host held in a `TensorData`, so they move to and from flex tensors without
 /// a copy (`TensorData::into_vec` copies: flex's allocations are more aligned than a `Vec`'s).
@@ -174,8 +177,10 @@ impl Geometry {
 struct ConvTape {
     geometry: Geometry,
     batch: usize,
-    /// The row matrix and its key in [`ROWS`].
+    /// The row matrix and its key in `cache`.
     rows: Option<(Tensor<2>, [usize; 8])>,
+    /// Where the row matrix goes back after the backward.
+    cache: Arc<Scratch>,
 }
 
 /// Per (sample, group) mean and `1/σ` of a GroupNorm's input.
@@ -289,26 +294,20 @@ fn matrix(data: impl Into<Buf>, rows: usize, cols: usize, device: &Device) -> Te
 /// [`FilmTape::with_chunk_floats`]).
 pub const CHUNK_FLOATS: usize = 1 << 22;
 
-/// Row matrices kept between training steps, by geometry `(c, h, w, k, s, p, q, batch)`: every
-/// step builds the same ones, so their pages are faulted in once and their padding zeros
-/// written once (fresh zeroed buffers cost 0.13 s of a 2.4-s `official()` step at batch 16).
-/// At most [`Scratch::MAX_BYTES`]; held by the process until then.
-static ROWS: Scratch = Scratch::new();
-
 /// The row matrix `[batch·h_o·w_o, c·k²]` of `x` `[batch·h·w, c]` for a `k × k` kernel,
-/// stride `s`, padding `[p, q]`, in a buffer from [`ROWS`]; and its key there.
+/// stride `s`, padding `[p, q]`, in a buffer from `cache`; and its key there.
 fn rows_of(
     x: &[f32],
     [batch, h, w, c]: [usize; 4],
-    k: usize,
-    s: usize,
+    (k, s): (usize, usize),
     [p, q]: [usize; 2],
+    cache: &Scratch,
     device: &Device,
 ) -> (Tensor<2>, [usize; 8]) {
     let (ho, wo) = ((h + p + q - k) / s + 1, (w + p + q - k) / s + 1);
     let (n, width) = (batch * ho * wo, c * k * k);
     let key = [c, h, w, k, s, p, q, batch];
-    let mut rows = ROWS
+    let mut rows = cache
         .take(key)
         .unwrap_or_else(|| TensorData::new(vec![0.0f32; n * width], [n * width]));
     let input = h * w * c;
@@ -321,12 +320,12 @@ fn rows_of(
     (rows, key)
 }
 
-/// Gives a row matrix back to [`ROWS`] (when nothing else holds it).
-fn recycle(rows: Tensor<2>, key: [usize; 8]) {
+/// Gives a row matrix back to `cache` (when nothing else holds it).
+fn recycle(rows: Tensor<2>, key: [usize; 8], cache: &Scratch) {
     let data = rows.into_data();
     let n = data.num_elements();
     let (bytes, _, dtype) = data.into_parts();
-    ROWS.put(key, TensorData::from_bytes(bytes, [n], dtype));
+    cache.put(key, TensorData::from_bytes(bytes, [n], dtype));
 }
 
 /// `x` → `(rows · Wᵀ` without the bias, the tape`)`. `keeps_input`: the caller keeps `x` and
@@ -336,14 +335,16 @@ fn conv_forward(
     conv: &Conv2d,
     x: &Maps,
     keeps_input: bool,
+    cache: &Arc<Scratch>,
     device: &Device,
 ) -> Result<(Buf, ConvTape), String> {
     let g = Geometry::of(conv, x)?;
-    let (rows, key) = rows_of(&x.data, [x.batch, x.h, x.w, x.c], g.k, g.s, g.p, device);
+    let dims = [x.batch, x.h, x.w, x.c];
+    let (rows, key) = rows_of(&x.data, dims, (g.k, g.s), g.p, cache, device);
     let weight = conv.weight.val().inner().reshape([g.c_out, g.width()]);
     let y = Buf::of(rows.clone().matmul(weight.transpose()))?;
     let rows = if keeps_input && g.winograd() {
-        recycle(rows, key);
+        recycle(rows, key, cache);
         None
     } else {
         Some((rows, key))
@@ -354,6 +355,7 @@ fn conv_forward(
             geometry: g,
             batch: x.batch,
             rows,
+            cache: cache.clone(),
         },
     ))
 }
@@ -381,12 +383,13 @@ fn conv_backward(
     if let Some(bias) = &conv.bias {
         grads.vector(bias, column_sums(&d_y, g.c_out), device);
     }
+    let cache = &*tape.cache;
     let Some((rows, key)) = tape.rows else {
         let x = input.ok_or("a convolution's tape kept neither its rows nor its input")?;
         let weight = host(conv.weight.val().inner())?;
         let dims = [tape.batch, g.h, g.w, g.c_in];
         let (d_w, d_x) =
-            winograd::conv3x3_backward(&weight, x, dims, g.c_out, g.p[0], &d_y, &ROWS, device);
+            winograd::conv3x3_backward(&weight, x, dims, g.c_out, g.p[0], &d_y, cache, device);
         let d_w = TensorData::new(d_w, [g.c_out, g.c_in, 3, 3]);
         grads.weight(&conv.weight, Tensor::<4>::from_data(d_w, device));
         return Ok(input_grad.map(|_| d_x.into()));
@@ -399,7 +402,7 @@ fn conv_backward(
     } else {
         d_y.clone().transpose().matmul(rows.clone())
     };
-    recycle(rows, key);
+    recycle(rows, key, cache);
     grads.weight(&conv.weight, d_w.reshape([g.c_out, g.c_in, g.k, g.k]));
     let Some(chunk_floats) = input_grad else {
         return Ok(None);
@@ -690,9 +693,10 @@ impl WithSimd for NormBackwardSample<'_> {
 fn block_forward(
     block: &ConvReluNorm,
     x: &Maps,
+    cache: &Arc<Scratch>,
     device: &Device,
 ) -> Result<(Maps, BlockTape), String> {
-    let (mut y, conv) = conv_forward(&block.conv, x, false, device)?;
+    let (mut y, conv) = conv_forward(&block.conv, x, false, cache, device)?;
     let g = conv.geometry;
     let bias = bias_or_zeros(&block.conv)?;
     let norm = bias_and_group_stats(&mut y, &bias, true, x.batch, &block.norm);
@@ -751,6 +755,7 @@ fn residual_forward(
     x: Maps,
     film: [Vec<f32>; 2],
     coords: &[Vec<f32>; 2],
+    cache: &Arc<Scratch>,
     device: &Device,
 ) -> Result<(Maps, ResidualTape), String> {
     let (c, hw) = (x.c, x.h * x.w);
@@ -785,7 +790,7 @@ fn residual_forward(
         c,
     };
     // The identity map stays on the tape, so conv2's backward runs from it.
-    let (mut y2, conv2) = conv_forward(&block.conv2, &ids, true, device)?;
+    let (mut y2, conv2) = conv_forward(&block.conv2, &ids, true, cache, device)?;
     let b2 = bias_or_zeros(&block.conv2)?;
     let norm = bias_and_group_stats(&mut y2, &b2, false, x.batch, &block.norm2);
     let gamma = host(block.norm2.gamma.val().inner())?;
@@ -990,92 +995,110 @@ fn residual_backward(
     Ok((d_film, d_x))
 }
 
-impl FilmNetwork {
+/// The host forward of a [`FilmNetwork`] that keeps what its backward needs (module docs).
+pub trait TapedFilm {
     /// [`FilmNetwork::forward`] after the generator, on the host, keeping what
     /// [`FilmTape::backward`] needs (module docs). `image`: `[batch, 3, H, W]`; `film`: the
     /// generator's output `[batch, blocks, 2, C]` ([`FilmNetwork::film_parameters`]), read as
     /// values. Returns the features `[batch, C_deep·h'·w']` on the device without autodiff.
-    /// Errors name a layer the host path cannot run or a shape that does not fit.
-    pub fn forward_taped(
+    /// The row matrices come from `cache` and go back there after the backward: a caller that
+    /// trains keeps one cache for every step, so each step finds the buffers (and their
+    /// zeroed padding) of the one before. Errors name a layer the host path cannot run or a
+    /// shape that does not fit.
+    fn forward_taped(
         &self,
         image: Tensor<4>,
         film: Tensor<4>,
-    ) -> Result<(Tensor<2>, FilmTape), String> {
-        let [batch, channels, h, w] = image.dims();
-        if channels != 3 {
-            return Err(format!(
-                "FiLM network takes RGB images, got {channels} channels"
-            ));
-        }
-        let film_dims = film.dims();
-        let expected = [batch, self.residual.len(), 2, self.channels];
-        if film_dims != expected {
-            return Err(format!(
-                "FiLM parameters are {film_dims:?}, expected {expected:?}"
-            ));
-        }
-        let image = image.inner();
-        let device = image.device();
-        let pixels = host(image)?;
-        let data = pixels
-            .chunks(3 * h * w)
-            .flat_map(|sample| channels_last(sample, 3))
-            .collect::<Vec<f32>>()
-            .into();
-        let mut x = Maps {
-            data,
-            batch,
-            h,
-            w,
-            c: 3,
-        };
-        let mut stem = Vec::with_capacity(self.stem.len());
-        for block in &self.stem {
-            let (y, tape) = block_forward(block, &x, &device)?;
-            stem.push(tape);
-            x = y;
-        }
-        let film = host(film.inner())?;
-        let (blocks, c) = (self.residual.len(), self.channels);
-        let mut residual = Vec::with_capacity(blocks);
-        let coords = coordinates(x.h, x.w, &device)?;
-        for (i, block) in self.residual.iter().enumerate() {
-            let part = |k: usize| -> Vec<f32> {
-                (0..batch)
-                    .flat_map(|n| film[((n * blocks + i) * 2 + k) * c..][..c].iter().copied())
-                    .collect()
-            };
-            let (y, tape) = residual_forward(block, x, [part(0), part(1)], &coords, &device)?;
-            residual.push(tape);
-            x = y;
-        }
-        let mut deep = Vec::with_capacity(self.deep.len());
-        for block in &self.deep {
-            let (y, tape) = block_forward(block, &x, &device)?;
-            deep.push(tape);
-            x = y;
-        }
-        let (hw, c_out) = (x.h * x.w, x.c);
-        let features: Vec<f32> = x
-            .data
-            .chunks(hw * c_out)
-            .flat_map(|sample| super::prepared::channel_major(sample, c_out))
-            .collect();
-        let features = matrix(features, batch, hw * c_out, &device);
-        Ok((
-            features,
-            FilmTape {
+        cache: &Arc<Scratch>,
+    ) -> Result<(Tensor<2>, FilmTape), CpuError>;
+}
+
+impl TapedFilm for FilmNetwork {
+    fn forward_taped(
+        &self,
+        image: Tensor<4>,
+        film: Tensor<4>,
+        cache: &Arc<Scratch>,
+    ) -> Result<(Tensor<2>, FilmTape), CpuError> {
+        (|| -> Result<(Tensor<2>, FilmTape), String> {
+            let [batch, channels, h, w] = image.dims();
+            if channels != 3 {
+                return Err(format!(
+                    "FiLM network takes RGB images, got {channels} channels"
+                ));
+            }
+            let film_dims = film.dims();
+            let expected = [batch, self.residual.len(), 2, self.channels];
+            if film_dims != expected {
+                return Err(format!(
+                    "FiLM parameters are {film_dims:?}, expected {expected:?}"
+                ));
+            }
+            let image = image.inner();
+            let device = image.device();
+            let pixels = host(image)?;
+            let data = pixels
+                .chunks(3 * h * w)
+                .flat_map(|sample| channels_last(sample, 3))
+                .collect::<Vec<f32>>()
+                .into();
+            let mut x = Maps {
+                data,
                 batch,
-                device,
-                stem,
-                residual,
-                coords,
-                deep,
-                out: [x.h, x.w, c_out],
-                film_dims,
-                chunk_floats: CHUNK_FLOATS,
-            },
-        ))
+                h,
+                w,
+                c: 3,
+            };
+            let mut stem = Vec::with_capacity(self.stem.len());
+            for block in &self.stem {
+                let (y, tape) = block_forward(block, &x, cache, &device)?;
+                stem.push(tape);
+                x = y;
+            }
+            let film = host(film.inner())?;
+            let (blocks, c) = (self.residual.len(), self.channels);
+            let mut residual = Vec::with_capacity(blocks);
+            let coords = coordinates(x.h, x.w, &device)?;
+            for (i, block) in self.residual.iter().enumerate() {
+                let part = |k: usize| -> Vec<f32> {
+                    (0..batch)
+                        .flat_map(|n| film[((n * blocks + i) * 2 + k) * c..][..c].iter().copied())
+                        .collect()
+                };
+                let (y, tape) =
+                    residual_forward(block, x, [part(0), part(1)], &coords, cache, &device)?;
+                residual.push(tape);
+                x = y;
+            }
+            let mut deep = Vec::with_capacity(self.deep.len());
+            for block in &self.deep {
+                let (y, tape) = block_forward(block, &x, cache, &device)?;
+                deep.push(tape);
+                x = y;
+            }
+            let (hw, c_out) = (x.h * x.w, x.c);
+            let features: Vec<f32> = x
+                .data
+                .chunks(hw * c_out)
+                .flat_map(|sample| crate::prepared::film::channel_major(sample, c_out))
+                .collect();
+            let features = matrix(features, batch, hw * c_out, &device);
+            Ok((
+                features,
+                FilmTape {
+                    batch,
+                    device,
+                    stem,
+                    residual,
+                    coords,
+                    deep,
+                    out: [x.h, x.w, c_out],
+                    film_dims,
+                    chunk_floats: CHUNK_FLOATS,
+                },
+            ))
+        })()
+        .map_err(CpuError::Layer)
     }
 }
 
@@ -1095,68 +1118,71 @@ impl FilmTape {
         self,
         net: &FilmNetwork,
         d_features: Tensor<2>,
-    ) -> Result<FilmGradients, String> {
-        let [h, w, c] = self.out;
-        let dims = d_features.dims();
-        if dims != [self.batch, h * w * c] {
-            return Err(format!(
-                "feature gradient is {dims:?}, the features were [{}, {}]",
-                self.batch,
-                h * w * c
-            ));
-        }
-        let device = self.device;
-        let chunks = self.chunk_floats;
-        let d_features = host(d_features.inner())?;
-        let mut d: Buf = d_features
-            .chunks(h * w * c)
-            .flat_map(|sample| channels_last(sample, c))
-            .collect::<Vec<f32>>()
-            .into();
-        let mut grads = FilmGradients {
-            film: Tensor::zeros([1, 1, 1, 1], &device),
-            weights: Vec::new(),
-            vectors: Vec::new(),
-        };
-        for (block, tape) in net.deep.iter().zip(self.deep).rev() {
-            d = block_backward(block, tape, d, Some(chunks), &mut grads, &device)?
-                .expect("input gradient asked for");
-        }
-        let [batch, blocks, _, channels] = self.film_dims;
-        let mut d_film = vec![0.0f32; batch * blocks * 2 * channels];
-        for (i, (block, tape)) in net.residual.iter().zip(self.residual).enumerate().rev() {
-            let (parts, d_x) =
-                residual_backward(block, tape, &self.coords, d, chunks, &mut grads, &device)?;
-            for (k, part) in parts.iter().enumerate() {
-                for n in 0..batch {
-                    d_film[((n * blocks + i) * 2 + k) * channels..][..channels]
-                        .copy_from_slice(&part[n * channels..][..channels]);
+    ) -> Result<FilmGradients, CpuError> {
+        (|| -> Result<FilmGradients, String> {
+            let [h, w, c] = self.out;
+            let dims = d_features.dims();
+            if dims != [self.batch, h * w * c] {
+                return Err(format!(
+                    "feature gradient is {dims:?}, the features were [{}, {}]",
+                    self.batch,
+                    h * w * c
+                ));
+            }
+            let device = self.device;
+            let chunks = self.chunk_floats;
+            let d_features = host(d_features.inner())?;
+            let mut d: Buf = d_features
+                .chunks(h * w * c)
+                .flat_map(|sample| channels_last(sample, c))
+                .collect::<Vec<f32>>()
+                .into();
+            let mut grads = FilmGradients {
+                film: Tensor::zeros([1, 1, 1, 1], &device),
+                weights: Vec::new(),
+                vectors: Vec::new(),
+            };
+            for (block, tape) in net.deep.iter().zip(self.deep).rev() {
+                d = block_backward(block, tape, d, Some(chunks), &mut grads, &device)?
+                    .expect("input gradient asked for");
+            }
+            let [batch, blocks, _, channels] = self.film_dims;
+            let mut d_film = vec![0.0f32; batch * blocks * 2 * channels];
+            for (i, (block, tape)) in net.residual.iter().zip(self.residual).enumerate().rev() {
+                let (parts, d_x) =
+                    residual_backward(block, tape, &self.coords, d, chunks, &mut grads, &device)?;
+                for (k, part) in parts.iter().enumerate() {
+                    for n in 0..batch {
+                        d_film[((n * blocks + i) * 2 + k) * channels..][..channels]
+                            .copy_from_slice(&part[n * channels..][..channels]);
+                    }
+                }
+                d = d_x;
+            }
+            let stages = net.stem.len();
+            for (index, (block, tape)) in net.stem.iter().zip(self.stem).enumerate().rev() {
+                // The image needs no gradient.
+                let wanted = (index > 0).then_some(chunks);
+                match block_backward(block, tape, d, wanted, &mut grads, &device)? {
+                    Some(d_x) => d = d_x,
+                    None => {
+                        debug_assert_eq!(index, 0, "only the first of {stages} stem convs");
+                        d = Buf::zeros(0);
+                    }
                 }
             }
-            d = d_x;
-        }
-        let stages = net.stem.len();
-        for (index, (block, tape)) in net.stem.iter().zip(self.stem).enumerate().rev() {
-            // The image needs no gradient.
-            let wanted = (index > 0).then_some(chunks);
-            match block_backward(block, tape, d, wanted, &mut grads, &device)? {
-                Some(d_x) => d = d_x,
-                None => {
-                    debug_assert_eq!(index, 0, "only the first of {stages} stem convs");
-                    d = Buf::zeros(0);
-                }
-            }
-        }
-        grads.film = Tensor::from_data(TensorData::new(d_film, self.film_dims), &device);
-        Ok(grads)
+            grads.film = Tensor::from_data(TensorData::new(d_film, self.film_dims), &device);
+            Ok(grads)
+        })()
+        .map_err(CpuError::Layer)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vision::FilmNetworkConfig;
     use burn::tensor::Distribution;
+    use lelan_model::vision::FilmNetworkConfig;
 
     fn relative<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
         let d = (a - b.clone()).square().sum().into_scalar::<f32>().sqrt();
@@ -1186,8 +1212,8 @@ mod tests {
         film: Tensor<4>,
         tape: &FilmTape,
     ) -> usize {
-        use crate::vision::lowering::conv2d_lowered;
         use burn::tensor::activation::relu;
+        use lelan_model::vision::conv2d_lowered;
         // The modules' ReLU inputs, in the order of the tape's buffers below.
         let mut module: Vec<Tensor<4>> = Vec::new();
         let mut x = image;
@@ -1253,14 +1279,15 @@ mod tests {
         let config = FilmNetworkConfig::new(6, 80, vec![5, 3, 3], 2, vec![48, 32]);
         let mut net = config.init(&device);
         for block in net.stem.iter_mut().chain(net.deep.iter_mut()) {
-            crate::vision::prepared::tests::randomise_affine(&mut block.norm);
+            crate::prepared::film::tests::randomise_affine(&mut block.norm);
         }
         for block in &mut net.residual {
-            crate::vision::prepared::tests::randomise_affine(&mut block.norm2);
+            crate::prepared::film::tests::randomise_affine(&mut block.norm2);
         }
         let [batch, h, w] = [3, 45, 38];
         // Inputs on which both forwards take the same branch at every ReLU: 195 draws in 200
         // here (`branch_disagreements`; each of the other 5 had one such input and failed).
+        let cache = Arc::new(Scratch::default());
         let (image, film, features, taped_features, tape) =
             (0..8)
                 .find_map(|_| {
@@ -1270,7 +1297,7 @@ mod tests {
                     let features = net.forward(image.clone(), text.clone());
                     let film = net.film_parameters(text);
                     let (taped_features, tape) = net
-                        .forward_taped(image.clone(), film.clone())
+                        .forward_taped(image.clone(), film.clone(), &cache)
                         .expect("host forward");
                     (branch_disagreements(&net, image.clone(), film.clone(), &tape) == 0)
                         .then_some((image, film, features, taped_features, tape))
@@ -1360,7 +1387,7 @@ mod tests {
 
         // Again, now on the row buffers the first pass left (kept, not zeroed): the same bits.
         let (_, tape) = net
-            .forward_taped(image_again, film_again)
+            .forward_taped(image_again, film_again, &cache)
             .expect("host forward");
         let again = tape
             .with_chunk_floats(1 << 12)

@@ -12,10 +12,10 @@
 //! channels of each of the 16 element-wise products is one matrix product, so the layer is
 //! 16 products `V_ξ[tiles, C_in] × U_ξ[C_in, C_out]` (one batched call) with `U = G g Gᵀ`
 //! prepared once: 16·C_in·C_out multiply-adds per tile of 4 outputs against 36·C_in·C_out
-//! for the row matrix ([`PreparedConv`](super::PreparedConv)), 2.25× fewer, and the input
+//! for the row matrix ([`PreparedConv`](crate::prepared::film::PreparedConv)), 2.25× fewer, and the input
 //! transform reads each input value ~4 times where the row matrix copies it 9 times.
 //!
-//! In inference it is opt-in ([`PrepareOptions::winograd`](super::PrepareOptions)). In
+//! In inference it is opt-in ([`PrepareOptions::winograd`](crate::PrepareOptions)). In
 //! training the same algebra run backwards gives the residual convolutions' weight and input
 //! gradients ([`conv3x3_backward`], by default on the host path): their rounding differs
 //! from the row-matrix products' by the size of either's error on random data (tests below),
@@ -32,7 +32,7 @@ use burn::nn::conv::Conv2d;
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
-use super::prepared::{
+use crate::prepared::film::{
     Pass, Scratch, bias_or_zeros, dense_undilated, host, padding, values, values_mut,
 };
 
@@ -54,7 +54,12 @@ pub struct WinogradConv {
 impl WinogradConv {
     /// Prepares `conv` when it is a dense, undilated 3×3 convolution of stride 1 with the
     /// same zero padding on every side, else an error naming what differs.
-    pub fn new(conv: &Conv2d) -> Result<Self, String> {
+    pub fn new(conv: &Conv2d) -> Result<Self, crate::CpuError> {
+        Self::build(conv).map_err(crate::CpuError::Layer)
+    }
+
+    /// [`WinogradConv::new`] with the error as text, for the callers inside this crate.
+    pub(crate) fn build(conv: &Conv2d) -> Result<Self, String> {
         let [c_out, c_in, kh, kw] = conv.weight.val().dims();
         if [kh, kw] != [3, 3] || conv.stride != [1, 1] {
             return Err(format!(
@@ -110,7 +115,7 @@ impl WinogradConv {
     }
 
     /// [`WinogradConv::forward`] within a forward pass.
-    pub(super) fn forward_with(
+    pub(crate) fn forward_with(
         &self,
         x: &[f32],
         [h, w]: [usize; 2],
@@ -191,7 +196,7 @@ const G: [[f64; 3]; 4] = [
 /// `weight` is OIHW. Returns `(dg` OIHW, `dx` `[batch·h·w, c_in])`. The transformed input and
 /// output gradient go back to `buffers` for the next call of the same sizes.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn conv3x3_backward(
+pub(crate) fn conv3x3_backward(
     weight: &[f32],
     x: &[f32],
     [batch, h, w, c_in]: [usize; 4],
@@ -248,7 +253,7 @@ pub(super) fn conv3x3_backward(
 
 /// `g` OIHW `[c_out, c_in, 3, 3]` → `U` `[16, c_in, c_out]`, `U_{4r+s} = (G g Gᵀ)_{rs}`,
 /// in f64. One task per `(ξ, c)` row of `U`.
-pub(super) fn transform_weights(g: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
+pub(crate) fn transform_weights(g: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
     assert_eq!(
         g.len(),
         c_out * c_in * 9,
@@ -275,7 +280,7 @@ pub(super) fn transform_weights(g: &[f32], c_in: usize, c_out: usize) -> Vec<f32
 /// The adjoint of [`transform_weights`], for the weight gradient: `dU` `[16, c_in, c_out]` →
 /// `dg` OIHW `[c_out, c_in, 3, 3]`, `dg_ij = Σ_rs G_ri G_sj dU_{4r+s}`, in f64. One task per
 /// output channel.
-pub(super) fn transform_weights_adjoint(du: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
+pub(crate) fn transform_weights_adjoint(du: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
     assert_eq!(
         du.len(),
         TILE * c_in * c_out,
@@ -316,7 +321,7 @@ fn per_tile_row(v: &mut [f32], rows: usize, row: usize) -> Vec<Vec<&mut [f32]>> 
 /// `Bᵀ d B` of every tile: `x` `[batch·h·w, c]` channels last → `v` `[16, batch·th·tw, c]`
 /// (tiles sample by sample). Input outside the map reads as zero. One task per row of tiles;
 /// every channel vector is transformed whole, so the inner loops run over contiguous channels.
-pub(super) fn transform_input(
+pub(crate) fn transform_input(
     x: &[f32],
     [batch, h, w, c]: [usize; 4],
     p: usize,
@@ -442,7 +447,7 @@ fn transform_output(
 /// `[batch·ho·wo, c]` channels last → `dm` `[16, batch·th·tw, c]`, `dm = A dY Aᵀ` per tile,
 /// with the outputs an edge tile has beyond an odd-sized map read as zero. One task per row
 /// of tiles, as [`transform_input`].
-pub(super) fn transform_output_adjoint(
+pub(crate) fn transform_output_adjoint(
     d_y: &[f32],
     [batch, ho, wo]: [usize; 3],
     [th, tw]: [usize; 2],
@@ -503,7 +508,7 @@ pub(super) fn transform_output_adjoint(
 /// reads four input rows and the next one starts two rows further, so the even rows of tiles
 /// (one task each) add into disjoint input rows, and then the odd ones: the tasks never write
 /// the same memory, and every input takes its tiles' values in the same order on every run.
-pub(super) fn transform_input_adjoint(
+pub(crate) fn transform_input_adjoint(
     dv: &[f32],
     [batch, h, w, c]: [usize; 4],
     p: usize,
@@ -588,7 +593,7 @@ pub(super) fn transform_input_adjoint(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vision::prepared::{channel_major, channels_last};
+    use crate::prepared::film::{channel_major, channels_last};
     use burn::nn::PaddingConfig2d;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::Distribution;
@@ -612,7 +617,7 @@ mod tests {
             let chw = host(x.clone().flatten::<1>(0, 3)).expect("f32");
             let g = host(conv.weight.val()).expect("f32");
             let reference = direct_f64(&chw, &g, [c_in, c_out, h, w], p);
-            let wino = WinogradConv::new(&conv).expect("3×3 stride 1");
+            let wino = WinogradConv::build(&conv).expect("3×3 stride 1");
             let scratch = Scratch::default();
             let (y, [ho, wo]) = wino.forward(&channels_last(&chw, c_in), [h, w], &scratch);
             assert_eq!([ho, wo], [h + 2 * p - 2, w + 2 * p - 2]);
@@ -634,15 +639,15 @@ mod tests {
         let strided = Conv2dConfig::new([2, 2], [3, 3])
             .with_stride([2, 2])
             .init(&device);
-        let err = WinogradConv::new(&strided).expect_err("stride 2");
+        let err = WinogradConv::build(&strided).expect_err("stride 2");
         assert!(err.contains("stride [2, 2]"), "{err}");
         let five = Conv2dConfig::new([2, 2], [5, 5]).init(&device);
-        assert!(WinogradConv::new(&five).expect_err("5×5").contains("5×5"));
+        assert!(WinogradConv::build(&five).expect_err("5×5").contains("5×5"));
         let uneven = Conv2dConfig::new([2, 2], [3, 3])
             .with_padding(PaddingConfig2d::Explicit(0, 0, 1, 1))
             .init(&device);
         assert!(
-            WinogradConv::new(&uneven)
+            WinogradConv::build(&uneven)
                 .expect_err("0 then 1")
                 .contains("equal")
         );

@@ -55,7 +55,12 @@ impl ThinProduct {
     /// `w`: `[k, n]` row-major. When `n` is not a multiple of the tile width (64 with
     /// AVX-512, 32 with AVX2), the last tile is padded with zero columns, whose products are
     /// computed and dropped. An error when the sizes disagree or one is zero.
-    pub fn new(w: &[f32], [k, n]: [usize; 2]) -> Result<Self, String> {
+    pub fn new(w: &[f32], dims: [usize; 2]) -> Result<Self, crate::CpuError> {
+        Self::build(w, dims).map_err(crate::CpuError::Layer)
+    }
+
+    /// [`ThinProduct::new`] with the error as text, for the callers inside this crate.
+    pub(crate) fn build(w: &[f32], [k, n]: [usize; 2]) -> Result<Self, String> {
         let tile = VECTORS * lanes();
         if w.len() != k * n {
             return Err(format!("weight holds {} values, not {k}·{n}", w.len()));
@@ -203,7 +208,7 @@ mod tests {
         ] {
             let x = values(m * k, m as u64);
             let w = values(k * n, k as u64);
-            let p = ThinProduct::new(&w, [k, n]).expect("prepares");
+            let p = ThinProduct::build(&w, [k, n]).expect("prepares");
             let y = p.multiply(&x, m);
             for i in 0..m {
                 for j in 0..n {
@@ -236,7 +241,7 @@ mod tests {
         ] {
             let x = values(m * k, 7 + m as u64);
             let w = values(k * n, 11 + k as u64);
-            let y = ThinProduct::new(&w, [k, n])
+            let y = ThinProduct::build(&w, [k, n])
                 .expect("prepares")
                 .multiply(&x, m);
             for i in 0..m {
@@ -260,9 +265,9 @@ mod tests {
     #[test]
     fn refuses_a_weight_of_the_wrong_size() {
         let tile = VECTORS * lanes();
-        let e = ThinProduct::new(&[0.0; 5], [2, tile]).expect_err("too short");
+        let e = ThinProduct::build(&[0.0; 5], [2, tile]).expect_err("too short");
         assert!(e.contains("holds 5 values"), "{e}");
-        let e = ThinProduct::new(&[], [0, 4]).expect_err("empty");
+        let e = ThinProduct::build(&[], [0, 4]).expect_err("empty");
         assert!(e.contains("[0, 4]"), "{e}");
     }
 }

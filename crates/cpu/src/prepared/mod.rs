@@ -1,0 +1,4 @@
+//! Networks with their weights prepared once for inference on a CPU device.
+
+pub mod efficientnet;
+pub mod film;

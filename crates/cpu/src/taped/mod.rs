@@ -1,0 +1,3 @@
+//! The FiLM network's taped host forward and its backward, for training on a CPU device.
+
+pub mod film;
