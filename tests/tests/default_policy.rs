@@ -22,8 +22,8 @@ const FLOOR: f64 = 6.0 / 12.0;
 fn shipped_policy() -> (PolicyDriver, RobotConfig, CameraRig) {
     let weights =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/tiny.safetensors");
-    let policy = lelan_infer::Policy::load(&weights, None, &burn::tensor::Device::flex())
-        .and_then(lelan_infer::Policy::prepare_for_cpu)
+    let options = lelan_infer::LoadOptions::default();
+    let policy = lelan_infer::Policy::load(&weights, &options, &burn::tensor::Device::flex())
         .expect("weights/tiny.safetensors loads");
     let driver = PolicyDriver::new(policy);
     let rig = eval_rig(driver.image_px());

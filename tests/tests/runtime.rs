@@ -6,7 +6,8 @@ use image::{ImageBuffer, Rgb};
 use lelan_cpu::CpuPolicy;
 use lelan_infer::image::{normalised_tensor, resize_square};
 use lelan_infer::{
-    HistoryCacheStats, ImageRef, InferError, Observation, PixelLayout, Policy, PrepareOptions,
+    HISTORY_TICKS, HistoryCacheStats, ImageRef, InferError, LoadOptions, Observation, PixelLayout,
+    Policy, PrepareOptions, is_host_device,
 };
 use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
 use lelan_model::weights::{
@@ -49,7 +50,7 @@ fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
     let tower = text_config.init(&device);
     let path = dir.join("tiny.safetensors");
     save_native_bundle(&network, &config, &tower, &text_config, &path).expect("save");
-    let policy = Policy::load(&path, None, &device).expect("load");
+    let policy = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
 
     let rgb = picture();
     let prompt = "go to the blue sofa";
@@ -83,7 +84,7 @@ fn native_bundle_acts_like_the_network_and_bgr_is_bgr() {
     // stayed at 2e-8–4e-7 m, while ‖Δx‖/‖x‖ reached 1.6e-5 once in CI.
     // The same for the opt-in Winograd residual convolutions.
     for options in [PrepareOptions::default(), PrepareOptions { winograd: true }] {
-        let prepared = Policy::load(&path, None, &device)
+        let prepared = Policy::load(&path, &LoadOptions::modules(), &device)
             .expect("load")
             .prepare_for_cpu_with(options)
             .expect("prepares");
@@ -177,7 +178,7 @@ fn history_tokens_are_kept_for_the_tick_that_uses_them() {
     let frames: Vec<_> = (0..TICKS).map(drive_frame).collect();
     let past = |t: u32| &frames[t.saturating_sub(LAG) as usize];
     for prepare in [false, true] {
-        let policy = Policy::load(&path, None, &device).expect("load");
+        let policy = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
         let (policy, prepared) = if prepare {
             let p = network.prepare().expect("prepares");
             (policy.prepare_for_cpu().expect("prepares"), Some(p))
@@ -228,7 +229,7 @@ fn history_tokens_are_kept_for_the_tick_that_uses_them() {
         );
     }
     // Without the cache every tick after the first encodes both frames.
-    let uncached = Policy::load(&path, None, &device)
+    let uncached = Policy::load(&path, &LoadOptions::modules(), &device)
         .expect("load")
         .with_history_cache(0);
     for t in 0..TICKS {
@@ -247,7 +248,7 @@ fn history_tokens_are_kept_for_the_tick_that_uses_them() {
     // the tick after it served as history); one of LAG − 1 frames drops every frame before
     // it comes back, and finds only the first frame at ticks 1 and 2.
     for (frames_kept, hits) in [(LAG, TICKS - 1), (LAG - 1, 2)] {
-        let small = Policy::load(&path, None, &device)
+        let small = Policy::load(&path, &LoadOptions::modules(), &device)
             .expect("load")
             .with_history_cache(frames_kept as usize);
         for t in 0..TICKS {
@@ -287,8 +288,8 @@ fn official_checkpoint_brings_its_own_clip() {
     );
     let path = dir.join("lelan_official.safetensors");
     write_atomic(&path, &to_bytes(&tensors, &Default::default())).expect("write");
-    let policy =
-        Policy::load(&path, None, &device).expect("official checkpoint loads with its CLIP");
+    let policy = Policy::load(&path, &LoadOptions::modules(), &device)
+        .expect("official checkpoint loads with its CLIP");
     assert_eq!(policy.config().name, "official");
     let action = policy
         .act_rgb(&picture(), None, "go to the white and grey chair")
@@ -306,7 +307,7 @@ fn official_checkpoint_brings_its_own_clip() {
     let bare = dir.join("bare.safetensors");
     write_atomic(&bare, &to_bytes(&tensors, &Default::default())).expect("write");
     assert!(matches!(
-        Policy::load(&bare, None, &device),
+        Policy::load(&bare, &LoadOptions::modules(), &device),
         Err(InferError::NoTextEncoder { .. })
     ));
 }
@@ -319,7 +320,7 @@ fn missing_parts_are_errors() {
     let path = dir.join("tiny_col.safetensors");
     save_native(&config.init(&device), &config, &path).expect("save");
     assert!(matches!(
-        Policy::load(&path, None, &device),
+        Policy::load(&path, &LoadOptions::modules(), &device),
         Err(InferError::NoTextEncoder { .. })
     ));
     let text_config = ClipTextConfig::tiny();
@@ -331,7 +332,7 @@ fn missing_parts_are_errors() {
         &path,
     )
     .expect("save");
-    let policy = Policy::load(&path, None, &device).expect("load");
+    let policy = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
     let e = policy
         .act_rgb(&picture(), None, "go to the door")
         .expect_err("needs history");
@@ -343,7 +344,7 @@ fn missing_parts_are_errors() {
     assert_eq!(action.v_mps.len(), 24);
     // The CPU path prepares the EfficientNet history encoder too: the same action within
     // 1e-5, and the same error without a history frame.
-    let prepared = Policy::load(&path, None, &device)
+    let prepared = Policy::load(&path, &LoadOptions::modules(), &device)
         .expect("load")
         .prepare_for_cpu()
         .expect("prepares");
@@ -376,7 +377,7 @@ fn missing_parts_are_errors() {
     )
     .expect("save");
     assert!(matches!(
-        Policy::load(&path, None, &device),
+        Policy::load(&path, &LoadOptions::modules(), &device),
         Err(InferError::TextWidth {
             expected: 128,
             found: 64
@@ -395,19 +396,14 @@ fn the_runtime_crate_example_names_a_file_that_loads_and_acts() {
         .nth(1)
         .and_then(|rest| rest.split('"').next())
         .expect("the example loads a file by name");
-    let policy = Policy::load(&root.join(named), None, &device())
-        .and_then(Policy::prepare_for_cpu)
+    let policy = Policy::load(&root.join(named), &LoadOptions::default(), &device())
         .unwrap_or_else(|e| panic!("the example's {named}: {e}"));
+    // On flex the default is the prepared path.
+    assert!(policy.is_prepared_for_cpu());
     let frame = vec![0u8; 640 * 480 * 3];
     let image = ImageRef::new(&frame, 640, 480, PixelLayout::Bgr8).expect("640×480 BGR");
     let action = policy
-        .act(
-            &Observation {
-                current: image,
-                history: None,
-            },
-            "go to the red chair",
-        )
+        .act_stream(image, "go to the red chair")
         .expect("acts");
     assert_eq!(action.v_mps.len(), 24);
     assert!(
@@ -417,4 +413,80 @@ fn the_runtime_crate_example_names_a_file_that_loads_and_acts() {
             .chain(&action.w_radps)
             .all(|v| v.is_finite())
     );
+}
+
+#[test]
+fn load_prepares_on_a_host_device_unless_told_not_to() {
+    let device = device();
+    assert!(is_host_device(&device) && is_host_device(&device.clone().autodiff()));
+    let dir = scratch_dir("runtime-load-options");
+    let (config, text_config) = (LelanConfig::tiny(), ClipTextConfig::tiny());
+    let path = dir.join("tiny.safetensors");
+    save_native_bundle(
+        &config.init(&device),
+        &config,
+        &text_config.init(&device),
+        &text_config,
+        &path,
+    )
+    .expect("save");
+    let auto = Policy::load(&path, &LoadOptions::default(), &device).expect("load");
+    let modules = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
+    assert!(auto.is_prepared_for_cpu() && !modules.is_prepared_for_cpu());
+    // The two paths agree (within the prepared path's 1e-5).
+    let prompt = "go to the red chair";
+    let (a, b) = (
+        auto.act_rgb(&picture(), None, prompt).expect("act"),
+        modules.act_rgb(&picture(), None, prompt).expect("act"),
+    );
+    assert!(relative(&a.v_mps, &b.v_mps) < 1e-5);
+    assert!(relative(&a.w_radps, &b.w_radps) < 1e-5);
+}
+
+#[test]
+fn a_stream_gives_a_history_policy_the_frame_of_history_ticks_before() {
+    let dir = scratch_dir("runtime-stream");
+    let device = device();
+    device.seed(4);
+    let (config, text_config) = (LelanConfig::tiny_col(), ClipTextConfig::tiny());
+    let path = dir.join("tiny_col.safetensors");
+    save_native_bundle(
+        &config.init(&device),
+        &config,
+        &text_config.init(&device),
+        &text_config,
+        &path,
+    )
+    .expect("save");
+    let policy = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
+    let prompt = "go to the blue sofa";
+    let ticks = HISTORY_TICKS as u32 + 4;
+    let frames: Vec<_> = (0..ticks).map(drive_frame).collect();
+    // By hand: the frame HISTORY_TICKS calls back, the first frame until there is one.
+    let by_hand = |t: u32| {
+        let past = &frames[t.saturating_sub(HISTORY_TICKS as u32) as usize];
+        policy
+            .act_rgb(&frames[t as usize], Some(past), prompt)
+            .expect("act")
+            .v_mps
+    };
+    let expected: Vec<_> = (0..ticks).map(by_hand).collect();
+    for round in 0..2 {
+        // A second stream after reset_stream starts again from its own first frame.
+        policy.reset_stream();
+        for t in 0..ticks {
+            let got = policy
+                .act_stream_rgb(&frames[t as usize], prompt)
+                .expect("act")
+                .v_mps;
+            assert_eq!(got, expected[t as usize], "round {round}, tick {t}");
+        }
+    }
+    // The history matters: tick 12 with the frame of tick 11 as history acts otherwise.
+    let t = ticks - 1;
+    let other = policy
+        .act_rgb(&frames[t as usize], Some(&frames[t as usize - 1]), prompt)
+        .expect("act")
+        .v_mps;
+    assert_ne!(other, expected[t as usize]);
 }

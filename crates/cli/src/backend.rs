@@ -33,7 +33,7 @@ pub fn device(name: &str) -> anyhow::Result<Device> {
 }
 
 /// Whether a backend computes on the host CPU, where policies take their prepared encoders
-/// (`lelan_infer::Policy::prepare_for_cpu`).
+/// and training its host FiLM path.
 pub fn is_cpu(name: &str) -> bool {
     matches!(name, "flex" | "ndarray")
 }
@@ -49,13 +49,13 @@ pub fn load_policy(
 ) -> anyhow::Result<lelan_infer::Policy> {
     use anyhow::Context;
     let device = device(backend)?;
-    let policy = lelan_infer::Policy::load(weights, clip, &device)
-        .with_context(|| format!("loading {}", weights.display()))?;
-    Ok(if is_cpu(backend) {
-        policy.prepare_for_cpu_with(options)?
-    } else {
-        policy
-    })
+    let options = lelan_infer::LoadOptions {
+        clip: clip.map(std::path::Path::to_path_buf),
+        prepare: options,
+        ..Default::default()
+    };
+    lelan_infer::Policy::load(weights, &options, &device)
+        .with_context(|| format!("loading {}", weights.display()))
 }
 
 /// `n` devices of a backend for data-parallel training: `n` flex (or ndarray) CPU workers, or

@@ -174,8 +174,7 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// How many ticks back the official node's history frame is (its 10-entry buffer at 10 Hz).
-const HISTORY_TICKS: usize = 10;
+use lelan_infer::HISTORY_TICKS;
 
 /// A robot's drive for `bench --act`: one distinct 640×480 PNG per call, each decoded when
 /// it is the current frame and kept as RGB for the call that takes it as history

@@ -1,8 +1,5 @@
 //! A policy file driving the simulated robot through the runtime a robot embeds.
 
-use std::collections::VecDeque;
-
-use image::RgbImage;
 use lelan_data::camera::point_cloud;
 use lelan_infer::{Controller as RateController, ControllerConfig, Policy};
 use lelan_infer::{InferError, Odometry, SafetyGuard};
@@ -10,10 +7,6 @@ use lelan_sim::baseline::obstacle_points;
 use lelan_sim::episode::{Controller, ControllerError, Observation};
 use lelan_sim::geometry::V2;
 use lelan_sim::robot::Command;
-
-/// Ticks between a history policy's current frame and its history frame: the frame one
-/// second back at the simulator's 10 Hz, as the official node keeps it.
-pub const HISTORY_TICKS: usize = 10;
 
 /// A policy driving the simulated robot: every tick it runs the network on the frame, and the
 /// runtime's receding-horizon controller turns the prediction into a command (first command,
@@ -26,8 +19,6 @@ pub struct PolicyDriver {
     policy: Policy,
     control: RateController,
     prompt: String,
-    /// Frames of the last second, for history presets ([`HISTORY_TICKS`] back).
-    past: VecDeque<RgbImage>,
     path: Vec<V2>,
     /// The depth-camera collision guard, when it drives behind one.
     guard: Option<SafetyGuard>,
@@ -42,7 +33,6 @@ impl PolicyDriver {
             policy,
             control: RateController::new(ControllerConfig::default()),
             prompt: String::new(),
-            past: VecDeque::new(),
             path: Vec::new(),
             guard: None,
             error: None,
@@ -69,7 +59,8 @@ impl Controller for PolicyDriver {
     fn reset(&mut self, prompt: &str) {
         self.control.reset();
         self.prompt = prompt.to_string();
-        self.past.clear();
+        // A history policy's frame of 1 s before comes from this episode only.
+        self.policy.reset_stream();
         self.path.clear();
         self.error = None;
         if let Some(g) = &mut self.guard {
@@ -78,13 +69,12 @@ impl Controller for PolicyDriver {
     }
 
     fn act(&mut self, o: &Observation) -> Command {
-        let frame = o.frame.rgb_image();
-        self.past.push_back(frame.clone());
-        if self.past.len() > HISTORY_TICKS + 1 {
-            self.past.pop_front();
-        }
-        let history = self.past.front();
-        let action = match self.policy.act_rgb(&frame, history, &self.prompt) {
+        // The simulator ticks at the official node's 10 Hz, so the stream's history frame is
+        // the one of 1 s before ([`lelan_infer::HISTORY_TICKS`]).
+        let action = match self
+            .policy
+            .act_stream_rgb(&o.frame.rgb_image(), &self.prompt)
+        {
             Ok(action) => action,
             Err(e) => {
                 self.path.clear();

@@ -6,12 +6,12 @@
 //! ```no_run
 //! use burn::tensor::Device;
 //! use lelan_eval::{PolicyDriver, Runner, eval_episodes, eval_rig, paper_columns};
-//! use lelan_infer::Policy;
+//! use lelan_infer::{LoadOptions, Policy};
 //! use lelan_sim::robot::RobotConfig;
 //!
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
-//! let policy = Policy::load("weights/tiny.safetensors".as_ref(), None, &Device::flex())?
-//!     .prepare_for_cpu()?;
+//! let weights = "weights/tiny.safetensors".as_ref();
+//! let policy = Policy::load(weights, &LoadOptions::default(), &Device::flex())?;
 //! let mut driver = PolicyDriver::new(policy);
 //! let (robot, rig) = (RobotConfig::default(), eval_rig(driver.image_px()));
 //! let specs = eval_episodes(0..1, &rig, &robot);
@@ -26,7 +26,7 @@ mod error;
 mod run;
 mod table;
 
-pub use driver::{HISTORY_TICKS, PolicyDriver};
+pub use driver::PolicyDriver;
 pub use episodes::{describe_ending, episode_pictures, eval_episodes, eval_rig, shuffled_prompts};
 pub use error::EvalError;
 pub use run::{Baseline, FrontEnds, Progress, Runner, front_ends};

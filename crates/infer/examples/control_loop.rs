@@ -1,8 +1,8 @@
 //! A robot's control loop around lelan-infer: a camera thread delivers frames, the loop runs
 //! the policy on the newest one at 10 Hz and sends the controller's command. For a policy with
-//! a history encoder (`lelan_col`) it keeps the last frames as the official node does and
-//! passes the one 10 ticks old; the policy keeps that frame's token from the tick it was
-//! current, so each tick encodes one frame.
+//! a history encoder (`lelan_col`), `Policy::act_stream` keeps the last frames as the official
+//! node does and passes the one 10 ticks old, and keeps that frame's token from the tick it
+//! was current, so each tick encodes one frame.
 //!
 //! ```sh
 //! cargo run --release -p lelan-infer --example control_loop -- POLICY.safetensors "go to the red chair"
@@ -10,12 +10,11 @@
 //! The camera here is simulated (a moving gradient); replace `grab_frame` and `send` with the
 //! robot's own I/O.
 
-use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
-use lelan_infer::{Controller, ControllerConfig, ImageRef, Observation, PixelLayout, Policy};
+use lelan_infer::{Controller, ControllerConfig, ImageRef, LoadOptions, PixelLayout, Policy};
 
 /// A BGR frame as an OpenCV camera would give it, and when it was taken.
 struct Frame {
@@ -41,9 +40,6 @@ fn grab_frame(t: usize) -> Frame {
     }
 }
 
-/// How many ticks back the history frame is (the official node's 10-entry buffer at 10 Hz).
-const HISTORY_TICKS: usize = 10;
-
 fn send(v_mps: f64, w_radps: f64) {
     println!("cmd_vel: linear.x = {v_mps:+.3} m/s, angular.z = {w_radps:+.3} rad/s");
 }
@@ -55,8 +51,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         std::process::exit(2);
     };
     let device = Device::flex();
-    // On a CPU device, the prepared path: same outputs, 1.5–1.9× faster.
-    let policy = Policy::load(weights.as_ref(), None, &device)?.prepare_for_cpu()?;
+    // On a CPU device the prepared path is the default: same outputs, 1.5–1.9× faster.
+    let policy = Policy::load(weights.as_ref(), &LoadOptions::default(), &device)?;
     let mut controller = Controller::new(ControllerConfig::default());
 
     // The camera runs on its own thread and keeps only the newest frame.
@@ -73,41 +69,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
     let start = Instant::now();
     let period = Duration::from_secs_f64(controller.period_s());
-    // The frames of the last ticks, oldest first (only kept for a policy with history).
-    let mut past: VecDeque<Frame> = VecDeque::new();
-    let keeps_history = policy.config().history.is_some();
     for _ in 0..30 {
         let tick = Instant::now();
         let frame = latest.lock().ok().and_then(|mut f| f.take());
         let prediction = match &frame {
             Some(f) => {
                 let image = ImageRef::new(&f.bgr, f.width, f.height, PixelLayout::Bgr8)?;
-                // Until 10 ticks have passed, the oldest frame there is (the official node
-                // starts with its buffer full of the first frame).
-                let history = match past.front() {
-                    Some(p) if keeps_history => {
-                        Some(ImageRef::new(&p.bgr, p.width, p.height, PixelLayout::Bgr8)?)
-                    }
-                    _ if keeps_history => Some(image),
-                    _ => None,
-                };
-                let action = policy.act(
-                    &Observation {
-                        current: image,
-                        history,
-                    },
-                    &prompt,
-                )?;
+                // A history policy (`lelan_col`) keeps the frame of HISTORY_TICKS calls
+                // before itself (the first frame until there is one, as the official node).
+                let action = policy.act_stream(image, &prompt)?;
                 Some(action.prediction(f.taken.duration_since(start).as_secs_f64()))
             }
             None => None,
         };
-        if let Some(f) = frame.filter(|_| keeps_history) {
-            past.push_back(f);
-            if past.len() > HISTORY_TICKS {
-                past.pop_front();
-            }
-        }
         let command = controller.tick(start.elapsed().as_secs_f64(), prediction.as_ref());
         send(command.v_mps, command.w_radps);
         if let Some(reason) = command.stop {

@@ -4,17 +4,18 @@
 //!
 //! ```no_run
 //! use burn::tensor::Device;
-//! use lelan_infer::{Controller, ControllerConfig, ImageRef, Observation, PixelLayout, Policy};
+//! use lelan_infer::{Controller, ControllerConfig, ImageRef, LoadOptions, PixelLayout, Policy};
 //!
 //! # fn main() -> Result<(), lelan_infer::InferError> {
 //! let device = Device::flex();
-//! // On a CPU device, the prepared FiLM/EfficientNet path (same outputs, 1.5–1.9× faster).
-//! let policy = Policy::load("weights/tiny.safetensors".as_ref(), None, &device)?
-//!     .prepare_for_cpu()?;
+//! // On a CPU device the encoders run the prepared path (same outputs, 1.5–1.9× faster).
+//! let options = LoadOptions::default();
+//! let policy = Policy::load("weights/tiny.safetensors".as_ref(), &options, &device)?;
 //! let mut controller = Controller::new(ControllerConfig::default());
 //! let frame = vec![0u8; 640 * 480 * 3]; // from the camera, BGR as OpenCV gives it
 //! let image = ImageRef::new(&frame, 640, 480, PixelLayout::Bgr8)?;
-//! let action = policy.act(&Observation { current: image, history: None }, "go to the red chair")?;
+//! // One call per tick: a history policy keeps its frame of 1 s before itself.
+//! let action = policy.act_stream(image, "go to the red chair")?;
 //! let command = controller.tick(0.0, Some(&action.prediction(0.0)));
 //! println!("v = {} m/s, ω = {} rad/s", command.v_mps, command.w_radps);
 //! # Ok(()) }
@@ -36,5 +37,7 @@ pub use frame_tokens::HistoryCacheStats;
 pub use image::{ImageRef, PixelLayout};
 #[cfg(feature = "cpu")]
 pub use lelan_cpu::PrepareOptions;
-pub use policy::{Action, Observation, Policy};
+pub use policy::{
+    Action, CpuPath, HISTORY_TICKS, LoadOptions, Observation, Policy, is_host_device,
+};
 pub use safety::{Guarded, Odometry, SafetyConfig, SafetyGuard};

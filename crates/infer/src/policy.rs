@@ -1,6 +1,7 @@
 //! `Policy`: a weight file in, `act(image, prompt)` out.
 
-use std::path::Path;
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard, PoisonError};
 
 use burn::tensor::{Device, Tensor, TensorData};
@@ -18,6 +19,54 @@ use crate::frame_tokens::{DEFAULT_FRAMES, FrameTokens, HistoryCacheStats};
 use crate::image::{ImageRef, normalised_tensor, resize_square};
 #[cfg(feature = "cpu")]
 use lelan_cpu::PrepareOptions;
+
+/// Calls between a history policy's current frame and its history frame in
+/// [`Policy::act_stream`]: at the official node's 10 Hz, the frame about one second back (its
+/// 10-entry `context_queue`).
+pub const HISTORY_TICKS: usize = 10;
+
+/// Whether [`Policy::load`] runs the image encoders through the prepared CPU path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CpuPath {
+    /// Prepared on a host device (flex, ndarray), the modules elsewhere (a GPU).
+    #[default]
+    Auto,
+    /// Always the modules (the reference the prepared path is tested against).
+    Off,
+}
+
+/// How [`Policy::load`] builds a policy; the default suits a robot: the file's own text tower,
+/// the prepared CPU path on a host device.
+#[derive(Debug, Clone, Default)]
+pub struct LoadOptions {
+    /// CLIP ViT-B/32 weights for the text tower: needed by official checkpoints that lack
+    /// one and by native files without a text tower; replaces the file's own when given.
+    pub clip: Option<PathBuf>,
+    /// Where the image encoders run.
+    pub cpu_path: CpuPath,
+    /// Settings of the prepared path (opt-in Winograd).
+    #[cfg(feature = "cpu")]
+    pub prepare: PrepareOptions,
+}
+
+impl LoadOptions {
+    /// The modules alone, whatever the device ([`CpuPath::Off`]).
+    pub fn modules() -> Self {
+        Self {
+            cpu_path: CpuPath::Off,
+            ..Self::default()
+        }
+    }
+}
+
+/// Whether `device` computes on the host, where the prepared path runs: flex or ndarray,
+/// with or without autodiff. burn 0.22 names the backend of a device only in its `Debug`
+/// form, so that is what is read.
+pub fn is_host_device(device: &Device) -> bool {
+    let name = format!("{:?}", device.as_dispatch());
+    let inner = name.strip_prefix("Autodiff { device: ").unwrap_or(&name);
+    inner.starts_with("Flex") || inner.starts_with("NdArray")
+}
 
 /// What the robot sees now, and (for `lelan_col`) about one second before.
 #[derive(Debug, Clone, Copy)]
@@ -78,13 +127,29 @@ pub struct Policy {
     device: Device,
     /// History tokens of the frames seen last (`lelan_col`; see [`Policy::with_history_cache`]).
     frame_tokens: Mutex<FrameTokens>,
+    /// The last frames of [`Policy::act_stream`], oldest first (history policies only).
+    stream: Mutex<VecDeque<ImageBuffer<Rgb<u8>, Vec<u8>>>>,
 }
 
 impl Policy {
     /// Loads a policy file: a native file (config in its metadata; text tower inside it or
-    /// given as `clip`), or an official checkpoint (`.pth` or converted safetensors, whose
-    /// `text_encoder.*` CLIP weights are used unless `clip` is given).
-    pub fn load(path: &Path, clip: Option<&Path>, device: &Device) -> Result<Self, InferError> {
+    /// given as `options.clip`), or an official checkpoint (`.pth` or converted safetensors,
+    /// whose `text_encoder.*` CLIP weights are used unless `options.clip` is given). On a host
+    /// device the image encoders are prepared for the CPU path unless `options` says
+    /// [`CpuPath::Off`] (the same outputs within 1e-5, 1.5–1.9× faster; [`is_host_device`]).
+    pub fn load(path: &Path, options: &LoadOptions, device: &Device) -> Result<Self, InferError> {
+        let policy = Self::load_modules(path, options.clip.as_deref(), device)?;
+        let prepare = options.cpu_path == CpuPath::Auto && is_host_device(device);
+        #[cfg(feature = "cpu")]
+        if prepare {
+            return policy.prepare_for_cpu_with(options.prepare);
+        }
+        let _ = prepare;
+        Ok(policy)
+    }
+
+    /// The file's network and text tower on the modules.
+    fn load_modules(path: &Path, clip: Option<&Path>, device: &Device) -> Result<Self, InferError> {
         let text_from_clip = || -> Result<PromptEncoder, InferError> {
             let clip = clip.ok_or_else(|| InferError::NoTextEncoder {
                 path: path.to_owned(),
@@ -150,6 +215,7 @@ impl Policy {
             text,
             device: device.clone(),
             frame_tokens: Mutex::new(FrameTokens::new(DEFAULT_FRAMES)),
+            stream: Mutex::new(VecDeque::new()),
         })
     }
 
@@ -228,6 +294,42 @@ impl Policy {
         let current = observation.current.to_rgb();
         let history = observation.history.map(|h| h.to_rgb());
         self.act_rgb(&current, history.as_ref(), prompt)
+    }
+
+    /// Acts on the next frame of a camera stream at the control rate, keeping the history
+    /// frame itself: a history policy (`lelan_col`) gets the frame of [`HISTORY_TICKS`] calls
+    /// before (the stream's first frame until there is one), as the official node does; other
+    /// policies none. [`Policy::reset_stream`] starts a new stream.
+    pub fn act_stream(&self, current: ImageRef<'_>, prompt: &str) -> Result<Action, InferError> {
+        self.act_stream_rgb(&current.to_rgb(), prompt)
+    }
+
+    /// [`Policy::act_stream`] on a decoded RGB image.
+    pub fn act_stream_rgb(
+        &self,
+        current: &ImageBuffer<Rgb<u8>, Vec<u8>>,
+        prompt: &str,
+    ) -> Result<Action, InferError> {
+        if self.config.history.is_none() {
+            return self.act_rgb(current, None, prompt);
+        }
+        let history = {
+            let mut stream = self.stream.lock().unwrap_or_else(PoisonError::into_inner);
+            stream.push_back(current.clone());
+            if stream.len() > HISTORY_TICKS + 1 {
+                stream.pop_front();
+            }
+            stream.front().cloned()
+        };
+        self.act_rgb(current, history.as_ref(), prompt)
+    }
+
+    /// Forgets the frames of [`Policy::act_stream`]: the next call starts a new stream.
+    pub fn reset_stream(&self) {
+        self.stream
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clear();
     }
 
     /// [`Policy::act`] on decoded RGB images.
