@@ -345,14 +345,8 @@ pub fn stats(a: StatsArgs) -> anyhow::Result<()> {
     for (n, c) in &top {
         println!("  {c:>6.0}  {n}");
     }
-    let chart = lelan_sim::draw::bar_chart(
-        &format!("objects per noun, {} frames", report.frames.len()),
-        &top,
-        720,
-    );
-    chart
-        .save(&a.out)
-        .with_context(|| format!("writing {}", a.out.display()))?;
+    let title = format!("objects per noun, {} frames", report.frames.len());
+    crate::charts::save(&crate::charts::bar_chart(&title, &top)?, &a.out)?;
     println!("wrote {}", a.out.display());
     Ok(())
 }

@@ -4,6 +4,7 @@
 pub mod act;
 pub mod backend;
 pub mod bench;
+pub mod charts;
 pub mod eval;
 pub mod fixture;
 pub mod label;

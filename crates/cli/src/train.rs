@@ -64,87 +64,6 @@ pub fn training_device(backend: &str, run: &mut RunFile) -> anyhow::Result<burn:
     Ok(device)
 }
 
-/// Draws the loss curves (train J_pose per step in blue, validation J_pose in red).
-fn plot(
-    path: &std::path::Path,
-    train: &[(usize, f64)],
-    val: &[(usize, f64)],
-) -> anyhow::Result<()> {
-    let (w, h) = (640u32, 360u32);
-    let mut img = image::RgbImage::from_pixel(w, h, image::Rgb([255, 255, 255]));
-    let all: Vec<f64> = train
-        .iter()
-        .chain(val)
-        .map(|p| p.1)
-        .filter(|v| v.is_finite())
-        .collect();
-    let max_step = train
-        .iter()
-        .chain(val)
-        .map(|p| p.0)
-        .max()
-        .unwrap_or(1)
-        .max(1) as f64;
-    let top = all.iter().cloned().fold(f64::MIN, f64::max).max(1e-9);
-    let (x0, y0, x1, y1) = (44.0, 14.0, w as f64 - 10.0, h as f64 - 30.0);
-    for x in x0 as u32..x1 as u32 {
-        img.put_pixel(x, y1 as u32, image::Rgb([0, 0, 0]));
-    }
-    for y in y0 as u32..=y1 as u32 {
-        img.put_pixel(x0 as u32, y, image::Rgb([0, 0, 0]));
-    }
-    let to_px = |s: usize, v: f64| {
-        (
-            x0 + (x1 - x0) * s as f64 / max_step,
-            y1 - (y1 - y0) * (v / top).clamp(0.0, 1.0),
-        )
-    };
-    for (series, colour) in [(train, [40, 90, 220]), (val, [220, 40, 40])] {
-        for pair in series.windows(2) {
-            let (a, b) = (to_px(pair[0].0, pair[0].1), to_px(pair[1].0, pair[1].1));
-            lelan_sim::draw::line(
-                &mut img,
-                (a.0 as f32, a.1 as f32),
-                (b.0 as f32, b.1 as f32),
-                colour,
-                1.0,
-            );
-        }
-    }
-    use lelan_sim::draw::{text, text_width};
-    let ink = [40, 40, 40];
-    text(
-        &mut img,
-        44,
-        2,
-        "J_pose per step: training (blue), validation (red)",
-        ink,
-        1,
-    );
-    text(&mut img, 4, y0 as i64, &format!("{top:.3}"), ink, 1);
-    text(&mut img, 4, y1 as i64 - 7, "0", ink, 1);
-    text(&mut img, x0 as i64, y1 as i64 + 6, "0", ink, 1);
-    let last = format!("{max_step:.0}");
-    text(
-        &mut img,
-        x1 as i64 - text_width(&last, 1) as i64,
-        y1 as i64 + 6,
-        &last,
-        ink,
-        1,
-    );
-    text(
-        &mut img,
-        ((x0 + x1) / 2.0) as i64 - 12,
-        y1 as i64 + 16,
-        "step",
-        ink,
-        1,
-    );
-    img.save(path)
-        .with_context(|| format!("writing {}", path.display()))
-}
-
 /// Runs the command.
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let mut run = RunFile::read(&args.config, args.root.as_deref())?;
@@ -317,7 +236,8 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 )),
                 eta
             );
-            plot(&run.out_dir.join("loss.png"), &curve, &val_curve)?;
+            let chart = crate::charts::loss_curves(&curve, &val_curve)?;
+            crate::charts::save(&chart, &run.out_dir.join("loss.png"))?;
         } else {
             row += ",,,,,,,";
         }
