@@ -1,12 +1,11 @@
 //! The shipped default policy in closed loop: on a small fixed set of held-out episodes it
 //! must reach at least the floor set from its measured score (weights/README.md).
 
-use lelan_eval::{PolicyDriver, eval_episodes, eval_rig};
+use lelan_eval::{GoalPlanner, PolicyDriver, eval_episodes, eval_rig};
 use lelan_sim::baseline::StraightAhead;
 use lelan_sim::catalog::Category;
 use lelan_sim::episode::{EpisodeKind, EpisodeSpec, run_episode, run_episode_in};
 use lelan_sim::geometry::{Pose2, V2};
-use lelan_sim::goal_planner::GoalPlanner;
 use lelan_sim::prompt::{Prompt, PromptKind};
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;

@@ -7,12 +7,12 @@ use std::time::Instant;
 
 use anyhow::Context;
 use lelan_eval::{
-    Baseline, FrontEnds, PolicyDriver, Progress, Runner, describe_ending, episode_pictures,
-    eval_episodes, eval_rig, front_ends, method_scores, paper_markdown, shuffled_prompts,
+    Baseline, FrontEnds, GOAL_WINDOW_S, GoalPlanner, PolicyDriver, Progress, Runner,
+    describe_ending, episode_pictures, eval_episodes, eval_rig, front_ends, method_scores,
+    paper_markdown, shuffled_prompts,
 };
 use lelan_infer::PrepareOptions;
 use lelan_sim::episode::{EpisodeKind, EpisodeResult, run_episode};
-use lelan_sim::goal_planner::{GOAL_WINDOW_S, GoalPlanner};
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::SceneKind;
@@ -80,7 +80,7 @@ pub struct EvalArgs {
     /// one that steers by the image alone scores the same.
     #[arg(long)]
     pub shuffled_prompts: bool,
-    /// Also run every policy behind a look-around front end (`lelan_sim::search`): turn on
+    /// Also run every policy behind a look-around front end (`lelan_eval::LookAround`): turn on
     /// the spot until the keyword detector sees the category the prompt names, then drive
     /// with the policy — a stand-in for the paper's topological graph on long-distance
     /// episodes, which start with the target out of view.
@@ -93,7 +93,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub guard: bool,
     /// Also run every policy as the goal source of the classical planner
-    /// (`lelan_sim::goal_planner`): each tick the median of the policy's predicted end points
+    /// (`lelan_eval::GoalPlanner`): each tick the median of the policy's predicted end points
     /// of the last --goal-window-s becomes the state-lattice planner's goal, planned around
     /// what the depth camera sees (the baseline's planner without its detector, turning on
     /// the spot when every primitive is blocked). With --look-around, a row with both; with
@@ -102,7 +102,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub planner: bool,
     /// With --planner: the planner's goal is the median of the policy's end points of the
-    /// last this many seconds (0: the newest alone; `lelan_sim::goal_planner::GOAL_WINDOW_S`).
+    /// last this many seconds (0: the newest alone; `lelan_eval::GOAL_WINDOW_S`).
     /// The blind floor's goal is noise-free and always uses its newest.
     #[arg(long, default_value_t = GOAL_WINDOW_S)]
     pub goal_window_s: f32,

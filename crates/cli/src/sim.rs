@@ -7,9 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use image::{Luma, Rgb, RgbImage};
 use lelan_data::batch::SampleRng;
-use lelan_sim::baseline::{ClassicalBaseline, Detector};
 use lelan_sim::draw::{TopDown, palette};
-use lelan_sim::episode::{EpisodeResult, run_episode};
 use lelan_sim::geometry::Pose2;
 use lelan_sim::render::{CameraRig, Renderer};
 use lelan_sim::robot::RobotConfig;
@@ -299,43 +297,22 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut markdown = String::new();
     let mut json = serde_json::Map::new();
+    let mut runner = lelan_eval::Runner::new(&rig, &robot)
+        .with_pictures(&a.out, a.pictures)
+        .with_progress(|p| {
+            eprintln!(
+                "  {}: {}/{} episodes, {} successes, {:.0} s",
+                p.method, p.done, p.episodes, p.successes, p.elapsed_s
+            )
+        });
     for name in &a.baseline {
-        let detector = match name.as_str() {
-            "oracle" => Detector::Oracle,
-            "keyword" => Detector::Keyword,
+        let baseline = match name.as_str() {
+            "oracle" => lelan_eval::Baseline::Oracle,
+            "keyword" => lelan_eval::Baseline::Keyword,
             _ => bail!("unknown baseline {name:?}; oracle or keyword"),
         };
-        let t = Instant::now();
-        let mut results = Vec::with_capacity(specs.len());
-        for (i, spec) in specs.iter().enumerate() {
-            let mut controller = ClassicalBaseline::new(detector, robot.radius_m);
-            let mut first = None;
-            let r = run_episode(spec, &rig, &robot, &mut controller, Some(&mut first));
-            if i < a.pictures {
-                lelan_eval::episode_pictures(
-                    &r,
-                    first.as_ref(),
-                    &rig,
-                    &robot,
-                    &a.out,
-                    &format!("{name}_{i:03}"),
-                )?;
-            }
-            if (i + 1) % 20 == 0 || i + 1 == specs.len() {
-                let done = results.len() + 1;
-                let ok = results
-                    .iter()
-                    .filter(|r: &&EpisodeResult| r.success)
-                    .count()
-                    + r.success as usize;
-                eprintln!(
-                    "  {name}: {done}/{} episodes, {ok} successes, {:.0} s",
-                    specs.len(),
-                    t.elapsed().as_secs_f32()
-                );
-            }
-            results.push(r);
-        }
+        let mut controller = baseline.controller(&robot);
+        let results = runner.run(name, &specs, controller.as_mut())?;
         let rows = scores::table(&results);
         let title = format!("{name} baseline, {} held-out episodes", results.len());
         markdown += &scores::markdown(&title, &rows);

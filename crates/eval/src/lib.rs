@@ -23,12 +23,14 @@
 mod driver;
 mod episodes;
 mod error;
+mod front_ends;
 mod run;
 mod table;
 
 pub use driver::PolicyDriver;
 pub use episodes::{describe_ending, episode_pictures, eval_episodes, eval_rig, shuffled_prompts};
 pub use error::EvalError;
+pub use front_ends::{GOAL_WINDOW_S, GoalPlanner, LookAround, LookAroundConfig};
 pub use run::{Baseline, FrontEnds, Progress, Runner, front_ends};
 pub use table::{
     MethodScores, PAIRED_GROUPS, PairedColumn, method_scores, paired_columns, paper_columns,

@@ -7,12 +7,13 @@ use std::time::Instant;
 use lelan_infer::{SafetyConfig, SafetyGuard};
 use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead};
 use lelan_sim::episode::{Controller, EpisodeResult, EpisodeSpec, run_episode};
-use lelan_sim::goal_planner::{GOAL_WINDOW_S, GoalPlanner};
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
-use lelan_sim::search::{LookAround, LookAroundConfig};
 
-use crate::{EvalError, PolicyDriver, episode_pictures};
+use crate::{
+    EvalError, GOAL_WINDOW_S, GoalPlanner, LookAround, LookAroundConfig, PolicyDriver,
+    episode_pictures,
+};
 
 /// Where a run stands, as [`Runner`] reports it every 25 episodes and at the end.
 #[derive(Debug, Clone, Copy)]
@@ -146,11 +147,11 @@ impl<'a> Runner<'a> {
 /// --planner`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrontEnds {
-    /// The policy behind the look-around ([`lelan_sim::search`]).
+    /// The policy behind the look-around ([`LookAround`]).
     pub look_around: bool,
     /// The policy behind the runtime's depth guard ([`lelan_infer::SafetyGuard`]).
     pub guard: bool,
-    /// The policy's end point as the classical planner's goal ([`lelan_sim::goal_planner`]).
+    /// The policy's end point as the classical planner's goal ([`GoalPlanner`]).
     pub planner: bool,
     /// The planner's goal window, seconds ([`GOAL_WINDOW_S`] by default).
     pub goal_window_s: f32,

@@ -25,6 +25,7 @@ pub mod controller;
 mod cpu_path;
 mod error;
 mod frame_tokens;
+pub mod front;
 pub mod image;
 mod policy;
 pub mod safety;
@@ -34,6 +35,7 @@ pub use controller::{
 };
 pub use error::InferError;
 pub use frame_tokens::HistoryCacheStats;
+pub use front::{GOAL_WINDOW_S, GoalWindow, LookAround, LookAroundConfig, Sighting};
 pub use image::{ImageRef, PixelLayout};
 #[cfg(feature = "cpu")]
 pub use lelan_cpu::PrepareOptions;

@@ -33,7 +33,7 @@ pub struct Detection {
 /// What a controller receives every tick. A learned policy uses `frame.rgb` and `prompt`
 /// only; depth, masks, detections, odometry and `target` are privileged and exist for the
 /// classical baselines (the oracle alone may read `target`) and for the front ends that give
-/// a policy a depth camera or a detector ([`crate::goal_planner`], [`crate::search`]), which
+/// a policy a depth camera or a detector (`lelan_eval::GoalPlanner`, `lelan_eval::LookAround`), which
 /// never read `target`.
 #[derive(Debug)]
 pub struct Observation<'a> {
@@ -75,7 +75,7 @@ pub trait Controller {
 /// Why a controller could not act ([`Controller::take_error`]).
 pub type ControllerError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
-/// A borrowed controller is one too (so a wrapper such as [`crate::search::LookAround`] can
+/// A borrowed controller is one too (so a wrapper such as `lelan_eval::LookAround` can
 /// drive a controller it does not own).
 impl<C: Controller + ?Sized> Controller for &mut C {
     fn reset(&mut self, prompt: &str) {

@@ -8,9 +8,8 @@
 //! - [`robot`]: the unicycle with the deployment limits, collisions, shortest paths;
 //! - [`episode`]: the [`episode::Controller`] trait, the paper's episode kinds, sampling,
 //!   running and judging; [`scores`]: the tables; [`prompt`]: the prompt grammar;
-//! - [`baseline`]: the classical baseline (detector + masked depth median + state lattice);
-//!   [`search`]: a look-around front end for targets out of view (long distance);
-//!   [`goal_planner`]: a policy's predicted end point as that planner's goal;
+//! - [`baseline`]: the classical baseline (detector + masked depth median + state lattice),
+//!   whose planner `lelan-eval`'s front ends also drive a policy's goal with;
 //! - [`walk`]: action-free walks for the labeling pipeline; [`draw`]: pictures.
 //!
 //! It uses `lelan-data`'s camera models (the same projection code the labeling pipeline uses
@@ -21,12 +20,10 @@ pub mod catalog;
 pub mod draw;
 pub mod episode;
 pub mod geometry;
-pub mod goal_planner;
 pub mod prompt;
 pub mod render;
 pub mod robot;
 pub mod scores;
-pub mod search;
 pub mod texture;
 pub mod walk;
 pub mod world;

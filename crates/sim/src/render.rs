@@ -133,8 +133,7 @@ impl Frame {
 
 /// A 1×1 frame that sees nothing (no depth, no objects) and its camera: the view of
 /// controller tests that feed detections or odometry by hand.
-#[cfg(test)]
-pub(crate) fn empty_view() -> (Frame, CameraRig) {
+pub fn empty_view() -> (Frame, CameraRig) {
     let frame = Frame {
         width: 1,
         height: 1,

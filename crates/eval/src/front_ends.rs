@@ -1,5 +1,30 @@
+//! The front ends of `lelan eval --look-around --planner` over the simulator's observations:
+//! the robot-side logic is `lelan_infer::front` ([`lelan_infer::GoalWindow`],
+//! [`lelan_infer::LookAround`]), which a robot program uses with its own detector and planner;
+//! here the simulator's keyword detector and the classical baseline's planner feed and drive
+//! them.
+//!
+//! # Look-around
+//!
+//! A stand-in for the paper's long-distance front end (reference §14.2): before a last-mile
+//! controller drives, turn on the spot until a detector sees what the prompt names.
+//!
+//! The paper reaches targets the robot does not see with a topological graph: OWLv2 picks the
+//! topomap image that best shows the prompt, ViNT drives there, and LeLaN takes over
+//! (`navigate_lelan.py`; its LeLaN branch crashes as committed). The simulator has no topomap
+//! and no image-goal policy, so [`LookAround`] keeps only the part a robot can do from where it
+//! stands: find the object first. Its detector is the keyword detector of the classical
+//! baseline ([`keyword_category`] over the simulator's instance masks) — closed-vocabulary,
+//! where OWLv2 is open-vocabulary — so a prompt that names no category is handed over at once,
+//! and the search finds the named category, not necessarily the object meant.
+//!
+//! When the controller starts with the named category in view, it is handed over on the first
+//! tick and drives exactly as it would alone; only episodes that start without it are changed.
+//!
+//! # Goal planner
+//!
 //! A learned policy as the goal source of the classical planner: the policy says where to go
-//! (the end point of its predicted path), the state-lattice planner of [`crate::baseline`]
+//! (the end point of its predicted path), the state-lattice planner of [`lelan_sim::baseline`]
 //! says how to get there around what the depth camera sees.
 //!
 //! The policy sees only the RGB frame and the prompt; the planner adds depth, the way the
@@ -20,17 +45,111 @@
 //! what blocks it. On held-out seeds 0–7 that took the collisions of 362 episodes from 65 to
 //! 17 at the same successes (201 against 200).
 
-use crate::baseline::{ClassicalBaseline, Detector};
-use crate::episode::{Controller, ControllerError, Observation};
-use crate::geometry::V2;
-use crate::robot::Command;
+use lelan_infer::{GoalWindow, LookAround as Search, LookAroundConfig as SearchConfig, Sighting};
+use lelan_sim::baseline::{ClassicalBaseline, Detector, keyword_category};
+use lelan_sim::catalog::Category;
+use lelan_sim::episode::{Controller, ControllerError, Observation};
+use lelan_sim::geometry::V2;
+use lelan_sim::robot::Command;
+
+/// How [`LookAround`] searches.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LookAroundConfig {
+    /// Turn rate while searching, rad/s, counter-clockwise (the classical baseline's 0.5:
+    /// the deployment limit).
+    pub w_radps: f32,
+    /// Pixels of the named category that count as seeing it.
+    pub min_pixels: u32,
+    /// The search gives up (and hands over) after turning this far, radians.
+    pub max_turn_rad: f32,
+}
+
+impl Default for LookAroundConfig {
+    fn default() -> Self {
+        let search = SearchConfig::<f32>::default();
+        Self {
+            w_radps: search.w_radps,
+            min_pixels: 1,
+            max_turn_rad: search.max_turn_rad,
+        }
+    }
+}
+
+/// Turns on the spot until the keyword detector sees the prompt's category (or a full turn
+/// has found none), then hands every later tick to `inner`.
+#[derive(Debug, Clone)]
+pub struct LookAround<C> {
+    /// The controller that drives once the object is in view.
+    pub inner: C,
+    config: LookAroundConfig,
+    category: Option<Category>,
+    search: Search<f32>,
+}
+
+impl<C: Controller> LookAround<C> {
+    /// `inner` behind a search with `config`.
+    pub fn new(inner: C, config: LookAroundConfig) -> Self {
+        Self {
+            inner,
+            config,
+            category: None,
+            search: Search::new(SearchConfig {
+                w_radps: config.w_radps,
+                max_turn_rad: config.max_turn_rad,
+            }),
+        }
+    }
+
+    /// When the last episode's search handed over to `inner`, seconds.
+    pub fn handed_over_s(&self) -> Option<f32> {
+        self.search.handed_over_s()
+    }
+
+    fn sighting(&self, o: &Observation) -> Sighting {
+        match self.category {
+            None => Sighting::Unknown,
+            Some(c)
+                if o.detections
+                    .iter()
+                    .any(|d| d.category == c && d.pixels >= self.config.min_pixels) =>
+            {
+                Sighting::InView
+            }
+            Some(_) => Sighting::NotInView,
+        }
+    }
+}
+
+impl<C: Controller> Controller for LookAround<C> {
+    fn reset(&mut self, prompt: &str) {
+        self.inner.reset(prompt);
+        self.category = keyword_category(prompt);
+        self.search.reset();
+    }
+
+    fn act(&mut self, o: &Observation) -> Command {
+        let sighting = self.sighting(o);
+        match self.search.tick(o.time_s, sighting) {
+            Some((v_mps, w_radps)) => Command { v_mps, w_radps },
+            None => self.inner.act(o),
+        }
+    }
+
+    fn predicted_path(&self) -> Option<Vec<V2>> {
+        self.search.handed_over_s().and(self.inner.predicted_path())
+    }
+
+    fn take_error(&mut self) -> Option<ControllerError> {
+        self.inner.take_error()
+    }
+}
 
 /// How far back the end points that make the goal reach, seconds. Chosen on held-out seeds
 /// 0–7 (362 episodes, the shipped weights, → planner successes): the newest alone 188, 1 s
 /// 195, 2 s 200, 3 s 203, 5 s 198, 8 s 193. On the benchmark's four sets (722 episodes) it is
 /// level with the newest alone, 419 against 414 (56 won, 51 lost, p = 0.70): a smoother
 /// goal, not a measurably better one.
-pub const GOAL_WINDOW_S: f32 = 3.0;
+pub const GOAL_WINDOW_S: f32 = lelan_infer::GOAL_WINDOW_S as f32;
 
 /// Drives `inner`'s predicted end point with the classical planner.
 #[derive(Debug, Clone)]
@@ -38,9 +157,8 @@ pub struct GoalPlanner<C> {
     /// The controller whose [`Controller::predicted_path`] gives the goal.
     pub inner: C,
     planner: ClassicalBaseline,
-    /// The end points of the window, world frame, with the time they were predicted.
-    ends: Vec<(f32, V2)>,
-    window_s: f32,
+    /// The end points of the window, world frame.
+    ends: GoalWindow<f32>,
 }
 
 impl<C: Controller> GoalPlanner<C> {
@@ -55,24 +173,14 @@ impl<C: Controller> GoalPlanner<C> {
         Self {
             inner,
             planner: ClassicalBaseline::new(Detector::External, radius_m).turning_when_blocked(),
-            ends: Vec::new(),
-            // f32::max returns the other operand for NaN.
-            window_s: window_s.max(0.0),
+            ends: GoalWindow::new(window_s),
         }
     }
 
     /// The goal the planner drives to, world frame: the component-wise median of the window's
     /// end points (the upper median for an even count); `None` before the first prediction.
     pub fn goal_world(&self) -> Option<V2> {
-        if self.ends.is_empty() {
-            return None;
-        }
-        let median = |coordinate: fn(&V2) -> f32| {
-            let mut v: Vec<f32> = self.ends.iter().map(|(_, p)| coordinate(p)).collect();
-            v.sort_by(f32::total_cmp);
-            v[v.len() / 2]
-        };
-        Some(V2::new(median(|p| p.x), median(|p| p.y)))
+        self.ends.goal().map(|[x, y]| V2::new(x, y))
     }
 }
 
@@ -80,7 +188,7 @@ impl<C: Controller> Controller for GoalPlanner<C> {
     fn reset(&mut self, prompt: &str) {
         self.inner.reset(prompt);
         self.planner.reset(prompt);
-        self.ends.clear();
+        self.ends.reset();
     }
 
     /// `inner` acts first (its command is dropped, except a stop: a policy that says it has
@@ -93,10 +201,8 @@ impl<C: Controller> Controller for GoalPlanner<C> {
             return own;
         }
         if let Some(end) = self.inner.predicted_path().and_then(|p| p.last().copied()) {
-            self.ends.push((o.time_s, o.odometry.to_world(end)));
-            // The newest end point always stays, whatever the window.
-            let newest = o.time_s;
-            self.ends.retain(|(t, _)| newest - t <= self.window_s);
+            let world = o.odometry.to_world(end);
+            self.ends.push(o.time_s, [world.x, world.y]);
             self.planner.set_goal(self.goal_world());
         }
         self.planner.act(o)
@@ -112,9 +218,108 @@ impl<C: Controller> Controller for GoalPlanner<C> {
 }
 
 #[cfg(test)]
-mod tests {
+mod look_around_tests {
     use super::*;
-    use crate::geometry::Pose2;
+    use lelan_sim::episode::Detection;
+    use lelan_sim::geometry::Pose2;
+
+    /// Drives at a fixed command and counts its ticks.
+    struct Fixed(usize);
+
+    impl Controller for Fixed {
+        fn reset(&mut self, _prompt: &str) {
+            self.0 = 0;
+        }
+        fn act(&mut self, _o: &Observation) -> Command {
+            self.0 += 1;
+            Command {
+                v_mps: 0.3,
+                w_radps: -0.1,
+            }
+        }
+    }
+
+    /// The commands of `ticks` ticks at 10 Hz; the detector sees `seen` from tick `from` on.
+    fn run(
+        prompt: &str,
+        seen: Detection,
+        from: usize,
+        ticks: usize,
+    ) -> (Vec<Command>, LookAround<Fixed>) {
+        let (frame, rig) = lelan_sim::render::empty_view();
+        let mut c = LookAround::new(Fixed(0), LookAroundConfig::default());
+        c.reset(prompt);
+        let commands = (0..ticks)
+            .map(|k| {
+                let detections = if k >= from { vec![seen] } else { vec![] };
+                c.act(&Observation {
+                    frame: &frame,
+                    rig: &rig,
+                    prompt,
+                    time_s: k as f32 * 0.1,
+                    odometry: Pose2::default(),
+                    detections: &detections,
+                    target: 1,
+                })
+            })
+            .collect();
+        (commands, c)
+    }
+
+    const TURN: Command = Command {
+        v_mps: 0.0,
+        w_radps: 0.5,
+    };
+    const DRIVE: Command = Command {
+        v_mps: 0.3,
+        w_radps: -0.1,
+    };
+
+    fn chair(pixels: u32) -> Detection {
+        Detection {
+            instance: 1,
+            category: Category::Chair,
+            pixels,
+        }
+    }
+
+    #[test]
+    fn turns_until_the_named_category_is_seen_then_hands_over() {
+        let (commands, c) = run("go to the red chair", chair(5), 7, 20);
+        assert!(commands[..7].iter().all(|&k| k == TURN));
+        assert!(commands[7..].iter().all(|&k| k == DRIVE));
+        assert_eq!(c.inner.0, 13);
+        assert!((c.handed_over_s().expect("handed over") - 0.7).abs() < 1e-6);
+    }
+
+    #[test]
+    fn another_category_does_not_end_the_search_and_a_full_turn_gives_up() {
+        let table = Detection {
+            category: Category::Table,
+            ..chair(50)
+        };
+        let (commands, c) = run("go to the red chair", table, 0, 140);
+        // 2π / (0.5 rad/s · 0.1 s) = 125.66 ticks: tick 126 (12.6 s) is the first past a
+        // full turn.
+        assert!(commands[..126].iter().all(|&k| k == TURN));
+        assert!(commands[126..].iter().all(|&k| k == DRIVE));
+        assert!((c.handed_over_s().expect("handed over") - 12.6).abs() < 1e-4);
+    }
+
+    #[test]
+    fn a_prompt_without_a_category_or_a_target_in_view_is_handed_over_at_once() {
+        let (commands, _) = run("take me to somewhere to sit", chair(5), 100, 5);
+        assert!(commands.iter().all(|&k| k == DRIVE));
+        let (commands, c) = run("go to the red chair", chair(1), 0, 5);
+        assert!(commands.iter().all(|&k| k == DRIVE));
+        assert_eq!(c.handed_over_s(), Some(0.0));
+    }
+}
+
+#[cfg(test)]
+mod goal_planner_tests {
+    use super::*;
+    use lelan_sim::geometry::Pose2;
 
     /// Predicts a fixed path (robot frame) and drives `command`.
     struct Predicts(Vec<V2>, Command);
@@ -141,7 +346,7 @@ mod tests {
 
     /// One tick with an empty view from `odometry` at `time_s`.
     fn tick_at(c: &mut GoalPlanner<Predicts>, odometry: Pose2, time_s: f32) -> Command {
-        let (frame, rig) = crate::render::empty_view();
+        let (frame, rig) = lelan_sim::render::empty_view();
         c.act(&Observation {
             frame: &frame,
             rig: &rig,
