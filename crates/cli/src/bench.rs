@@ -602,6 +602,11 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
     for backend in &args.backend {
         let device = crate::backend::device(backend)?;
         let policy = config.init(&device);
+        // The same weights, every convolution on burn's own conv2d.
+        let stock = LelanPolicy {
+            film: policy.film.clone().with_stock_conv(true),
+            ..policy.clone()
+        };
         let prepared = policy.prepare()?;
         let winograd = policy.prepare_with(PrepareOptions { winograd: true })?;
         for &batch in &args.batch {
@@ -613,11 +618,7 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 [
                     &prepared_forward,
                     &|| finish(policy.forward(x.clone()).v_mps),
-                    &|| {
-                        lelan_model::vision::force_stock_conv(true);
-                        finish(policy.forward(x.clone()).v_mps);
-                        lelan_model::vision::force_stock_conv(false);
-                    },
+                    &|| finish(stock.forward(x.clone()).v_mps),
                 ],
             );
             let per_frame = |ms: f64| ms / batch as f64;

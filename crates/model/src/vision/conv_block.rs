@@ -38,6 +38,10 @@ pub struct ConvReluNorm {
     pub conv: Conv2d,
     /// The group norm (official `layers.i.2`).
     pub norm: GroupNorm,
+    /// Run burn's own conv2d whatever the shape, instead of the route measured fastest
+    /// ([`crate::vision::route`]): for benchmarks that time both on the same weights. Not
+    /// saved with the weights; false when built.
+    pub stock_conv: bool,
 }
 
 impl ConvReluNormConfig {
@@ -53,6 +57,7 @@ impl ConvReluNormConfig {
             norm: GroupNormConfig::new(group_norm_groups(self.channels_out), self.channels_out)
                 .with_epsilon(1e-5)
                 .init(device),
+            stock_conv: false,
         }
     }
 
@@ -65,8 +70,12 @@ impl ConvReluNormConfig {
 impl ConvReluNorm {
     /// `[batch, channels_in, height, width]` → `[batch, channels_out, height', width']`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.norm
-            .forward(activation::relu(conv2d_lowered(&self.conv, x)))
+        let y = if self.stock_conv {
+            self.conv.forward(x)
+        } else {
+            conv2d_lowered(&self.conv, x)
+        };
+        self.norm.forward(activation::relu(y))
     }
 }
 

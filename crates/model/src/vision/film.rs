@@ -102,6 +102,7 @@ impl FilmNetworkConfig {
                     norm2: GroupNormConfig::new(group_norm_groups(c), c)
                         .with_epsilon(1e-5)
                         .init(device),
+                    stock_conv: false,
                 })
                 .collect(),
             deep: self.deep_configs().iter().map(|b| b.init(device)).collect(),
@@ -120,6 +121,9 @@ pub struct FilmResidualBlock {
     pub conv2: Conv2d,
     /// Group norm before the FiLM transform.
     pub norm2: GroupNorm,
+    /// Run `conv2` by burn's own conv2d whatever the shape (see
+    /// [`crate::vision::ConvReluNorm::stock_conv`]).
+    pub stock_conv: bool,
 }
 
 impl FilmResidualBlock {
@@ -127,10 +131,12 @@ impl FilmResidualBlock {
     /// `[batch, C]`. Returns `[batch, C, h, w]`.
     pub fn forward(&self, x: Tensor<4>, film_scale: Tensor<2>, film_shift: Tensor<2>) -> Tensor<4> {
         let identity = activation::relu(self.conv1.forward(x));
-        let y = self.norm2.forward(super::lowering::conv2d_lowered(
-            &self.conv2,
-            identity.clone(),
-        ));
+        let y = if self.stock_conv {
+            self.conv2.forward(identity.clone())
+        } else {
+            super::lowering::conv2d_lowered(&self.conv2, identity.clone())
+        };
+        let y = self.norm2.forward(y);
         let [batch, channels] = film_scale.dims();
         let scale = film_scale.reshape([batch, channels, 1, 1]);
         let shift = film_shift.reshape([batch, channels, 1, 1]);
@@ -154,6 +160,19 @@ pub struct FilmNetwork {
 }
 
 impl FilmNetwork {
+    /// This network with every convolution on burn's own conv2d (`true`) or on the route
+    /// measured fastest for its shape (`false`, as built): for benchmarks that time both on the
+    /// same weights. The outputs agree within 1e-5.
+    pub fn with_stock_conv(mut self, on: bool) -> Self {
+        for b in self.stem.iter_mut().chain(self.deep.iter_mut()) {
+            b.stock_conv = on;
+        }
+        for b in &mut self.residual {
+            b.stock_conv = on;
+        }
+        self
+    }
+
     /// `image`: `[batch, 3, height, width]` (ImageNet-normalised); `text`: `[batch, text_dim]`.
     /// Returns `[batch, C_deep · h' · w']`, flattened channel-major as PyTorch's `flatten(1)`.
     pub fn forward(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
@@ -240,4 +259,36 @@ pub fn coordinate_maps(
     let x = Tensor::<4>::from_data(TensorData::new(x, [1, 1, h, w]), (device, dtype));
     let y = Tensor::<4>::from_data(TensorData::new(y, [1, 1, h, w]), (device, dtype));
     (x.repeat_dim(0, batch), y.repeat_dim(0, batch))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn stock_conv_gives_the_routed_outputs_on_the_same_weights() {
+        // official()'s shapes take all three routes (taps for the RGB stem, unfold for the
+        // small deep maps, stock for the rest); a stock-only copy must agree within 1e-5.
+        let device = Device::flex();
+        let net = FilmNetworkConfig::official(512).init(&device);
+        let normal = Distribution::Normal(0.0, 1.0);
+        let image = Tensor::<4>::random([1, 3, 224, 224], normal, &device);
+        let text = Tensor::<2>::random([1, 512], normal, &device);
+        let routed = net.forward(image.clone(), text.clone());
+        let stock = net.clone().with_stock_conv(true);
+        assert!(stock.stem.iter().chain(&stock.deep).all(|b| b.stock_conv));
+        assert!(stock.residual.iter().all(|b| b.stock_conv));
+        let plain = stock.forward(image, text);
+        let e = (routed.clone() - plain)
+            .square()
+            .sum()
+            .into_scalar::<f32>()
+            .sqrt()
+            / routed.square().sum().into_scalar::<f32>().sqrt();
+        assert!(e < 1e-5, "relative difference {e:e}");
+        // Off again, it is the network as built.
+        let back = net.with_stock_conv(true).with_stock_conv(false);
+        assert!(!back.stem.iter().chain(&back.deep).any(|b| b.stock_conv));
+    }
 }

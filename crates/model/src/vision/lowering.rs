@@ -20,7 +20,6 @@
 
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use burn::tensor::{Tensor, s};
 
@@ -134,15 +133,6 @@ pub enum Route {
     Stock,
 }
 
-/// Set by [`force_stock_conv`]: every convolution takes burn's conv2d.
-static FORCE_STOCK: AtomicBool = AtomicBool::new(false);
-
-/// Makes [`conv2d_lowered`] use burn's conv2d everywhere (`true`) or route by shape again
-/// (`false`, the default). For benchmarks that compare both on the same weights in one run.
-pub fn force_stock_conv(on: bool) {
-    FORCE_STOCK.store(on, Ordering::Relaxed);
-}
-
 /// The route [`conv2d_lowered`] takes for `conv` on an input shaped like `x` (measured per
 /// layer with `lelan bench --layers`; docs/speed.md): [`Route::Taps`] below
 /// [`CONCAT_TAPS_BELOW_CHANNELS`] input channels, [`Route::Unfold`] for inputs at most
@@ -167,7 +157,7 @@ pub fn route(conv: &Conv2d, x: &Tensor<4>) -> Route {
         && top == bottom
         && top == right
         && conv.dilation == [1, 1];
-    if FORCE_STOCK.load(Ordering::Relaxed) || conv.groups != 1 || kh == 1 || !square {
+    if conv.groups != 1 || kh == 1 || !square {
         Route::Stock
     } else if c_in < CONCAT_TAPS_BELOW_CHANNELS {
         Route::Taps

@@ -16,5 +16,5 @@ pub use film::{FilmNetwork, FilmNetworkConfig, FilmResidualBlock, coordinate_map
 pub use group_norm::{GroupNorm, GroupNormConfig};
 pub use lowering::{
     CONCAT_TAPS_BELOW_CHANNELS, MATMUL_CONV_MAX_SIDE, Route, conv_as_matmul, conv2d_lowered,
-    conv2d_taps, force_stock_conv, route,
+    conv2d_taps, route,
 };
