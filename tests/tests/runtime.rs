@@ -415,21 +415,22 @@ fn the_runtime_crate_example_names_a_file_that_loads_and_acts() {
     );
 }
 
+/// A native bundle of `config` with random weights and the tiny text tower, in `dir`.
+fn random_bundle(dir: &std::path::Path, config: &LelanConfig) -> std::path::PathBuf {
+    let device = device();
+    let text_config = ClipTextConfig::tiny();
+    let path = dir.join(format!("{}.safetensors", config.name));
+    let (network, tower) = (config.init(&device), text_config.init(&device));
+    save_native_bundle(&network, config, &tower, &text_config, &path).expect("save");
+    path
+}
+
 #[test]
 fn load_prepares_on_a_host_device_unless_told_not_to() {
     let device = device();
     assert!(is_host_device(&device) && is_host_device(&device.clone().autodiff()));
     let dir = scratch_dir("runtime-load-options");
-    let (config, text_config) = (LelanConfig::tiny(), ClipTextConfig::tiny());
-    let path = dir.join("tiny.safetensors");
-    save_native_bundle(
-        &config.init(&device),
-        &config,
-        &text_config.init(&device),
-        &text_config,
-        &path,
-    )
-    .expect("save");
+    let path = random_bundle(&dir, &LelanConfig::tiny());
     let auto = Policy::load(&path, &LoadOptions::default(), &device).expect("load");
     let modules = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
     assert!(auto.is_prepared_for_cpu() && !modules.is_prepared_for_cpu());
@@ -448,16 +449,7 @@ fn a_stream_gives_a_history_policy_the_frame_of_history_ticks_before() {
     let dir = scratch_dir("runtime-stream");
     let device = device();
     device.seed(4);
-    let (config, text_config) = (LelanConfig::tiny_col(), ClipTextConfig::tiny());
-    let path = dir.join("tiny_col.safetensors");
-    save_native_bundle(
-        &config.init(&device),
-        &config,
-        &text_config.init(&device),
-        &text_config,
-        &path,
-    )
-    .expect("save");
+    let path = random_bundle(&dir, &LelanConfig::tiny_col());
     let policy = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
     let prompt = "go to the blue sofa";
     let ticks = HISTORY_TICKS as u32 + 4;
