@@ -190,6 +190,45 @@ pub struct FrameLabels {
     pub sources: Sources,
 }
 
+/// Side of the grid cells of [`obstacle_cells`], metres.
+pub const OBSTACLE_CELL_M: f64 = 0.05;
+
+/// The obstacle points a teacher plans around: the level-frame points (x right, y down, z
+/// forward; `None` without depth) outside `skip` (the target's mask) that stand between
+/// `obstacle_min_height_m` and `obstacle_max_height_m` above the floor of a camera
+/// `camera_height_m` high and within 4 m, as the centres of the [`OBSTACLE_CELL_M`] cells they
+/// fall in, robot frame `(forward, left)` metres, sorted, each once.
+pub fn obstacle_cells(
+    level: &[Option<Point3<f64>>],
+    skip: &[bool],
+    camera_height_m: f64,
+    config: &LabelConfig,
+) -> Vec<[f64; 2]> {
+    let cell = |p: &Point3<f64>| {
+        (
+            (p.z / OBSTACLE_CELL_M).round() as i32,
+            (-p.x / OBSTACLE_CELL_M).round() as i32,
+        )
+    };
+    let obstacle = |p: &Point3<f64>| {
+        let up = camera_height_m - p.y;
+        up >= config.obstacle_min_height_m
+            && up <= config.obstacle_max_height_m
+            && p.z.hypot(p.x) < 4.0
+    };
+    let mut cells: Vec<(i32, i32)> = level
+        .iter()
+        .zip(skip)
+        .filter_map(|(p, &m)| p.as_ref().filter(|p| !m && obstacle(p)).map(cell))
+        .collect();
+    cells.sort_unstable();
+    cells.dedup();
+    cells
+        .into_iter()
+        .map(|(f, l)| [f as f64 * OBSTACLE_CELL_M, l as f64 * OBSTACLE_CELL_M])
+        .collect()
+}
+
 /// Labels one frame.
 pub fn label_frame(
     frame: &FrameInput,
@@ -214,15 +253,7 @@ pub fn label_frame(
         .iter()
         .map(|p| p.map(|p| frame.camera.level_from_camera(&p)))
         .collect();
-    // Obstacle points on a 5 cm grid in the robot frame (forward = z, left = −x, up = height − y).
     let height = frame.camera.height_m as f64;
-    let cell = |p: &Point3<f64>| ((p.z / 0.05).round() as i32, (-p.x / 0.05).round() as i32);
-    let obstacle = |p: &Point3<f64>| {
-        let up = height - p.y;
-        up >= config.obstacle_min_height_m
-            && up <= config.obstacle_max_height_m
-            && p.z.hypot(p.x) < 4.0
-    };
     let mut out = FrameLabels {
         objects: Vec::new(),
         dropped: Vec::new(),
@@ -274,17 +305,7 @@ pub fn label_frame(
             out.dropped.push("no prompts");
             continue;
         }
-        let mut cells: Vec<(i32, i32)> = level
-            .iter()
-            .zip(&segment.mask.bits)
-            .filter_map(|(p, &m)| p.as_ref().filter(|p| !m && obstacle(p)).map(cell))
-            .collect();
-        cells.sort_unstable();
-        cells.dedup();
-        let obstacles: Vec<[f64; 2]> = cells
-            .into_iter()
-            .map(|(f, l)| [f as f64 * 0.05, l as f64 * 0.05])
-            .collect();
+        let obstacles = obstacle_cells(&level, &segment.mask.bits, height, config);
         let teacher = teacher::plan([pose.z, -pose.x], &obstacles, &config.teacher);
         out.objects.push(ObjectLabel {
             bbox,
