@@ -12,7 +12,7 @@ use lelan_eval::{
     paper_markdown, shuffled_prompts,
 };
 use lelan_infer::PrepareOptions;
-use lelan_sim::episode::{EpisodeKind, EpisodeResult, run_episode};
+use lelan_sim::episode::{EpisodeKind, EpisodeResult, StartDraw, run_episode};
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::SceneKind;
@@ -48,9 +48,22 @@ pub struct EvalArgs {
     pub clip: Option<PathBuf>,
     /// Baselines to run as well: oracle, keyword (the classical planner with either
     /// detector), straight (blind: constant full speed ahead, the floor that needs no
-    /// perception); comma-separated, "none" for none.
-    #[arg(long, default_value = "oracle,keyword,straight", value_delimiter = ',')]
+    /// perception), label-truth and label-pose (the policy's executor fed with a
+    /// label-perfect prediction of the true or the labeled target pose: the ceiling of a
+    /// policy that learns its labels), label-teacher (… of the labeled pose and the labeling
+    /// pipeline's teacher; slow); comma-separated, "none" for none.
+    #[arg(
+        long,
+        default_value = "oracle,keyword,straight,label-truth,label-pose",
+        value_delimiter = ','
+    )]
     pub baselines: Vec<String>,
+    /// How far from facing their target episodes start, comma-separated, each its own table:
+    /// wide (bearing within ±0.6 rad: the target anywhere in the central part of the 90°
+    /// view) or narrow (±0.25 rad, the benchmark before 2026-12-21, where driving blind
+    /// straight ahead wins most episodes without an obstacle).
+    #[arg(long, default_value = "wide", value_delimiter = ',', value_parser = parse_start)]
+    pub start: Vec<StartDraw>,
     /// Held-out world seeds per scene kind.
     #[arg(long, default_value_t = 4)]
     pub seeds: u64,
@@ -108,6 +121,11 @@ pub struct EvalArgs {
     pub goal_window_s: f32,
 }
 
+/// Parses a `--start` value.
+pub fn parse_start(name: &str) -> Result<StartDraw, String> {
+    StartDraw::parse(name).ok_or_else(|| format!("unknown start draw {name:?}; wide or narrow"))
+}
+
 /// Runs `lelan eval`.
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let front = FrontEnds {
@@ -142,33 +160,72 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         .or_else(|| drivers.first().map(|d| d.1.image_px()))
         .unwrap_or(96);
     let rig = eval_rig(size);
-    let t = Instant::now();
     let seeds = a.first_seed..a.first_seed + a.seeds;
-    let specs = eval_episodes(seeds.clone(), &rig, &robot);
-    anyhow::ensure!(
-        !specs.is_empty(),
-        "no episodes to run: --seeds {} gives no world seeds",
-        a.seeds
-    );
     let seed_names = if a.seeds == 1 {
         format!("seed {}", seeds.start)
     } else {
-        format!("seeds {}–{}", seeds.start, seeds.end - 1)
+        format!("seeds {}–{}", seeds.start, seeds.end.saturating_sub(1))
     };
-    println!(
-        "{} held-out episodes ({seed_names} × 4 scene kinds, {size}×{size} camera) in {:.1} s",
-        specs.len(),
-        t.elapsed().as_secs_f64()
-    );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut runner = Runner::new(&rig, &robot)
-        .with_pictures(&a.out, a.pictures)
-        .with_progress(progress);
-    // Every method's results, in table order; the first is the reference of the paired table.
+    let mut md = String::new();
+    let mut json = Vec::new();
+    for &draw in &a.start {
+        let t = Instant::now();
+        let specs = eval_episodes(seeds.clone(), draw, &rig, &robot);
+        anyhow::ensure!(
+            !specs.is_empty(),
+            "no episodes to run: --seeds {} gives no world seeds",
+            a.seeds
+        );
+        let heading = format!(
+            "{} start: {} held-out episodes ({seed_names} × 4 scene kinds, {size}×{size} camera)",
+            draw.name(),
+            specs.len()
+        );
+        println!("{heading}, drawn in {:.1} s", t.elapsed().as_secs_f64());
+        let pictures = a.out.join(draw.name());
+        std::fs::create_dir_all(&pictures)
+            .with_context(|| format!("creating {}", pictures.display()))?;
+        let mut runner = Runner::new(&rig, &robot)
+            .with_pictures(&pictures, a.pictures)
+            .with_progress(progress);
+        let runs = run_methods(&mut runner, &a, &front, &baselines, &mut drivers, &specs)?;
+        let methods = method_scores(&runs)?;
+        md += &format!("## {heading}\n\n{}\n", paper_markdown(&methods));
+        json.push(serde_json::json!({
+            "start": draw.name(),
+            "episodes": specs.len(),
+            "methods": methods,
+        }));
+    }
+    std::fs::write(a.out.join("eval.md"), &md).context("writing eval.md")?;
+    std::fs::write(
+        a.out.join("eval.json"),
+        serde_json::to_string_pretty(&json)?,
+    )
+    .context("writing eval.json")?;
+    println!("{md}");
+    println!(
+        "wrote eval.md, eval.json and pictures (one folder per start draw) to {}",
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// Every method of `lelan eval` on one episode list, in table order; the first is the
+/// reference of the paired table.
+fn run_methods(
+    runner: &mut Runner<'_>,
+    a: &EvalArgs,
+    front: &FrontEnds,
+    baselines: &[Baseline],
+    drivers: &mut [(String, PolicyDriver)],
+    specs: &[lelan_sim::episode::EpisodeSpec],
+) -> anyhow::Result<Vec<(String, Vec<EpisodeResult>)>> {
     let mut runs: Vec<(String, Vec<EpisodeResult>)> = Vec::new();
-    let shuffled = a.shuffled_prompts.then(|| shuffled_prompts(&specs));
-    for (name, driver) in &mut drivers {
-        let results = runner.run(name, &specs, driver)?;
+    let shuffled = a.shuffled_prompts.then(|| shuffled_prompts(specs));
+    for (name, driver) in drivers.iter_mut() {
+        let results = runner.run(name, specs, driver)?;
         runs.push((name.clone(), results));
         if let Some(shuffled) = &shuffled {
             let control = format!("{name}, prompts shuffled across episodes");
@@ -176,32 +233,12 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
             runs.push((control, results));
         }
         let shuffled = shuffled.as_deref();
-        runs.extend(front_ends(
-            &mut runner,
-            &front,
-            name,
-            driver,
-            &specs,
-            shuffled,
-        )?);
+        runs.extend(front_ends(runner, front, name, driver, specs, shuffled)?);
     }
-    for b in baselines {
-        runs.extend(b.run(&mut runner, &specs, a.planner)?);
+    for &b in baselines {
+        runs.extend(b.run(runner, specs, a.planner)?);
     }
-    let methods = method_scores(&runs)?;
-    let md = paper_markdown(&methods);
-    std::fs::write(a.out.join("eval.md"), &md).context("writing eval.md")?;
-    std::fs::write(
-        a.out.join("eval.json"),
-        serde_json::to_string_pretty(&methods)?,
-    )
-    .context("writing eval.json")?;
-    println!("{md}");
-    println!(
-        "wrote eval.md, eval.json and pictures to {}",
-        a.out.display()
-    );
-    Ok(())
+    Ok(runs)
 }
 
 /// Arguments of `lelan demo`.
@@ -259,6 +296,7 @@ pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
                     scene,
                     EpisodeKind::LastMile,
                     kind,
+                    StartDraw::Narrow,
                     &rig,
                     &robot,
                     &mut rng,

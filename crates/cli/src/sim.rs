@@ -8,6 +8,7 @@ use anyhow::{Context, bail};
 use image::{Luma, Rgb, RgbImage};
 use lelan_data::batch::SampleRng;
 use lelan_sim::draw::{TopDown, palette};
+use lelan_sim::episode::StartDraw;
 use lelan_sim::geometry::Pose2;
 use lelan_sim::render::{CameraRig, Renderer};
 use lelan_sim::robot::RobotConfig;
@@ -141,6 +142,10 @@ pub struct EvalArgs {
     /// Output folder (scores.json, scores.md, pictures).
     #[arg(long, default_value = "sim_eval")]
     pub out: PathBuf,
+    /// How far from facing the target episodes start: wide (bearing within ±0.6 rad) or
+    /// narrow (±0.25 rad, the benchmark before 2026-12-21).
+    #[arg(long, default_value = "wide", value_parser = crate::eval::parse_start)]
+    pub start: StartDraw,
 }
 
 /// Arguments of `lelan sim bench`.
@@ -286,12 +291,14 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let robot = RobotConfig::default();
     let rig = CameraRig::pinhole(a.size, a.size, 90.0, 0.5, 0.0);
     let t = Instant::now();
-    let specs = lelan_eval::eval_episodes(a.first_seed..a.first_seed + a.seeds, &rig, &robot);
+    let seeds = a.first_seed..a.first_seed + a.seeds;
+    let specs = lelan_eval::eval_episodes(seeds, a.start, &rig, &robot);
     println!(
-        "{} held-out episodes from {} seeds (from {}) × 4 scene kinds ({:.1} s)",
+        "{} held-out episodes from {} seeds (from {}) × 4 scene kinds, {} start ({:.1} s)",
         specs.len(),
         a.seeds,
         a.first_seed,
+        a.start.name(),
         t.elapsed().as_secs_f32()
     );
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -306,11 +313,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
             )
         });
     for name in &a.baseline {
-        let baseline = match name.as_str() {
-            "oracle" => lelan_eval::Baseline::Oracle,
-            "keyword" => lelan_eval::Baseline::Keyword,
-            _ => bail!("unknown baseline {name:?}; oracle or keyword"),
-        };
+        let baseline = lelan_eval::Baseline::from_name(name)?;
         let mut controller = baseline.controller(&robot);
         let results = runner.run(name, &specs, controller.as_mut())?;
         let rows = scores::table(&results);

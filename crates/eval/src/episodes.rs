@@ -4,7 +4,7 @@ use std::path::Path;
 
 use lelan_data::batch::SampleRng;
 use lelan_sim::draw::{self, palette};
-use lelan_sim::episode::{EpisodeKind, EpisodeResult, EpisodeSpec, sample_episode};
+use lelan_sim::episode::{EpisodeKind, EpisodeResult, EpisodeSpec, StartDraw, sample_episode};
 use lelan_sim::geometry::V2;
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::render::{CameraRig, Frame};
@@ -19,11 +19,13 @@ pub fn eval_rig(size: usize) -> CameraRig {
 }
 
 /// Held-out episodes: for each world seed in `seeds` and each scene kind, one episode per
-/// episode kind × prompt kind where the world offers one. Starts, targets and prompts are
-/// drawn from one generator in that order, so a seed's episodes depend on where the range
-/// starts: `0..4` is the benchmark of the tables, `100..104` a second set drawn the same way.
+/// episode kind × prompt kind where the world offers one, starting as `draw` says. Starts,
+/// targets and prompts are drawn from one generator in that order, so a seed's episodes
+/// depend on where the range starts: `0..4` is the benchmark of the tables, `100..104` a
+/// second set drawn the same way.
 pub fn eval_episodes(
     seeds: std::ops::Range<u64>,
+    draw: StartDraw,
     rig: &CameraRig,
     robot: &RobotConfig,
 ) -> Vec<EpisodeSpec> {
@@ -33,9 +35,17 @@ pub fn eval_episodes(
         for scene in SceneKind::ALL {
             for kind in EpisodeKind::ALL {
                 for pk in PromptKind::ALL {
-                    if let Some(s) =
-                        sample_episode(seed, Split::Eval, scene, kind, pk, rig, robot, &mut rng)
-                    {
+                    if let Some(s) = sample_episode(
+                        seed,
+                        Split::Eval,
+                        scene,
+                        kind,
+                        pk,
+                        draw,
+                        rig,
+                        robot,
+                        &mut rng,
+                    ) {
                         specs.push(s);
                     }
                 }

@@ -260,6 +260,7 @@ mod look_around_tests {
                     odometry: Pose2::default(),
                     detections: &detections,
                     target: 1,
+                    target_centre_m: V2::new(2.0, 1.0),
                 })
             })
             .collect();
@@ -355,6 +356,7 @@ mod goal_planner_tests {
             odometry,
             detections: &[],
             target: 1,
+            target_centre_m: V2::new(2.0, 1.0),
         })
     }
 

@@ -7,6 +7,7 @@
 //! use burn::tensor::Device;
 //! use lelan_eval::{PolicyDriver, Runner, eval_episodes, eval_rig, paper_columns};
 //! use lelan_infer::{LoadOptions, Policy};
+//! use lelan_sim::episode::StartDraw;
 //! use lelan_sim::robot::RobotConfig;
 //!
 //! # fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -14,7 +15,7 @@
 //! let policy = Policy::load(weights, &LoadOptions::default(), &Device::flex())?;
 //! let mut driver = PolicyDriver::new(policy);
 //! let (robot, rig) = (RobotConfig::default(), eval_rig(driver.image_px()));
-//! let specs = eval_episodes(0..1, &rig, &robot);
+//! let specs = eval_episodes(0..1, StartDraw::Narrow, &rig, &robot);
 //! let results = Runner::new(&rig, &robot).run("policy", &specs, &mut driver)?;
 //! println!("total success {:.2}", paper_columns(&results)[0].success);
 //! # Ok(()) }
@@ -24,6 +25,7 @@ mod driver;
 mod episodes;
 mod error;
 mod front_ends;
+mod oracle;
 mod run;
 mod table;
 
@@ -31,6 +33,7 @@ pub use driver::PolicyDriver;
 pub use episodes::{describe_ending, episode_pictures, eval_episodes, eval_rig, shuffled_prompts};
 pub use error::EvalError;
 pub use front_ends::{GOAL_WINDOW_S, GoalPlanner, LookAround, LookAroundConfig};
+pub use oracle::{Arc, HeadLimits, LabelOracle, LabelSource, arc_to};
 pub use run::{Baseline, FrontEnds, Progress, Runner, front_ends};
 pub use table::{
     MethodScores, PAIRED_GROUPS, PairedColumn, method_scores, paired_columns, paper_columns,

@@ -11,8 +11,8 @@ use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
 
 use crate::{
-    EvalError, GOAL_WINDOW_S, GoalPlanner, LookAround, LookAroundConfig, PolicyDriver,
-    episode_pictures,
+    EvalError, GOAL_WINDOW_S, GoalPlanner, LabelOracle, LabelSource, LookAround, LookAroundConfig,
+    PolicyDriver, episode_pictures,
 };
 
 /// Where a run stands, as [`Runner`] reports it every 25 episodes and at the end.
@@ -272,19 +272,39 @@ pub enum Baseline {
     Keyword,
     /// Blind: constant full speed straight ahead, the floor that needs no perception.
     Straight,
+    /// The policy's executor fed with a label-perfect prediction ([`LabelOracle`]) of the
+    /// true target pose.
+    LabelTruth,
+    /// … of the labeling pipeline's pose of the target.
+    LabelPose,
+    /// … of the labeling pipeline's pose and teacher (slow: it plans a teacher every tick).
+    LabelTeacher,
 }
 
 impl Baseline {
-    /// By its command-line name: `oracle`, `keyword` or `straight`.
+    /// Every baseline, in table order.
+    pub const ALL: [Baseline; 6] = [
+        Self::Oracle,
+        Self::Keyword,
+        Self::Straight,
+        Self::LabelTruth,
+        Self::LabelPose,
+        Self::LabelTeacher,
+    ];
+
+    /// By its command-line name: `oracle`, `keyword`, `straight`, `label-truth`,
+    /// `label-pose` or `label-teacher`.
     pub fn from_name(name: &str) -> Result<Self, EvalError> {
-        match name {
-            "oracle" => Ok(Self::Oracle),
-            "keyword" => Ok(Self::Keyword),
-            "straight" => Ok(Self::Straight),
-            other => Err(EvalError::Setting(format!(
-                "unknown baseline {other:?}; oracle, keyword, straight or none"
-            ))),
-        }
+        Self::ALL
+            .into_iter()
+            .find(|b| b.name() == name)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Self::ALL.iter().map(|b| b.name()).collect();
+                EvalError::Setting(format!(
+                    "unknown baseline {name:?}; {} or none",
+                    names.join(", ")
+                ))
+            })
     }
 
     /// Its command-line name.
@@ -293,6 +313,9 @@ impl Baseline {
             Self::Oracle => "oracle",
             Self::Keyword => "keyword",
             Self::Straight => "straight",
+            Self::LabelTruth => "label-truth",
+            Self::LabelPose => "label-pose",
+            Self::LabelTeacher => "label-teacher",
         }
     }
 
@@ -302,6 +325,9 @@ impl Baseline {
             Self::Oracle => "classical, oracle detector",
             Self::Keyword => "classical, keyword detector",
             Self::Straight => "blind, straight ahead",
+            Self::LabelTruth => "label-perfect policy, true pose",
+            Self::LabelPose => "label-perfect policy, labeled pose",
+            Self::LabelTeacher => "label-perfect policy, labeled pose and teacher",
         }
     }
 
@@ -313,6 +339,9 @@ impl Baseline {
             Self::Straight => Box::new(StraightAhead {
                 v_mps: robot.v_max_mps,
             }),
+            Self::LabelTruth => Box::new(LabelOracle::new(LabelSource::TruePose)),
+            Self::LabelPose => Box::new(LabelOracle::new(LabelSource::LabeledPose)),
+            Self::LabelTeacher => Box::new(LabelOracle::new(LabelSource::Teacher)),
         }
     }
 

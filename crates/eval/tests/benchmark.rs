@@ -11,7 +11,7 @@ use lelan_infer::Policy;
 use lelan_model::LelanConfig;
 use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
 use lelan_sim::baseline::StraightAhead;
-use lelan_sim::episode::{EpisodeResult, EpisodeSpec, run_episode};
+use lelan_sim::episode::{EpisodeResult, EpisodeSpec, StartDraw, run_episode};
 use lelan_sim::robot::RobotConfig;
 
 #[test]
@@ -21,7 +21,7 @@ fn a_blind_controller_pairs_with_its_shuffled_prompt_run_without_a_discordant_ep
     // p = 1 in every column, and the successes agree with the score table's.
     let robot = RobotConfig::default();
     let rig = eval_rig(32);
-    let specs = eval_episodes(0..1, &rig, &robot);
+    let specs = eval_episodes(0..1, StartDraw::Narrow, &rig, &robot);
     let mut straight = StraightAhead {
         v_mps: robot.v_max_mps,
     };
@@ -62,7 +62,10 @@ fn a_blind_controller_pairs_with_its_shuffled_prompt_run_without_a_discordant_ep
         "straight ahead reaches some targets"
     );
     // Runs of other episodes do not pair.
-    let other = run(&eval_episodes(1..2, &rig, &robot), &mut straight);
+    let other = run(
+        &eval_episodes(1..2, StartDraw::Narrow, &rig, &robot),
+        &mut straight,
+    );
     assert!(paired_columns(&own, &other).is_err());
 }
 
@@ -70,7 +73,7 @@ fn a_blind_controller_pairs_with_its_shuffled_prompt_run_without_a_discordant_ep
 fn shuffled_prompts_move_every_prompt_half_the_list_on_and_keep_the_episodes() {
     let robot = RobotConfig::default();
     let rig = eval_rig(32);
-    let specs = eval_episodes(0..1, &rig, &robot);
+    let specs = eval_episodes(0..1, StartDraw::Narrow, &rig, &robot);
     let n = specs.len();
     assert!(n >= 2, "{n} episodes");
     let shuffled = shuffled_prompts(&specs);
@@ -135,7 +138,7 @@ fn a_policy_that_cannot_act_fails_the_run_naming_the_episode_and_the_error() {
     let mut driver = PolicyDriver::new(policy);
     let robot = RobotConfig::default();
     let rig = eval_rig(driver.image_px());
-    let mut specs = eval_episodes(0..1, &rig, &robot);
+    let mut specs = eval_episodes(0..1, StartDraw::Narrow, &rig, &robot);
     specs.truncate(3);
     specs[1].prompt.text = "  ".into();
     let mut runner = Runner::new(&rig, &robot);
@@ -161,4 +164,38 @@ fn a_policy_that_cannot_act_fails_the_run_naming_the_episode_and_the_error() {
     assert_eq!(results.len(), 2);
     let scores = method_scores(&[("ok".into(), results)]).expect("one run pairs with nothing");
     assert_eq!(scores[0].columns[0].episodes, 2);
+}
+
+#[test]
+fn the_teacher_takes_a_label_perfect_policy_around_obstacles_that_its_pose_drives_into() {
+    // The label-perfect rows of `lelan eval` on the 11 obstacle episodes of held-out seed 0
+    // (narrow start, 96×96): fed the labeled pose alone, the policy's executor drives the
+    // arc to the target and meets the obstacle halfway in every one (measured 0 of 11, and
+    // 0 of 44 over seeds 0–3); fed the labeling pipeline's teacher as well, it passes (5 of
+    // 11; 21 of 44). The floors leave one episode for other CPUs' rounding.
+    use lelan_eval::{LabelOracle, LabelSource};
+    use lelan_sim::episode::{Ending, EpisodeKind};
+    let robot = RobotConfig::default();
+    let rig = eval_rig(96);
+    let specs: Vec<EpisodeSpec> = eval_episodes(0..1, StartDraw::Narrow, &rig, &robot)
+        .into_iter()
+        .filter(|s| s.kind == EpisodeKind::Obstacle)
+        .collect();
+    assert_eq!(specs.len(), 11);
+    let run = |source| {
+        let mut c = LabelOracle::new(source);
+        specs
+            .iter()
+            .map(|s| run_episode(s, &rig, &robot, &mut c, None))
+            .collect::<Vec<_>>()
+    };
+    let pose = run(LabelSource::LabeledPose);
+    let hit = pose
+        .iter()
+        .filter(|r| r.ending == Ending::HitObstacle)
+        .count();
+    assert!(hit >= 10, "labeled pose: {hit}/11 into the obstacle");
+    let teacher = run(LabelSource::Teacher);
+    let passed = teacher.iter().filter(|r| r.success).count();
+    assert!(passed >= 4, "labeled pose and teacher: {passed}/11 arrived");
 }

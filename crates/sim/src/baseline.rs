@@ -355,6 +355,7 @@ mod tests {
             odometry: Pose2::default(),
             detections: &[],
             target: 1,
+            target_centre_m: V2::new(2.0, 1.0),
         };
         let goal = Some(V2::new(2.0, 1.0));
         let mut paper = ClassicalBaseline::new(Detector::External, 0.18);

@@ -51,6 +51,8 @@ pub struct Observation<'a> {
     pub detections: &'a [Detection],
     /// The instance the prompt refers to (oracle only).
     pub target: u16,
+    /// Where the target's centre stands now, world frame, metres (oracle only).
+    pub target_centre_m: V2,
 }
 
 /// Anything that turns observations into velocity commands at the control rate.
@@ -298,6 +300,45 @@ pub fn add_clutter(world: &mut World, count: usize, rng: &mut SampleRng) -> Vec<
     placed
 }
 
+/// How far from facing its target an episode starts ([`sample_episode`]; long-distance
+/// episodes start facing away either way).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StartDraw {
+    /// The target's bearing uniform within ±0.6 rad: anywhere in the central part of a 90°
+    /// camera's view, so the start does not give the way away (the default benchmark).
+    Wide,
+    /// Within ±0.25 rad: nearly facing the target (the benchmark before 2026-12-21, where
+    /// driving blind straight ahead wins most episodes without an obstacle).
+    Narrow,
+}
+
+impl StartDraw {
+    /// Both draws, the default first.
+    pub const ALL: [StartDraw; 2] = [StartDraw::Wide, StartDraw::Narrow];
+
+    /// Half-width of the bearing draw, radians.
+    pub fn half_width_rad(self) -> f32 {
+        match self {
+            StartDraw::Wide => 0.6,
+            StartDraw::Narrow => 0.25,
+        }
+    }
+
+    /// Name on the command line and in tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            StartDraw::Wide => "wide",
+            StartDraw::Narrow => "narrow",
+        }
+    }
+
+    /// The draw called `name`.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|d| d.name() == name)
+    }
+}
+
 /// Pixels of `instance` the rig sees from `pose`.
 pub fn visible_pixels(
     renderer: &mut Renderer,
@@ -314,7 +355,8 @@ pub fn visible_pixels(
 }
 
 /// Samples an episode of `kind` with a `prompt_kind` prompt in world (`scene_seed`, `split`,
-/// `scene`); `rig` decides visibility. `None` when this world offers no such episode after
+/// `scene`), starting as `draw` says; `rig` decides visibility (the target must show at least
+/// `max(w·h/400, 6)` pixels at the start). `None` when this world offers no such episode after
 /// a bounded number of tries.
 #[allow(clippy::too_many_arguments)]
 pub fn sample_episode(
@@ -323,6 +365,7 @@ pub fn sample_episode(
     scene: SceneKind,
     kind: EpisodeKind,
     prompt_kind: PromptKind,
+    draw: StartDraw,
     rig: &CameraRig,
     robot: &RobotConfig,
     rng: &mut SampleRng,
@@ -355,10 +398,11 @@ pub fn sample_episode(
             continue;
         }
         let facing = (centre - start_p).y.atan2((centre - start_p).x);
-        let jitter = (rng.uniform() as f32 - 0.5) * 0.5;
+        // One draw either way, so the generator stays in step across draws.
+        let u = rng.uniform() as f32 - 0.5;
         let yaw = match kind {
-            EpisodeKind::LongDistance => facing + std::f32::consts::PI + jitter * 2.0,
-            _ => facing + jitter,
+            EpisodeKind::LongDistance => facing + std::f32::consts::PI + u,
+            _ => facing + u * 2.0 * draw.half_width_rad(),
         };
         let start = Pose2::new(start_p.x, start_p.y, yaw);
         let mut world = base.clone();
@@ -623,6 +667,9 @@ pub fn run_episode_in(
             odometry: pose,
             detections: &detections,
             target,
+            target_centre_m: world
+                .object(target)
+                .map_or(V2::new(f32::NAN, f32::NAN), |o| o.centre_m()),
         };
         let command = robot.limit(controller.act(&observation));
         if tick % robot.control_hz.round().max(1.0) as usize == 0

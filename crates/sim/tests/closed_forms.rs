@@ -351,56 +351,80 @@ fn sampled_episodes_meet_their_definitions() {
     let rig = CameraRig::pinhole(64, 64, 90.0, 0.5, 0.0);
     let mut rng = SampleRng(2);
     let mut n = 0;
-    for seed in 0..3 {
-        for kind in EpisodeKind::ALL {
-            let Some(spec) = lelan_sim::episode::sample_episode(
-                seed,
-                Split::Eval,
-                SceneKind::Office,
-                kind,
-                PromptKind::Simple,
-                &rig,
-                &robot,
-                &mut rng,
-            ) else {
-                continue;
-            };
-            n += 1;
-            let world = spec.world();
-            let target = world
-                .object(spec.prompt.target)
-                .map(|o| o.footprint())
-                .unwrap_or_default();
-            let d = lelan_sim::geometry::distance_to_polygon(spec.start.position(), &target)
-                - robot.radius_m;
-            let pixels = lelan_sim::episode::visible_pixels(
-                &mut Renderer::new(rig),
-                &world,
-                &spec.start,
-                spec.prompt.target,
-            );
-            match kind {
-                EpisodeKind::LongDistance => {
-                    assert!(pixels == 0 && d >= 3.9, "{kind:?}: {pixels} px at {d} m")
+    let mut widest = [0.0f32; 2];
+    for (d, draw) in lelan_sim::episode::StartDraw::ALL.into_iter().enumerate() {
+        for seed in 0..3 {
+            for kind in EpisodeKind::ALL {
+                let Some(spec) = lelan_sim::episode::sample_episode(
+                    seed,
+                    Split::Eval,
+                    SceneKind::Office,
+                    kind,
+                    PromptKind::Simple,
+                    draw,
+                    &rig,
+                    &robot,
+                    &mut rng,
+                ) else {
+                    continue;
+                };
+                n += 1;
+                // The target's centre lies within the draw's bearing of the start heading (behind,
+                // within ±0.5 rad, for long distance).
+                let centre = spec.world().object(spec.prompt.target).unwrap().centre_m();
+                let to = spec.start.to_local(centre);
+                let bearing = to.y.atan2(to.x);
+                let off = if kind == EpisodeKind::LongDistance {
+                    std::f32::consts::PI - bearing.abs()
+                } else {
+                    bearing.abs()
+                };
+                let half = match kind {
+                    EpisodeKind::LongDistance => 0.5,
+                    _ => draw.half_width_rad(),
+                };
+                assert!(off <= half + 1e-4, "{draw:?} {kind:?}: bearing {bearing}");
+                if kind != EpisodeKind::LongDistance {
+                    widest[d] = widest[d].max(off);
                 }
-                _ => assert!(
-                    pixels > 0 && (0.95..=4.05).contains(&d),
-                    "{kind:?}: {pixels} px at {d} m"
-                ),
+                let world = spec.world();
+                let target = world
+                    .object(spec.prompt.target)
+                    .map(|o| o.footprint())
+                    .unwrap_or_default();
+                let d = lelan_sim::geometry::distance_to_polygon(spec.start.position(), &target)
+                    - robot.radius_m;
+                let pixels = lelan_sim::episode::visible_pixels(
+                    &mut Renderer::new(rig),
+                    &world,
+                    &spec.start,
+                    spec.prompt.target,
+                );
+                match kind {
+                    EpisodeKind::LongDistance => {
+                        assert!(pixels == 0 && d >= 3.9, "{kind:?}: {pixels} px at {d} m")
+                    }
+                    _ => assert!(
+                        pixels > 0 && (0.95..=4.05).contains(&d),
+                        "{kind:?}: {pixels} px at {d} m"
+                    ),
+                }
+                assert_eq!(spec.obstacle.is_some(), kind == EpisodeKind::Obstacle);
+                assert_eq!(spec.motion.is_some(), kind == EpisodeKind::Dynamic);
+                // Same spec, same run.
+                let mut a = ClassicalBaseline::new(Detector::Oracle, robot.radius_m);
+                let mut b = ClassicalBaseline::new(Detector::Oracle, robot.radius_m);
+                let (x, y) = (
+                    run_episode(&spec, &rig, &robot, &mut a, None),
+                    run_episode(&spec, &rig, &robot, &mut b, None),
+                );
+                assert_eq!(x.trajectory, y.trajectory);
             }
-            assert_eq!(spec.obstacle.is_some(), kind == EpisodeKind::Obstacle);
-            assert_eq!(spec.motion.is_some(), kind == EpisodeKind::Dynamic);
-            // Same spec, same run.
-            let mut a = ClassicalBaseline::new(Detector::Oracle, robot.radius_m);
-            let mut b = ClassicalBaseline::new(Detector::Oracle, robot.radius_m);
-            let (x, y) = (
-                run_episode(&spec, &rig, &robot, &mut a, None),
-                run_episode(&spec, &rig, &robot, &mut b, None),
-            );
-            assert_eq!(x.trajectory, y.trajectory);
         }
     }
-    assert!(n >= 9, "only {n} episodes sampled");
+    assert!(n >= 18, "only {n} episodes sampled");
+    // The wide draw does start farther off than the narrow one can.
+    assert!(widest[0] > 0.25 && widest[1] <= 0.25 + 1e-4, "{widest:?}");
 }
 
 #[test]
