@@ -89,6 +89,53 @@ pub fn loss_curves(train: &[(usize, f64)], val: &[(usize, f64)]) -> anyhow::Resu
     })
 }
 
+/// The end point's bearing against the target's, one dot per `(target, end)` pair (radians,
+/// + = right), with the diagonal a policy that follows bearings in full would lie on; 480×480.
+pub fn bearing_scatter(pairs: &[(f64, f64)], step: usize) -> anyhow::Result<RgbImage> {
+    let points: Vec<(f64, f64)> = pairs
+        .iter()
+        .copied()
+        .filter(|p| p.0.is_finite() && p.1.is_finite())
+        .collect();
+    let span = points
+        .iter()
+        .map(|p| p.0.abs().max(p.1.abs()))
+        .fold(0.5f64, f64::max)
+        .min(std::f64::consts::PI)
+        * 1.05;
+    render(480, 480, |root| {
+        root.fill(&WHITE).map_err(plot_error)?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(format!("bearing of the end point, step {step}"), (FONT, 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-span..span, -span..span)
+            .map_err(plot_error)?;
+        chart
+            .configure_mesh()
+            .x_desc("target bearing (rad, + right)")
+            .y_desc("end point bearing (rad)")
+            .label_style((FONT, 13))
+            .draw()
+            .map_err(plot_error)?;
+        chart
+            .draw_series(LineSeries::new(
+                vec![(-span, -span), (span, span)],
+                BLACK.mix(0.5).stroke_width(1),
+            ))
+            .map_err(plot_error)?;
+        chart
+            .draw_series(
+                points
+                    .iter()
+                    .map(|&p| Circle::new(p, 2, BLUE.mix(0.5).filled())),
+            )
+            .map_err(plot_error)?;
+        root.present().map_err(plot_error)
+    })
+}
+
 /// A horizontal bar chart, one bar per `(label, value)`, the first at the top, each with its
 /// value at its end; 720 wide, 24 pixels a bar.
 pub fn bar_chart(title: &str, bars: &[(String, f64)]) -> anyhow::Result<RgbImage> {

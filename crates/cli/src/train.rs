@@ -2,7 +2,7 @@
 //! metrics CSV, a loss-curve PNG and checkpoints that `--resume` continues exactly.
 
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -11,6 +11,7 @@ use lelan_data::format::official::Frame;
 use lelan_data::format::official_split::Split;
 use lelan_model::LelanConfig;
 use lelan_model::text::ClipTextConfig;
+use lelan_train::geometry::GeometryBin;
 use lelan_train::{GroundingConfig, RunFile, SplitFrames, Trainer};
 
 /// Arguments of `lelan train`.
@@ -35,6 +36,11 @@ pub struct TrainArgs {
     /// `--devices`: N CPU workers or discrete GPUs 0..N).
     #[arg(long, default_value = "flex")]
     pub backend: String,
+    /// Train nothing: measure these policy files (checkpoints or native bundles,
+    /// comma-separated) on the run file's held-out frames with the validation of a run
+    /// (the same samples for each), print the table and write `<out_dir>/evaluate.md`.
+    #[arg(long, value_delimiter = ',')]
+    pub evaluate: Vec<PathBuf>,
 }
 
 /// The frames of `split`, printing what was skipped.
@@ -62,6 +68,99 @@ pub fn training_device(backend: &str, run: &mut RunFile) -> anyhow::Result<burn:
         run.trainer.host_film = false;
     }
     Ok(device)
+}
+
+/// Appends a validation's bins to `path` (header first when it is new).
+fn write_bins(path: &Path, step: usize, bins: &[GeometryBin]) -> anyhow::Result<()> {
+    let new = !path.exists();
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    if new {
+        writeln!(
+            f,
+            "step,distance_from_m,distance_to_m,bearing_from_rad,bearing_to_rad,samples,end_error_m,along_track_m,cross_track_m,bearing_slope,first_turn_correct,teacher_followed"
+        )?;
+    }
+    for b in bins {
+        let g = &b.geometry;
+        writeln!(
+            f,
+            "{step},{},{},{},{},{},{},{},{},{},{},{}",
+            b.distance_m[0],
+            b.distance_m[1],
+            b.bearing_rad[0],
+            b.bearing_rad[1],
+            g.samples,
+            g.end_error_m,
+            g.along_track_m,
+            g.cross_track_m,
+            g.bearing_slope,
+            g.first_turn_correct,
+            g.teacher_followed
+        )?;
+    }
+    Ok(())
+}
+
+/// `lelan train --evaluate`: the validation and grounding of each policy file on `val`.
+fn evaluate(
+    files: &[PathBuf],
+    run: &RunFile,
+    val: &Sampler<'_>,
+    device: burn::tensor::Device,
+) -> anyhow::Result<()> {
+    let mut md = format!(
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        run.validation_batches,
+        run.trainer.batch_size,
+        run.out_dir.display()
+    );
+    for file in files {
+        let trainer = Trainer::fine_tune(file, run.trainer.clone(), device.clone())?;
+        let v = trainer
+            .validate(val, run.validation_batches, 0xda7a)
+            .map_err(|e| anyhow::anyhow!("validating {}: {e}", file.display()))?;
+        let config = GroundingConfig {
+            max_frames: run.grounding_frames,
+            ..GroundingConfig::default()
+        };
+        let grounding = trainer
+            .grounding(val, &config)
+            .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
+        let g = &v.geometry;
+        md += &format!(
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) |\n",
+            file.display(),
+            v.pose,
+            v.collision,
+            v.final_error_m,
+            v.straight_final_error_m,
+            g.along_track_m,
+            g.cross_track_m,
+            g.bearing_slope,
+            g.first_turn_correct,
+            g.off_axis,
+            g.teacher_followed,
+            g.with_teacher,
+            grounding.rate(),
+            grounding.prompts,
+            grounding.chance()
+        );
+        let name = file
+            .file_stem()
+            .map_or("policy".into(), |s| s.to_string_lossy());
+        let bins = run.out_dir.join(format!("evaluate_{name}_bins.csv"));
+        if bins.exists() {
+            std::fs::remove_file(&bins).with_context(|| format!("replacing {}", bins.display()))?;
+        }
+        write_bins(&bins, 0, &v.bins)?;
+    }
+    std::fs::write(run.out_dir.join("evaluate.md"), &md).context("writing evaluate.md")?;
+    println!("{md}");
+    Ok(())
 }
 
 /// Runs the command.
@@ -122,6 +221,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         },
         sampler_config,
     );
+    if !args.evaluate.is_empty() {
+        return evaluate(&args.evaluate, &run, &val, device);
+    }
     let checkpoint = run.out_dir.join("checkpoint.safetensors");
     let input_px = policy_config.image_size_px;
     let mut trainer = if args.resume {
@@ -157,7 +259,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if trainer.step == 0 {
         writeln!(
             csv,
-            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance"
+            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed"
         )?;
     }
     let (mut curve, mut val_curve) = (Vec::new(), Vec::new());
@@ -193,10 +295,25 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             let (g_rate, g_chance) = grounding.map_or((String::new(), String::new()), |g| {
                 (g.rate().to_string(), g.chance().to_string())
             });
+            let g = &v.geometry;
             row += &format!(
-                ",{},{},{},{},{},{g_rate},{g_chance}",
-                v.pose, v.smooth, v.collision, v.final_error_m, v.straight_final_error_m
+                ",{},{},{},{},{},{g_rate},{g_chance},{},{},{},{},{}",
+                v.pose,
+                v.smooth,
+                v.collision,
+                v.final_error_m,
+                v.straight_final_error_m,
+                g.along_track_m,
+                g.cross_track_m,
+                g.bearing_slope,
+                g.first_turn_correct,
+                g.teacher_followed
             );
+            write_bins(&run.out_dir.join("validation_bins.csv"), done, &v.bins)?;
+            crate::charts::save(
+                &crate::charts::bearing_scatter(&v.bearings, done)?,
+                &run.out_dir.join("bearing.png"),
+            )?;
             trainer.save(&checkpoint)?;
             // The policy alone, as `Policy::load` and `lelan act` / `eval` / `demo` read it
             // (with its text tower; frozen-CLIP runs load with `--clip`).
@@ -239,7 +356,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             let chart = crate::charts::loss_curves(&curve, &val_curve)?;
             crate::charts::save(&chart, &run.out_dir.join("loss.png"))?;
         } else {
-            row += ",,,,,,,";
+            row += ",,,,,,,,,,,,";
         }
         writeln!(csv, "{row}")?;
     }

@@ -7,6 +7,7 @@
 
 mod adamw;
 mod checkpoint;
+pub mod geometry;
 mod grounding;
 mod multi_device;
 pub mod run_file;

@@ -14,6 +14,7 @@ use lelan_model::{
     smooth_objective,
 };
 
+use crate::geometry::{Geometry, GeometryBin, SampleGeometry, geometry, geometry_bins};
 use crate::schedule::learning_rate;
 
 /// What is trained: the policy, and its small text tower in the `tiny()` recipe (`None` in the
@@ -113,6 +114,56 @@ pub struct ValidationStats {
     pub straight_final_error_m: f64,
     /// Samples evaluated.
     pub samples: usize,
+    /// Where the end points and first commands go against the targets ([`geometry`]).
+    pub geometry: Geometry,
+    /// The same by target distance and bearing.
+    pub bins: Vec<GeometryBin>,
+    /// `(target bearing, end point bearing)` of every sample, radians, + = right.
+    pub bearings: Vec<(f64, f64)>,
+}
+
+/// A tensor's values on the host as f64.
+fn host_values(data: burn::tensor::TensorData) -> Result<Vec<f64>, String> {
+    data.convert::<f64>()
+        .try_into_vec::<f64>()
+        .map_err(|e| format!("{e:?}"))
+}
+
+/// The per-sample geometry of a validation batch ([`SampleGeometry`]); `targets` are the
+/// batch's `(x, z)` pairs.
+fn sample_geometry(
+    out: &lelan_model::PolicyOutput,
+    batch: &lelan_data::batch::Batch,
+    targets: &[f64],
+) -> Result<Vec<SampleGeometry>, String> {
+    let [n, horizon] = out.trajectory.x_m.dims();
+    let x = host_values(out.trajectory.x_m.clone().into_data())?;
+    let z = host_values(out.trajectory.z_m.clone().into_data())?;
+    let w = host_values(out.w_radps.clone().into_data())?;
+    let [_, steps, _] = batch.teacher.dims();
+    let teacher = host_values(batch.teacher.clone().into_data())?;
+    let valid = host_values(batch.teacher_valid.clone().into_data())?;
+    let spacing = lelan_model::objective::TEACHER_WAYPOINT_SPACING_M;
+    Ok((0..n)
+        .map(|i| {
+            let row = i * horizon;
+            SampleGeometry {
+                target_m: [targets[2 * i], targets[2 * i + 1]],
+                end_m: [x[row + horizon - 1], z[row + horizon - 1]],
+                first_w_radps: w[row],
+                teacher: (valid[i] > 0.5 && steps <= horizon).then(|| {
+                    let path = (0..steps).map(|k| [z[row + k], -x[row + k]]).collect();
+                    let taught = (0..steps)
+                        .map(|k| {
+                            let t = (i * steps + k) * 2;
+                            [teacher[t] * spacing, teacher[t + 1] * spacing]
+                        })
+                        .collect();
+                    (path, taught)
+                }),
+            }
+        })
+        .collect())
 }
 
 /// A training run in memory.
@@ -313,17 +364,18 @@ impl Trainer {
         let mut rng = SampleRng(seed);
         let (mut pose, mut smooth, mut error, mut samples) = (0.0, 0.0, 0.0, 0usize);
         let (mut collision, mut straight) = (0.0, 0.0);
+        let mut per_sample = Vec::new();
         let reach_m = self.policy_config.horizon as f64
             * self.policy_config.dt_s
             * self.policy_config.v_max_mps;
         for _ in 0..batches {
             let (out, batch) = self.forward_batch(sampler, &mut rng)?;
-            let targets = batch.target_m.clone().into_data().convert::<f64>();
-            let targets = targets.as_slice::<f64>().map_err(|e| format!("{e:?}"))?;
+            let targets = host_values(batch.target_m.clone().into_data())?;
             straight += targets
                 .chunks_exact(2)
                 .map(|t| t[0].hypot(t[1] - reach_m))
                 .sum::<f64>();
+            per_sample.extend(sample_geometry(&out, &batch, &targets)?);
             let target = batch.target_m.clone();
             collision += collision_objective_masked(
                 &out.trajectory,
@@ -350,6 +402,12 @@ impl Trainer {
             final_error_m: error / n,
             straight_final_error_m: straight / n,
             samples,
+            geometry: geometry(&per_sample),
+            bins: geometry_bins(&per_sample),
+            bearings: per_sample
+                .iter()
+                .map(|s| (s.bearing_rad(), s.end_m[0].atan2(s.end_m[1])))
+                .collect(),
         })
     }
 
