@@ -8,7 +8,7 @@ use anyhow::{Context, bail};
 use image::{Luma, Rgb, RgbImage};
 use lelan_data::batch::SampleRng;
 use lelan_sim::draw::{TopDown, palette};
-use lelan_sim::episode::StartDraw;
+use lelan_sim::episode::{EpisodeKind, StartDraw};
 use lelan_sim::geometry::Pose2;
 use lelan_sim::render::{CameraRig, Renderer};
 use lelan_sim::robot::RobotConfig;
@@ -23,6 +23,9 @@ pub enum SimCommand {
     View(ViewArgs),
     /// Film an action-free walk for labeling (frames + intrinsics; ground truth apart).
     Walk(WalkArgs),
+    /// Drive a policy through episodes in training worlds and film the frames it visits as
+    /// walks (on-policy data: label them with `lelan label --walk` like any other walk).
+    Drive(DriveArgs),
     /// Run the classical baselines through the closed-loop benchmark on held-out worlds.
     Eval(EvalArgs),
     /// Renderer frames per second at 224×224 and 96×96, one thread and both cores.
@@ -148,6 +151,33 @@ pub struct EvalArgs {
     pub start: StartDraw,
 }
 
+/// Arguments of `lelan sim drive`.
+#[derive(clap::Args, Debug)]
+pub struct DriveArgs {
+    /// The policy that drives (a native bundle).
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// First training-world seed.
+    #[arg(long, default_value_t = 0)]
+    pub first_seed: u64,
+    /// Training worlds (seeds `first_seed..first_seed + seeds`; scene kind `seed % 4`).
+    #[arg(long, default_value_t = 8)]
+    pub seeds: u64,
+    /// Episode kinds driven in each world, one episode each (wide start).
+    #[arg(long, default_value = "obstacle,last_mile", value_delimiter = ',')]
+    pub kinds: Vec<String>,
+    /// Camera image side, pixels (pinhole 90° at 0.5 m, the evaluation camera; the policy
+    /// sees it shrunk to its input size).
+    #[arg(long, default_value_t = 224)]
+    pub size: usize,
+    /// A frame every this many control ticks.
+    #[arg(long, default_value_t = 3)]
+    pub every: usize,
+    /// Output folder: one walk per episode, `p<seed>_<kind>`.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
 /// Arguments of `lelan sim bench`.
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
@@ -161,6 +191,7 @@ pub fn run(command: SimCommand) -> anyhow::Result<()> {
     match command {
         SimCommand::View(a) => view(a),
         SimCommand::Walk(a) => walk_cmd(a),
+        SimCommand::Drive(a) => drive(a),
         SimCommand::Eval(a) => eval(a),
         SimCommand::Bench(a) => bench(a),
     }
@@ -282,6 +313,61 @@ fn walk_cmd(a: WalkArgs) -> anyhow::Result<()> {
         walk::camera_spec(&rig).model,
         rig.height_m,
         t.elapsed().as_secs_f32(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn drive(a: DriveArgs) -> anyhow::Result<()> {
+    let kinds = a
+        .kinds
+        .iter()
+        .map(|k| {
+            EpisodeKind::parse(k).with_context(|| {
+                format!("unknown episode kind {k:?}; last_mile, dynamic, obstacle or long_distance")
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut driver = crate::eval::load_driver(
+        &a.weights,
+        None,
+        "flex",
+        lelan_infer::PrepareOptions::default(),
+    )?;
+    let robot = RobotConfig::default();
+    let rig = lelan_eval::eval_rig(a.size);
+    let interval_s = a.every.max(1) as f32 / robot.control_hz;
+    let t = Instant::now();
+    let (mut episodes, mut arrived, mut frames) = (0, 0, 0);
+    for seed in a.first_seed..a.first_seed + a.seeds {
+        let walks = lelan_eval::policy_walks(&mut driver, seed, &kinds, &rig, &robot, a.every)
+            .map_err(|e| anyhow::anyhow!("the policy failed in training world {seed}: {e}"))?;
+        for w in walks {
+            let dir = a.out.join(format!("p{seed}_{}", w.spec.kind.name()));
+            walk::write_walk(
+                &dir,
+                &w.spec.world(),
+                &rig,
+                Carrier::Robot,
+                interval_s,
+                &w.frames,
+            )?;
+            episodes += 1;
+            arrived += w.result.success as usize;
+            frames += w.frames.len();
+        }
+        if (seed - a.first_seed + 1).is_multiple_of(10) {
+            eprintln!(
+                "  {} worlds: {episodes} episodes, {arrived} arrived, {frames} frames, {:.0} s",
+                seed - a.first_seed + 1,
+                t.elapsed().as_secs_f64()
+            );
+        }
+    }
+    println!(
+        "drove {episodes} episodes in {} training worlds ({arrived} arrived), filmed {frames} frames in {:.0} s; wrote {}",
+        a.seeds,
+        t.elapsed().as_secs_f64(),
         a.out.display()
     );
     Ok(())

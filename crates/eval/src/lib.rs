@@ -25,6 +25,7 @@ mod driver;
 mod episodes;
 mod error;
 mod front_ends;
+mod on_policy;
 mod oracle;
 mod run;
 mod table;
@@ -33,6 +34,7 @@ pub use driver::PolicyDriver;
 pub use episodes::{describe_ending, episode_pictures, eval_episodes, eval_rig, shuffled_prompts};
 pub use error::EvalError;
 pub use front_ends::{GOAL_WINDOW_S, GoalPlanner, LookAround, LookAroundConfig};
+pub use on_policy::{Filming, PolicyWalk, policy_walks};
 pub use oracle::{Arc, HeadLimits, LabelOracle, LabelSource, arc_to};
 pub use run::{Baseline, FrontEnds, Progress, Runner, front_ends};
 pub use table::{

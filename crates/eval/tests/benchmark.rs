@@ -199,3 +199,36 @@ fn the_teacher_takes_a_label_perfect_policy_around_obstacles_that_its_pose_drive
     let passed = teacher.iter().filter(|r| r.success).count();
     assert!(passed >= 4, "labeled pose and teacher: {passed}/11 arrived");
 }
+
+#[test]
+fn policy_walks_film_every_nth_tick_where_the_robot_stood() {
+    // Driving blind through the obstacle and last-mile episodes of a training world: each
+    // walk holds the frames of ticks 0, 3, 6, … of its episode, taken at the poses the
+    // episode's trajectory records for those ticks, in the episode's own world.
+    use lelan_eval::policy_walks;
+    use lelan_sim::episode::EpisodeKind;
+    use lelan_sim::render::Renderer;
+    use lelan_sim::world::Split;
+    let robot = RobotConfig::default();
+    let rig = eval_rig(32);
+    let mut straight = StraightAhead {
+        v_mps: robot.v_max_mps,
+    };
+    let kinds = [EpisodeKind::Obstacle, EpisodeKind::LastMile];
+    let walks = policy_walks(&mut straight, 5, &kinds, &rig, &robot, 3).expect("walks");
+    assert_eq!(walks.len(), 2);
+    for w in &walks {
+        assert_eq!(w.spec.split, Split::Train);
+        let ticks = w.result.commands.len();
+        assert_eq!(w.frames.len(), ticks.div_ceil(3), "{:?}", w.spec.kind);
+        let world = w.spec.world();
+        let mut renderer = Renderer::new(rig);
+        for (k, f) in w.frames.iter().enumerate() {
+            assert_eq!(f.pose, w.result.trajectory[3 * k]);
+            assert!((f.time_s - 0.3 * k as f32).abs() < 1e-4);
+            if w.spec.motion.is_none() {
+                assert_eq!(f.frame, renderer.render(&world, &f.pose));
+            }
+        }
+    }
+}
