@@ -192,9 +192,21 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         let runs = run_methods(&mut runner, &a, &front, &baselines, &mut drivers, &specs)?;
         let methods = method_scores(&runs)?;
         md += &format!("## {heading}\n\n{}\n", paper_markdown(&methods));
+        let episodes: Vec<_> = specs
+            .iter()
+            .map(|s| {
+                serde_json::json!({
+                    "seed": s.scene_seed,
+                    "scene": s.scene.name(),
+                    "kind": s.kind.name(),
+                    "prompt_kind": s.prompt.kind.name(),
+                    "prompt": s.prompt.text,
+                })
+            })
+            .collect();
         json.push(serde_json::json!({
             "start": draw.name(),
-            "episodes": specs.len(),
+            "episodes": episodes,
             "methods": methods,
         }));
     }

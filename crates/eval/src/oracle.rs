@@ -134,6 +134,9 @@ fn level_points(rig: &CameraRig, points: &[Option<Point3<f64>>]) -> Vec<Option<P
         .collect()
 }
 
+/// A frame's level-frame points and the target's mask, kept for planning a teacher.
+type FramePoints = (Vec<Option<Point3<f64>>>, Vec<bool>);
+
 /// The policy's executor driven by a label-perfect prediction ([`LabelSource`]).
 pub struct LabelOracle {
     source: LabelSource,
@@ -166,10 +169,7 @@ impl LabelOracle {
 
     /// The label of this tick, robot frame `(forward, left)`, with the level-frame points and
     /// the target's mask when the pose came from the frame.
-    fn pose(
-        &mut self,
-        o: &Observation,
-    ) -> Option<(V2, Option<(Vec<Option<Point3<f64>>>, Vec<bool>)>)> {
+    fn pose(&mut self, o: &Observation) -> Option<(V2, Option<FramePoints>)> {
         if self.source == LabelSource::TruePose {
             let p = o.odometry.to_local(o.target_centre_m);
             return (p.x.is_finite() && p.y.is_finite()).then_some((p, None));

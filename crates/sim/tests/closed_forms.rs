@@ -371,7 +371,11 @@ fn sampled_episodes_meet_their_definitions() {
                 n += 1;
                 // The target's centre lies within the draw's bearing of the start heading (behind,
                 // within ±0.5 rad, for long distance).
-                let centre = spec.world().object(spec.prompt.target).unwrap().centre_m();
+                let centre = spec
+                    .world()
+                    .object(spec.prompt.target)
+                    .expect("the target is in its world")
+                    .centre_m();
                 let to = spec.start.to_local(centre);
                 let bearing = to.y.atan2(to.x);
                 let off = if kind == EpisodeKind::LongDistance {

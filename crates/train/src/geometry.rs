@@ -20,6 +20,10 @@ pub const DISTANCE_BINS_M: [f64; 3] = [1.5, 3.0, f64::INFINITY];
 /// Bearing-magnitude bins of [`geometry_bins`], radians (upper ends; the last is open).
 pub const BEARING_BINS_RAD: [f64; 3] = [0.2, 0.5, f64::INFINITY];
 
+/// A path's first poses and the teacher's waypoints of the same steps, robot frame
+/// `(forward, left)` metres.
+pub type TaughtPath = (Vec<[f64; 2]>, Vec<[f64; 2]>);
+
 /// One validation sample, camera frame (`x` right, `z` forward), metres.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SampleGeometry {
@@ -31,7 +35,7 @@ pub struct SampleGeometry {
     pub first_w_radps: f64,
     /// The first predicted poses and the teacher's waypoints of the same steps, robot frame
     /// `(forward, left)` metres; `None` without a teacher.
-    pub teacher: Option<(Vec<[f64; 2]>, Vec<[f64; 2]>)>,
+    pub teacher: Option<TaughtPath>,
 }
 
 impl SampleGeometry {
@@ -107,7 +111,7 @@ pub fn geometry(samples: &[SampleGeometry]) -> Geometry {
         .iter()
         .filter(|s| s.first_w_radps * s.target_m[0] < 0.0)
         .count();
-    let taught: Vec<&(Vec<[f64; 2]>, Vec<[f64; 2]>)> = samples
+    let taught: Vec<&TaughtPath> = samples
         .iter()
         .filter(|s| s.target_m[1] > MASK_Z_M)
         .filter_map(|s| s.teacher.as_ref())
