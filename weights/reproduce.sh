@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Rebuilds weights/tiny.safetensors the way it was made: film action-free walks in training
-# worlds, label them with `lelan label`, pre-train tiny() without J_col, fine-tune with J_col,
-# evaluate on held-out worlds. About 50 minutes on a 2-core CPU (2026-12-20: 3 min filming,
-# 9 min labeling, 33 + 3 min training). Usage: weights/reproduce.sh [WORK]
+# worlds, label them with `lelan label`, pre-train tiny() without J_col, fine-tune with J_col
+# (10, then 20), add walks among obstacles, drive the J_col-20 policy through training worlds
+# and label the frames it visits (on-policy walks), fine-tune on all, evaluate on held-out
+# worlds. About 2 hours on a 2-core CPU (2026-12-20/21: 3 + 12 min filming and driving,
+# 9 + 7 + 6 min labeling, 33 + 3 + 3 × 19 min training). Usage: weights/reproduce.sh [WORK]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-runs/default}
@@ -27,12 +29,31 @@ for s in $(seq 288 383); do walk "$s" --interval-s 0.7 --clutter 6 2> /dev/null;
 for s in $(seq 384 431); do
   walk "$s" --interval-s 0.3 --clutter 6 --approach 2> /dev/null || echo "w$s: no approach in this world, skipped" >&2
 done
+# 288 more walks among 6 floor obstacles (seeds 720–911, 0.7 s apart) and past one to the
+# object behind it (seeds 912–1007, 0.3 s apart), labeled as a fourth dataset.
+for s in $(seq 720 911); do walk "$s" --interval-s 0.7 --clutter 6 2> /dev/null; done
+for s in $(seq 912 1007); do
+  walk "$s" --interval-s 0.3 --clutter 6 --approach 2> /dev/null || echo "w$s: no approach in this world, skipped" >&2
+done
 walks() { for s in $(seq "$1" "$2"); do if [ -d "$WORK/walks/w$s" ]; then echo "$WORK/walks/w$s"; fi; done | paste -sd,; }
 $L label --walk "$(walks 0 287)" --out "$WORK/labeled" --quality
 $L label --walk "$(walks 288 431)" --out "$WORK/labeled_clutter" --quality
 $L label --walk "$(walks 432 719)" --out "$WORK/labeled_more" --quality
+$L label --walk "$(walks 720 1007)" --out "$WORK/labeled_clutter2" --quality
 $L data stats "$WORK/labeled" --out "$WORK/nouns.png"
 $L train --config weights/pretrain.toml --root "$WORK"
 $L train --config weights/finetune.toml --root "$WORK"
-cp "$WORK/finetune/policy.safetensors" weights/tiny.safetensors
-$L eval --weights weights/tiny.safetensors --seeds 4 --out "$WORK/eval"
+$L train --config weights/finetune_col.toml --root "$WORK"
+$L train --config weights/finetune_obstacles.toml --root "$WORK"
+# On-policy walks: the J_col-20 policy drives one obstacle and one last-mile episode (wide
+# start) in each of training worlds 2000–2399 with the evaluation camera at 224×224; the
+# frames it visits (every 0.3 s) are labeled like any walk.
+$L sim drive --weights "$WORK/finetune_col/policy.safetensors" --first-seed 2000 --seeds 400 \
+  --out "$WORK/walks_policy"
+$L label --walk "$(ls -d "$WORK"/walks_policy/p* | paste -sd,)" --out "$WORK/labeled_policy" --quality
+$L train --config weights/finetune_on_policy.toml --root "$WORK"
+cp "$WORK/finetune_on_policy/policy.safetensors" weights/tiny.safetensors
+for first in 0 100 200 300; do
+  $L eval --weights weights/tiny.safetensors --seeds 4 --first-seed $first --start wide,narrow \
+    --out "$WORK/eval/s$first"
+done

@@ -11,10 +11,10 @@ use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::{HELD_OUT_VARIANT, Object, SceneKind, Split, World};
 
-/// Measured when the weights were committed (2026-12-20, 717 walks with cluttered and approach
-/// ones, 12 000 pre-training steps): 8 of these 12 episodes (0.67; the weights before them: 6).
-/// The floor leaves two episodes of margin, for other CPUs whose SIMD rounding steers a closed
-/// loop elsewhere.
+/// Measured when the weights were committed (2026-12-21, the on-policy fine-tune): 8 of
+/// these 12 wide-start episodes (0.67; the weights before them: 6; driving blind straight
+/// ahead: 3). The floor leaves two episodes of margin, for other CPUs whose SIMD rounding
+/// steers a closed loop elsewhere.
 const FLOOR: f64 = 6.0 / 12.0;
 
 /// The shipped weights, the default robot and the evaluation camera.
@@ -32,9 +32,9 @@ fn shipped_policy() -> (PolicyDriver, RobotConfig, CameraRig) {
 #[test]
 fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
     let (mut driver, robot, rig) = shipped_policy();
-    // Seed 0 of the held-out worlds, static last-mile episodes (12 of them: 4 scene kinds × 3
-    // prompt kinds).
-    let specs: Vec<_> = eval_episodes(0..1, StartDraw::Narrow, &rig, &robot)
+    // Seed 0 of the held-out worlds, static last-mile episodes from the benchmark's wide start
+    // (12 of them: 4 scene kinds × 3 prompt kinds).
+    let specs: Vec<_> = eval_episodes(0..1, StartDraw::Wide, &rig, &robot)
         .into_iter()
         .filter(|s| s.kind == EpisodeKind::LastMile)
         .collect();
@@ -43,9 +43,16 @@ fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
         .iter()
         .filter(|s| run_episode(s, &rig, &robot, &mut driver, None).success)
         .count();
+    let mut blind = StraightAhead {
+        v_mps: robot.v_max_mps,
+    };
+    let straight = specs
+        .iter()
+        .filter(|s| run_episode(s, &rig, &robot, &mut blind, None).success)
+        .count();
     let rate = successes as f64 / specs.len() as f64;
     eprintln!(
-        "default policy: {successes}/{} last-mile episodes of held-out seed 0",
+        "default policy: {successes}/{} wide-start last-mile episodes of held-out seed 0 (straight ahead {straight})",
         specs.len()
     );
     assert!(
@@ -53,6 +60,9 @@ fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
         "success {successes}/{} = {rate:.2} below the floor {FLOOR}",
         specs.len()
     );
+    // Driving blind is deterministic: 3 of these 12.
+    assert_eq!(straight, 3);
+    assert!(successes > straight, "{successes} against blind {straight}");
 }
 
 /// One object `distance_m` ahead and `bearing_rad` to the left (negative: right) of a robot at
@@ -135,16 +145,16 @@ fn the_default_policy_steers_to_an_object_off_its_heading() {
         "default policy: reached {n}/{} off-heading objects",
         reached.len()
     );
-    // Measured: 12/12, as for the two weights before them (those shipped before the augment
+    // Measured: 12/12, as for the three weights before them (those shipped before the augment
     // fix, which drove straight on whatever they saw: 2/12). The floor leaves three episodes for
     // other CPUs' rounding.
     assert!(n >= 9, "reached {n}/{} off-heading objects", reached.len());
 }
 
 /// Measured with the planner front end as it is now (its goal the median end point of 3 s,
-/// turning when blocked; 2026-12-20): of the 23 obstacle episodes of held-out seeds 0–1, the
-/// shipped policy alone reaches none and its goals driven by the classical planner
-/// (`lelan eval --planner`) 10. Seed 0 alone (11 episodes) swung from 8 to 5 with that change
+/// turning when blocked): of the 23 obstacle episodes of held-out seeds 0–1 (narrow start),
+/// the shipped policy alone reaches 1 and its goals driven by the classical planner
+/// (`lelan eval --planner`) 11 (2026-12-21; the weights before: 0 and 10). Seed 0 alone (11 episodes) swung from 8 to 5 with that change
 /// while the 44 of seeds 0–3 stayed at 22, so the test takes two seeds; the floor leaves three
 /// episodes for other CPUs' rounding, as above.
 const PLANNED_FLOOR: usize = 7;
