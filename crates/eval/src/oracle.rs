@@ -20,6 +20,7 @@ use lelan_sim::episode::{Controller, Observation};
 use lelan_sim::geometry::V2;
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::Command;
+use lelan_sim::walk::camera_spec;
 use nalgebra::Point3;
 
 /// Where a label-perfect controller's label comes from.
@@ -125,12 +126,13 @@ pub fn arc_to(goal_m: [f64; 2], steps: usize, limits: &HeadLimits) -> Arc {
     }
 }
 
-/// The level-frame (pitch undone) points of a rig's camera-frame points.
+/// The level-frame (pitch undone) points of a rig's camera-frame points, as labeling
+/// computes them from the walk's camera spec.
 fn level_points(rig: &CameraRig, points: &[Option<Point3<f64>>]) -> Vec<Option<Point3<f64>>> {
-    let (s, c) = (rig.pitch_down_rad as f64).sin_cos();
+    let spec = camera_spec(rig);
     points
         .iter()
-        .map(|p| p.map(|p| Point3::new(p.x, c * p.y + s * p.z, -s * p.y + c * p.z)))
+        .map(|p| p.map(|p| spec.level_from_camera(&p)))
         .collect()
 }
 

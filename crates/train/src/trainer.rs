@@ -136,32 +136,28 @@ fn sample_geometry(
     batch: &lelan_data::batch::Batch,
     targets: &[f64],
 ) -> Result<Vec<SampleGeometry>, String> {
-    let [n, horizon] = out.trajectory.x_m.dims();
-    let x = host_values(out.trajectory.x_m.clone().into_data())?;
-    let z = host_values(out.trajectory.z_m.clone().into_data())?;
+    let [n, horizon] = out.w_radps.dims();
+    let end = host_values(out.trajectory.final_position().into_data())?;
     let w = host_values(out.w_radps.clone().into_data())?;
     let [_, steps, _] = batch.teacher.dims();
-    let teacher = host_values(batch.teacher.clone().into_data())?;
+    let steps = steps.min(horizon);
+    // The poses J_col compares with the teacher, in its (forward, left) layout.
+    let path = host_values(out.trajectory.robot_forward_left(steps).into_data())?;
+    let teacher = host_values(batch.teacher.clone().narrow(1, 0, steps).into_data())?;
     let valid = host_values(batch.teacher_valid.clone().into_data())?;
     let spacing = lelan_model::objective::TEACHER_WAYPOINT_SPACING_M;
+    let pairs = |values: &[f64], i: usize, scale: f64| -> Vec<[f64; 2]> {
+        values[i * steps * 2..(i + 1) * steps * 2]
+            .chunks_exact(2)
+            .map(|p| [p[0] * scale, p[1] * scale])
+            .collect()
+    };
     Ok((0..n)
-        .map(|i| {
-            let row = i * horizon;
-            SampleGeometry {
-                target_m: [targets[2 * i], targets[2 * i + 1]],
-                end_m: [x[row + horizon - 1], z[row + horizon - 1]],
-                first_w_radps: w[row],
-                teacher: (valid[i] > 0.5 && steps <= horizon).then(|| {
-                    let path = (0..steps).map(|k| [z[row + k], -x[row + k]]).collect();
-                    let taught = (0..steps)
-                        .map(|k| {
-                            let t = (i * steps + k) * 2;
-                            [teacher[t] * spacing, teacher[t + 1] * spacing]
-                        })
-                        .collect();
-                    (path, taught)
-                }),
-            }
+        .map(|i| SampleGeometry {
+            target_m: [targets[2 * i], targets[2 * i + 1]],
+            end_m: [end[2 * i], end[2 * i + 1]],
+            first_w_radps: w[i * horizon],
+            teacher: (valid[i] > 0.5).then(|| (pairs(&path, i, 1.0), pairs(&teacher, i, spacing))),
         })
         .collect())
 }
@@ -362,7 +358,7 @@ impl Trainer {
         seed: u64,
     ) -> Result<ValidationStats, Box<dyn std::error::Error + Send + Sync>> {
         let mut rng = SampleRng(seed);
-        let (mut pose, mut smooth, mut error, mut samples) = (0.0, 0.0, 0.0, 0usize);
+        let (mut pose, mut smooth, mut samples) = (0.0, 0.0, 0usize);
         let (mut collision, mut straight) = (0.0, 0.0);
         let mut per_sample = Vec::new();
         let reach_m = self.policy_config.horizon as f64
@@ -385,24 +381,20 @@ impl Trainer {
             )
             .into_scalar::<f64>();
             let n = self.config.batch_size;
-            pose += pose_objective(&out.trajectory, target.clone()).into_scalar::<f64>() * n as f64;
+            pose += pose_objective(&out.trajectory, target).into_scalar::<f64>() * n as f64;
             smooth += smooth_objective(out.v_mps, out.w_radps).into_scalar::<f64>() * n as f64;
-            let distance = (out.trajectory.final_position() - target)
-                .square()
-                .sum_dim(1)
-                .sqrt();
-            error += distance.sum().into_scalar::<f64>();
             samples += n;
         }
         let n = samples.max(1) as f64;
+        let geometry = geometry(&per_sample);
         Ok(ValidationStats {
             pose: pose / n,
             smooth: smooth / n,
             collision: collision / batches.max(1) as f64,
-            final_error_m: error / n,
+            final_error_m: geometry.end_error_m,
             straight_final_error_m: straight / n,
             samples,
-            geometry: geometry(&per_sample),
+            geometry,
             bins: geometry_bins(&per_sample),
             bearings: per_sample
                 .iter()
@@ -501,5 +493,91 @@ impl ModuleVisitor for MoveInto<'_> {
         if let Some(g) = self.from.remove::<D>(param.id) {
             add(self.into, param.id, g);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+    use lelan_data::batch::Batch;
+    use lelan_model::{PolicyOutput, collision_objective_masked, integrate};
+
+    #[test]
+    fn sample_geometry_reads_the_poses_j_col_compares_and_the_end_j_pose_compares() {
+        // Two samples of 24 constant commands; sample 0's teacher is its own first 8 poses
+        // (in teacher units), sample 1's the same moved 0.3 m left. J_col, the reference for
+        // the layout, is 0 for the first alone; the geometry must say the same: sample 0
+        // follows its teacher, sample 1 not, and the pairs differ by exactly 0.3 m.
+        let device = Device::flex();
+        let (n, horizon, steps) = (2, 24, 8);
+        let v = Tensor::<2>::from_data(
+            TensorData::new(vec![0.4f32; n * horizon], [n, horizon]),
+            &device,
+        );
+        let w: Vec<f32> = (0..n * horizon)
+            .map(|k| if k < horizon { 0.3 } else { -0.2 })
+            .collect();
+        let w = Tensor::<2>::from_data(TensorData::new(w, [n, horizon]), &device);
+        let trajectory = integrate(v.clone(), w.clone(), 0.333);
+        let spacing = lelan_model::objective::TEACHER_WAYPOINT_SPACING_M as f32;
+        let own = trajectory
+            .robot_forward_left(steps)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("poses");
+        let teacher: Vec<f32> = own
+            .chunks_exact(2)
+            .enumerate()
+            .flat_map(|(k, p)| {
+                let left = if k >= steps { 0.3 } else { 0.0 };
+                [p[0] / spacing, (p[1] + left) / spacing]
+            })
+            .collect();
+        let teacher = Tensor::<3>::from_data(TensorData::new(teacher, [n, steps, 2]), &device);
+        let target_m = Tensor::<2>::from_data(
+            TensorData::new(vec![-1.0f32, 3.0, 1.0, 3.0], [n, 2]),
+            &device,
+        );
+        let one = Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 0.0], [n]), &device);
+        let only_first =
+            collision_objective_masked(&trajectory, target_m.clone(), teacher.clone(), one)
+                .into_scalar::<f64>();
+        assert!(only_first < 1e-10, "J_col of the first sample {only_first}");
+        let out = PolicyOutput {
+            film_features: Tensor::zeros([n, 1], &device),
+            embedding: Tensor::zeros([n, 1], &device),
+            v_mps: v,
+            w_radps: w,
+            trajectory: trajectory.clone(),
+        };
+        let batch = Batch {
+            image: Tensor::zeros([n, 3, 1, 1], &device),
+            history: None,
+            target_m,
+            prompts: vec![String::new(); n],
+            teacher,
+            teacher_valid: Tensor::ones([n], &device),
+        };
+        let g = sample_geometry(&out, &batch, &[-1.0, 3.0, 1.0, 3.0]).expect("geometry");
+        let end = trajectory
+            .final_position()
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("end");
+        for (i, s) in g.iter().enumerate() {
+            assert!((s.end_m[0] - end[2 * i] as f64).abs() < 1e-12);
+            assert!((s.end_m[1] - end[2 * i + 1] as f64).abs() < 1e-12);
+            let (path, taught) = s.teacher.as_ref().expect("teacher");
+            assert_eq!((path.len(), taught.len()), (steps, steps));
+            let shift = if i == 0 { 0.0 } else { 0.3 };
+            for (p, t) in path.iter().zip(taught) {
+                assert!((t[0] - p[0]).abs() < 1e-5 && (t[1] - p[1] - shift).abs() < 1e-5);
+            }
+        }
+        assert!((g[0].first_w_radps - 0.3).abs() < 1e-6 && (g[1].first_w_radps + 0.2).abs() < 1e-6);
+        let summary = crate::geometry::geometry(&g);
+        assert_eq!(summary.with_teacher, 2);
+        assert!((summary.teacher_followed - 0.5).abs() < 1e-12);
     }
 }
