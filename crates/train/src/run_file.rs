@@ -58,8 +58,10 @@ pub struct DatasetEntry {
     /// `ours`, or which official split rules apply: go_stanford4, sacson, go_stanford2,
     /// humanw, youtube.
     pub kind: String,
-    /// Its folder.
-    pub path: PathBuf,
+    /// Its folder, or a list of folders that share one weight (`path = ["a", "b"]`; each
+    /// folder keeps its own hold-out split).
+    #[serde(rename = "path", deserialize_with = "one_or_many")]
+    pub paths: Vec<PathBuf>,
     /// Share of the samples drawn from this dataset, relative to the others' (default: all
     /// datasets weighted by their frame counts, i.e. uniform over frames as the official
     /// loader draws).
@@ -67,6 +69,37 @@ pub struct DatasetEntry {
     /// Our format: the fraction of sequences (the last, sorted by name) held out (0.1).
     #[serde(default = "default_held_out")]
     pub held_out: f64,
+    /// Keep only the objects whose teacher swerves: its last waypoint at least this far from
+    /// the straight line to the object, metres (`OfficialObject::teacher_offset_m`), and that
+    /// can be drawn as targets (within `max_target_distance_m`); frames left without an object
+    /// are dropped. Such an entry re-weights frames of folders listed
+    /// unfiltered too, so it adds to the training split only: validation stays the plain
+    /// held-out frames. Default: every object.
+    pub min_teacher_offset_m: Option<f64>,
+}
+
+impl DatasetEntry {
+    /// The entry's folders, joined by `, ` (for messages).
+    pub fn describe(&self) -> String {
+        let names: Vec<String> = self.paths.iter().map(|p| p.display().to_string()).collect();
+        names.join(", ")
+    }
+}
+
+fn one_or_many<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<PathBuf>, D::Error> {
+    #[derive(serde::Deserialize)]
+    #[serde(untagged)]
+    enum OneOrMany {
+        One(PathBuf),
+        Many(Vec<PathBuf>),
+    }
+    match <OneOrMany as serde::Deserialize>::deserialize(d)? {
+        OneOrMany::One(p) => Ok(vec![p]),
+        OneOrMany::Many(v) if v.is_empty() => {
+            Err(serde::de::Error::custom("path = [] names no folder"))
+        }
+        OneOrMany::Many(v) => Ok(v),
+    }
 }
 
 fn default_held_out() -> f64 {
@@ -172,14 +205,22 @@ impl RunFile {
             {
                 return Err(invalid(format!(
                     "dataset {}: weight {w} must be ≥ 0",
-                    d.path.display()
+                    d.describe()
                 )));
             }
             if !(0.0..1.0).contains(&d.held_out) {
                 return Err(invalid(format!(
                     "dataset {}: held_out = {} must be in [0, 1)",
-                    d.path.display(),
+                    d.describe(),
                     d.held_out
+                )));
+            }
+            if let Some(m) = d.min_teacher_offset_m
+                && !(m.is_finite() && m >= 0.0)
+            {
+                return Err(invalid(format!(
+                    "dataset {}: min_teacher_offset_m = {m} must be a distance ≥ 0 m",
+                    d.describe()
                 )));
             }
         }
@@ -200,7 +241,7 @@ impl RunFile {
             }
         };
         for d in &mut self.dataset {
-            join(&mut d.path);
+            d.paths.iter_mut().for_each(join);
         }
         join(&mut self.out_dir);
         if let Some(p) = &mut self.init_from {
@@ -216,7 +257,10 @@ impl RunFile {
         let mut out = SplitFrames::default();
         let mut weights = Vec::new();
         for d in &self.dataset {
-            let part = dataset_frames(d, split, &mut out.warnings)?;
+            if d.min_teacher_offset_m.is_some() && split == Split::Test {
+                continue;
+            }
+            let part = dataset_frames(d, split, self.max_target_distance_m, &mut out.warnings)?;
             let w = d.weight.unwrap_or(part.len() as f64);
             let per_frame = if part.is_empty() {
                 0.0
@@ -232,25 +276,49 @@ impl RunFile {
     }
 }
 
-/// The frames of one dataset in one split. Ours holds out the last `held_out` of its
-/// sequences sorted by name (at least one stays for training); the official layout follows
-/// the official split rules of its kind.
+/// The frames of one dataset entry in one split, folder after folder, filtered by its
+/// `min_teacher_offset_m` (targets within `max_distance_m`). Ours holds out the last `held_out` of each folder's sequences
+/// sorted by name (at least one stays for training); the official layout follows the official
+/// split rules of its kind.
 pub fn dataset_frames(
     d: &DatasetEntry,
+    split: Split,
+    max_distance_m: f64,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<Frame>, RunFileError> {
+    let mut frames = Vec::new();
+    for path in &d.paths {
+        frames.extend(folder_frames(d, path, split, warnings)?);
+    }
+    if let Some(min_m) = d.min_teacher_offset_m {
+        frames.retain_mut(|f| {
+            f.objects.retain(|o| {
+                let [x, _, z] = o.pose_median;
+                x.hypot(z) <= max_distance_m && o.teacher_offset_m().is_some_and(|m| m >= min_m)
+            });
+            !f.objects.is_empty()
+        });
+    }
+    Ok(frames)
+}
+
+fn folder_frames(
+    d: &DatasetEntry,
+    path: &Path,
     split: Split,
     warnings: &mut Vec<String>,
 ) -> Result<Vec<Frame>, RunFileError> {
     let failed = |reason: String| RunFileError::Dataset {
-        path: d.path.clone(),
+        path: path.to_path_buf(),
         reason,
     };
     if d.kind == "ours" {
-        let report = lelan_data::format::ours::read_dataset(&d.path, false, false)
+        let report = lelan_data::format::ours::read_dataset(path, false, false)
             .map_err(|e| failed(e.to_string()))?;
         if let Some(first) = report.bad_lines.first() {
             warnings.push(format!(
                 "{}: {} unreadable label lines skipped (first: {first})",
-                d.path.display(),
+                path.display(),
                 report.bad_lines.len(),
             ));
         }
@@ -272,15 +340,15 @@ pub fn dataset_frames(
             d.kind
         ))
     })?;
-    let report = scan(&d.path, false).map_err(|e| failed(e.to_string()))?;
+    let report = scan(path, false).map_err(|e| failed(e.to_string()))?;
     if let Some(first) = report.corrupt.first() {
         warnings.push(format!(
             "{}: {} corrupt pickles skipped (first: {first})",
-            d.path.display(),
+            path.display(),
             report.corrupt.len(),
         ));
     }
-    Ok(split_frames(kind, &d.path, &report.frames, split)
+    Ok(split_frames(kind, path, &report.frames, split)
         .into_iter()
         .cloned()
         .collect())
@@ -353,8 +421,8 @@ mod tests {
             beside.init_from,
             Some(recipes.join("pt/checkpoint.safetensors"))
         );
-        assert_eq!(beside.dataset[0].path, recipes.join("labeled"));
-        assert_eq!(beside.dataset[1].path, PathBuf::from("/abs/labeled"));
+        assert_eq!(beside.dataset[0].paths, [recipes.join("labeled")]);
+        assert_eq!(beside.dataset[1].paths, [PathBuf::from("/abs/labeled")]);
         assert_eq!(
             beside.trainer.frozen_clip,
             Some(PathBuf::from("/models/clip.safetensors"))
@@ -362,8 +430,8 @@ mod tests {
         let work = Path::new("/work/run");
         let rooted = RunFile::read(&file, Some(work)).expect("valid run file");
         assert_eq!(rooted.out_dir, work.join("ft"));
-        assert_eq!(rooted.dataset[0].path, work.join("labeled"));
-        assert_eq!(rooted.dataset[1].path, PathBuf::from("/abs/labeled"));
+        assert_eq!(rooted.dataset[0].paths, [work.join("labeled")]);
+        assert_eq!(rooted.dataset[1].paths, [PathBuf::from("/abs/labeled")]);
         // Bad values are refused naming the file.
         std::fs::write(
             &file,
@@ -399,8 +467,8 @@ mod tests {
             RunFile::read(&weights.join("finetune.toml"), Some(work)).expect("finetune.toml");
         for run in [&pre, &fine] {
             assert!(run.out_dir.starts_with(work), "{}", run.out_dir.display());
-            for d in &run.dataset {
-                assert!(d.path.starts_with(work), "{}", d.path.display());
+            for d in run.dataset.iter().flat_map(|d| &d.paths) {
+                assert!(d.starts_with(work), "{}", d.display());
             }
         }
         assert_eq!(
@@ -413,5 +481,98 @@ mod tests {
             (pre.trainer.collision_weight, fine.trainer.collision_weight),
             (0.0, 10.0)
         );
+    }
+
+    #[test]
+    fn a_teacher_offset_filter_keeps_the_swerving_objects_for_training_only() {
+        use lelan_data::camera::{CameraSpec, Pinhole};
+        use lelan_data::format::ours::{ImageFormat, Shard, ShardWriter};
+        use lelan_data::label::{ObjectLabel, Sources};
+        let dir = std::env::temp_dir().join(format!("lelan-run-filter-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        let camera = CameraSpec::pinhole(&Pinhole::from_hfov(8, 8, 90.0), 0.5, 0.0);
+        let sources = Sources {
+            segment: "s".into(),
+            describe: "d".into(),
+            instruct: "i".into(),
+            depth: "z".into(),
+            teacher: "t".into(),
+        };
+        // Objects straight ahead 2 m away whose teachers end 0.1, 0.5 or 0.35 m to the left,
+        // or that have none; one 12 m away (beyond the default 10 m target limit).
+        let object = |left_m: Option<f64>| ObjectLabel {
+            bbox: [1, 2, 1, 2],
+            pose_median: [0.0, 0.3, if left_m == Some(0.6) { 12.0 } else { 2.0 }],
+            description: "red chair".into(),
+            prompts: vec!["go to the red chair".into()],
+            teacher: left_m.map(|l| vec![[1.0 / 0.12, l / 0.12]]),
+            area_px: 1,
+            score: 1.0,
+            instance: None,
+        };
+        let image = image::RgbImage::new(8, 8);
+        for (folder, lefts) in [
+            (
+                "a",
+                vec![vec![Some(0.1), Some(0.5)], vec![None], vec![Some(0.35)]],
+            ),
+            ("b", vec![vec![Some(0.2), Some(0.6)], vec![Some(0.4), None]]),
+        ] {
+            let mut w = ShardWriter::open(&dir.join(folder), Shard::ALL, ImageFormat::Png)
+                .expect("dataset");
+            for (k, objects) in lefts.into_iter().enumerate() {
+                let objects = objects.into_iter().map(object).collect();
+                w.append(
+                    &image,
+                    &format!("s{k}"),
+                    0,
+                    &camera,
+                    objects,
+                    sources.clone(),
+                )
+                .expect("frame written");
+            }
+        }
+        let file = dir.join("run.toml");
+        std::fs::write(
+            &file,
+            "[[dataset]]\nkind = \"ours\"\npath = \"a\"\nheld_out = 0.0\n\
+             [[dataset]]\nkind = \"ours\"\npath = [\"a\", \"b\"]\nheld_out = 0.0\n\
+             min_teacher_offset_m = 0.3\nweight = 2.0\n",
+        )
+        .expect("run file written");
+        let run = RunFile::read(&file, None).expect("valid run file");
+        assert_eq!(run.dataset[1].paths, [dir.join("a"), dir.join("b")]);
+        let train = run.frames(Split::Train).expect("frames");
+        // Three frames of `a` unfiltered, then the swerving objects of both folders: 0.5 m
+        // and 0.35 m in `a`, 0.4 m in `b` (the one 12 m away and the one without a teacher
+        // dropped).
+        let kept: Vec<Vec<Option<f64>>> = train
+            .frames
+            .iter()
+            .map(|f| f.objects.iter().map(|o| o.teacher_offset_m()).collect())
+            .collect();
+        let near = |a: Option<f64>, b: f64| a.is_some_and(|a| (a - b).abs() < 1e-9);
+        assert_eq!(kept.len(), 6, "{kept:?}");
+        assert!(kept[0].len() == 2 && kept[1] == [None] && near(kept[2][0], 0.35));
+        assert!(near(kept[3][0], 0.5) && kept[3].len() == 1);
+        assert!(near(kept[4][0], 0.35) && near(kept[5][0], 0.4) && kept[5].len() == 1);
+        // The filtered entry's weight 2 spreads over its three frames; the plain one keeps
+        // its default weight, its frame count (3).
+        let w = train.weights.expect("mixed weights");
+        assert_eq!(w, [1.0, 1.0, 1.0, 2.0 / 3.0, 2.0 / 3.0, 2.0 / 3.0]);
+        // Validation is the plain entries' held-out frames only.
+        let test = run.frames(Split::Test).expect("frames");
+        assert!(test.frames.is_empty());
+        std::fs::write(
+            &file,
+            "[[dataset]]\nkind = \"ours\"\npath = \"a\"\nmin_teacher_offset_m = -1.0\n",
+        )
+        .expect("run file written");
+        let err = RunFile::read(&file, None)
+            .expect_err("negative")
+            .to_string();
+        assert!(err.contains("min_teacher_offset_m = -1"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -30,6 +30,24 @@ pub struct OfficialObject {
     pub teacher: Option<Vec<[f64; 2]>>,
 }
 
+impl OfficialObject {
+    /// How far the teacher's last waypoint lies from the straight line through the robot and
+    /// the object (its pose's ground-plane bearing), metres; `None` without a teacher. Large
+    /// values mark the frames where J_col teaches a swerve rather than the straight way.
+    pub fn teacher_offset_m(&self) -> Option<f64> {
+        let end = self.teacher.as_ref()?.last()?;
+        let spacing = lelan_model::objective::TEACHER_WAYPOINT_SPACING_M;
+        let (forward_m, left_m) = (end[0] * spacing, end[1] * spacing);
+        let [x_right_m, _, z_forward_m] = self.pose_median;
+        let range_m = x_right_m.hypot(z_forward_m);
+        if range_m == 0.0 {
+            return Some(forward_m.hypot(left_m));
+        }
+        // The line's direction is (forward, left) = (z, -x) / range.
+        Some((z_forward_m * left_m + x_right_m * forward_m).abs() / range_m)
+    }
+}
+
 /// Why a frame's pickle could not be read.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{path}: {reason}")]
@@ -355,5 +373,30 @@ mod tests {
         let e = decode_frame(missing, Path::new("y.pkl")).expect_err("no bbox");
         assert!(e.reason.contains("bbox"), "{e}");
         assert_eq!(decode_frame(b"", Path::new("z.pkl")), Ok(None));
+    }
+
+    #[test]
+    fn the_teacher_offset_is_the_distance_of_its_end_from_the_line_to_the_object() {
+        let object = |pose_median: [f64; 3], end_m: [f64; 2]| OfficialObject {
+            bbox: [0.0; 4],
+            obj_detect: true,
+            pose_median,
+            prompt: vec![],
+            teacher: Some(vec![[0.0, 0.0], [end_m[0] / 0.12, end_m[1] / 0.12]]),
+        };
+        // An object 45° to the left, 2√2 m away: the line is forward = left. The end 1 m
+        // forward, 0 m left lies 1/√2 m off it; an end on the line, 0 m.
+        let left = object([-2.0, 0.3, 2.0], [1.0, 0.0]);
+        assert!((left.teacher_offset_m().unwrap() - 0.5f64.sqrt()).abs() < 1e-12);
+        let on = object([-2.0, 0.3, 2.0], [0.7, 0.7]);
+        assert!(on.teacher_offset_m().unwrap().abs() < 1e-12);
+        // Straight ahead: the offset is the end's lateral distance, on either side.
+        let ahead = object([0.0, 0.3, 3.0], [0.9, -0.4]);
+        assert!((ahead.teacher_offset_m().unwrap() - 0.4).abs() < 1e-12);
+        let none = OfficialObject {
+            teacher: None,
+            ..ahead
+        };
+        assert_eq!(none.teacher_offset_m(), None);
     }
 }
