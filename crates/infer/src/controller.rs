@@ -40,12 +40,13 @@ impl Default for ControllerConfig {
 pub enum StopReason {
     /// No prediction has arrived yet.
     NoPrediction,
-    /// The latest image is older than the watchdog allows.
+    /// The latest image is older than the watchdog allows, or stamped further than that ahead
+    /// of the controller's clock (the two clocks are out of step).
     StaleImage {
-        /// Its age, seconds.
+        /// Its age, seconds (negative: stamped ahead of the clock).
         age_s: f64,
     },
-    /// The prediction holds NaN or infinity.
+    /// The prediction or the clock holds NaN or infinity.
     NonFinite,
     /// The predicted end point has stayed within the arrival radius.
     Arrived {
@@ -87,8 +88,14 @@ pub struct Prediction {
 }
 
 /// Clamps `(v, ω)` to the limits keeping the turning radius `v/ω` where possible — the
-/// official rule (reference §14.1) with its 0.6 m generalised to `v_max / ω_max`.
+/// official rule (reference §14.1) with its 0.6 m generalised to `v_max / ω_max`. The result
+/// never exceeds the limits, rounding included.
 pub fn clamp_keep_radius(v: f64, w: f64, v_max: f64, w_max: f64) -> (f64, f64) {
+    let (v, w) = keep_radius(v, w, v_max, w_max);
+    (v.clamp(-v_max, v_max), w.clamp(-w_max, w_max))
+}
+
+fn keep_radius(v: f64, w: f64, v_max: f64, w_max: f64) -> (f64, f64) {
     if v.abs() <= v_max && w.abs() <= w_max {
         return (v, w);
     }
@@ -134,19 +141,26 @@ impl Controller {
         self.near_ticks = 0;
     }
 
-    /// One control tick at `now_s` with the latest prediction, if any.
+    /// One control tick at `now_s` with the latest prediction, if any. The command is zero
+    /// (with the reason) without a prediction, on any non-finite value (clock included), on
+    /// an image older than `max_image_age_s` or stamped more than that ahead of `now_s`, and
+    /// on arrival; otherwise it is the first command clamped to the limits keeping the
+    /// radius.
     pub fn tick(&mut self, now_s: f64, latest: Option<&Prediction>) -> Command {
         let Some(p) = latest else {
             return Command::stop(StopReason::NoPrediction);
         };
         let (v, w) = p.first_command;
         let (x, z) = p.final_position_m;
-        if ![v, w, x, z, p.image_time_s].iter().all(|f| f.is_finite()) {
+        if ![v, w, x, z, p.image_time_s, now_s]
+            .iter()
+            .all(|f| f.is_finite())
+        {
             self.near_ticks = 0;
             return Command::stop(StopReason::NonFinite);
         }
         let age_s = now_s - p.image_time_s;
-        if age_s > self.config.max_image_age_s {
+        if age_s.abs() > self.config.max_image_age_s {
             return Command::stop(StopReason::StaleImage { age_s });
         }
         let distance_m = x.hypot(z);
@@ -223,6 +237,13 @@ mod tests {
         assert_eq!((stale.v_mps, stale.w_radps), (0.0, 0.0));
         let fresh = c.tick(2.0, Some(&prediction(0.2, 0.0, (0.0, 2.0), 1.6)));
         assert_eq!(fresh.stop, None);
+        // An image stamped 0.6 s ahead of the clock: the clocks disagree, stop.
+        let ahead = c.tick(2.0, Some(&prediction(0.2, 0.0, (0.0, 2.0), 2.6)));
+        assert!(
+            matches!(ahead.stop, Some(StopReason::StaleImage { age_s }) if (age_s + 0.6).abs() < 1e-9)
+        );
+        let no_clock = c.tick(f64::NAN, Some(&prediction(0.2, 0.0, (0.0, 2.0), 1.6)));
+        assert_eq!(no_clock.stop, Some(StopReason::NonFinite));
         for bad in [
             prediction(f64::NAN, 0.0, (0.0, 1.0), 2.0),
             prediction(0.1, f64::INFINITY, (0.0, 1.0), 2.0),

@@ -10,8 +10,8 @@
 //!
 //! Every tick, [`SafetyGuard::guard`] rolls the command out as a unicycle arc for
 //! `lookahead_m / v_max` seconds; the command is admissible when along the whole arc the body
-//! stays more than `margin_m` from every remembered point, or never comes closer than it is
-//! now (turning on the spot always is). An inadmissible command is replaced by the admissible
+//! stays more than `margin_m` from each remembered point or comes no closer to that point
+//! than it is now (turning on the spot always is). An inadmissible command is replaced by the admissible
 //! one of least normalised change `((v' − v)/v_max)² + ((ω' − ω)/ω_max)²` among speeds
 //! `v·{1, ⅔, ⅓, 0}` and 11 turn rates across `[−ω_max, ω_max]` (plus `ω` itself).
 //!
@@ -69,6 +69,10 @@ pub struct Odometry {
 }
 
 impl Odometry {
+    fn is_finite(&self) -> bool {
+        self.x_m.is_finite() && self.y_m.is_finite() && self.yaw_rad.is_finite()
+    }
+
     fn to_odometry_frame(self, p: [f64; 2]) -> [f64; 2] {
         let (s, c) = self.yaw_rad.sin_cos();
         [
@@ -101,6 +105,8 @@ pub struct SafetyGuard {
     config: SafetyConfig,
     /// Occupied cells of the odometry frame and when each was last seen, seconds.
     cells: HashMap<(i64, i64), f64>,
+    /// The latest finite observation time, seconds (what a non-finite stamp is read as).
+    latest_s: Option<f64>,
 }
 
 impl SafetyGuard {
@@ -122,6 +128,7 @@ impl SafetyGuard {
         Ok(Self {
             config,
             cells: HashMap::new(),
+            latest_s: None,
         })
     }
 
@@ -133,6 +140,7 @@ impl SafetyGuard {
     /// Forgets every point (a new episode, or odometry was reset).
     pub fn reset(&mut self) {
         self.cells.clear();
+        self.latest_s = None;
     }
 
     /// Points remembered now.
@@ -141,20 +149,37 @@ impl SafetyGuard {
     }
 
     /// Records obstacle points seen at `time_s` from `pose`: robot frame (`x` forward, `y`
-    /// left), metres, already restricted to heights the body can hit. Non-finite points are
-    /// skipped; points older than `memory_s` are forgotten.
+    /// left), metres, already restricted to heights the body can hit. Points older than
+    /// `memory_s` at `time_s` are forgotten; a cell keeps its latest sighting, so a stamp that
+    /// goes back in time forgets nothing seen later.
+    ///
+    /// Faults never make the guard forget what it saw: non-finite points are skipped; a
+    /// non-finite pose skips the whole scan (the points cannot be placed); a non-finite
+    /// `time_s` records the points at the latest finite stamp and forgets nothing.
     pub fn observe(&mut self, time_s: f64, pose: &Odometry, points_robot_m: &[[f64; 2]]) {
-        let cell = self.config.cell_m;
-        for p in points_robot_m
-            .iter()
-            .filter(|p| p.iter().all(|v| v.is_finite()))
-        {
-            let w = pose.to_odometry_frame(*p);
-            let key = ((w[0] / cell).round() as i64, (w[1] / cell).round() as i64);
-            self.cells.insert(key, time_s);
+        if !pose.is_finite() {
+            return;
         }
-        let memory = self.config.memory_s;
-        self.cells.retain(|_, seen| time_s - *seen <= memory);
+        let stamp_s = if time_s.is_finite() {
+            self.latest_s = Some(self.latest_s.map_or(time_s, |t| t.max(time_s)));
+            time_s
+        } else {
+            self.latest_s.unwrap_or(0.0)
+        };
+        let cell = self.config.cell_m;
+        for p in points_robot_m {
+            let w = pose.to_odometry_frame(*p);
+            if !w.iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            let key = ((w[0] / cell).round() as i64, (w[1] / cell).round() as i64);
+            let seen = self.cells.entry(key).or_insert(stamp_s);
+            *seen = seen.max(stamp_s);
+        }
+        if time_s.is_finite() {
+            let memory = self.config.memory_s;
+            self.cells.retain(|_, seen| time_s - *seen <= memory);
+        }
     }
 
     /// The remembered points near the body, robot frame.
@@ -168,9 +193,9 @@ impl SafetyGuard {
             .collect()
     }
 
-    /// Whether `(v, ω)` is admissible among `points` (robot frame), `gap_now_m` being the
-    /// body's gap to them now.
-    fn admissible(&self, points: &[[f64; 2]], gap_now_m: f64, v: f64, w: f64) -> bool {
+    /// Whether `(v, ω)` is admissible among `points` (robot frame): at every sample of the
+    /// arc, each point is beyond the margin or no nearer than it is now.
+    fn admissible(&self, points: &[[f64; 2]], v: f64, w: f64) -> bool {
         let c = &self.config;
         let horizon_s = c.lookahead_m / c.v_max_mps;
         // Samples 1 cm of travel apart (of the centre or of the body's rim when turning).
@@ -179,34 +204,40 @@ impl SafetyGuard {
         (1..=n).all(|k| {
             let t = horizon_s * k as f64 / n as f64;
             let (x, y) = arc(v, w, t);
-            let gap = points
-                .iter()
-                .map(|p| (p[0] - x).hypot(p[1] - y))
-                .fold(f64::INFINITY, f64::min)
-                - c.radius_m;
-            gap > c.margin_m || gap >= gap_now_m - 1e-9
+            points.iter().all(|p| {
+                let gap = (p[0] - x).hypot(p[1] - y) - c.radius_m;
+                gap > c.margin_m || gap >= p[0].hypot(p[1]) - c.radius_m - 1e-9
+            })
         })
     }
 
-    /// The command to send instead of `(v_mps, w_radps)` at `pose` (unchanged when it is
-    /// admissible).
+    /// The command to send instead of `(v_mps, w_radps)` at `pose`: unchanged when it is
+    /// within the guard's limits and admissible. A command beyond the limits is first clamped
+    /// keeping its radius (`clamp_keep_radius`); a non-finite command or pose gives zero
+    /// velocity (where the robot is, the remembered points cannot be placed).
     pub fn guard(&self, pose: &Odometry, v_mps: f64, w_radps: f64) -> Guarded {
-        let points = self.nearby(pose);
         let c = &self.config;
-        let gap_now = points
-            .iter()
-            .map(|p| p[0].hypot(p[1]))
-            .fold(f64::INFINITY, f64::min)
-            - c.radius_m;
-        if self.admissible(&points, gap_now, v_mps, w_radps) {
+        if !(pose.is_finite() && v_mps.is_finite() && w_radps.is_finite()) {
+            return Guarded {
+                v_mps: 0.0,
+                w_radps: 0.0,
+                intervened: true,
+            };
+        }
+        let (v_in, w_in) = (v_mps, w_radps);
+        let (v_mps, w_radps) = crate::clamp_keep_radius(v_in, w_in, c.v_max_mps, c.w_max_radps);
+        let clamped = (v_mps, w_radps) != (v_in, w_in);
+        let points = self.nearby(pose);
+        if self.admissible(&points, v_mps, w_radps) {
             return Guarded {
                 v_mps,
                 w_radps,
-                intervened: false,
+                intervened: clamped,
             };
         }
         let turns = (0..11)
-            .map(|k| -c.w_max_radps + 2.0 * c.w_max_radps * k as f64 / 10.0)
+            // Exactly ±ω_max at the ends, within the limit in between (rounding included).
+            .map(|k| c.w_max_radps * ((k as f64 - 5.0) / 5.0))
             .chain([w_radps]);
         let mut best = (f64::INFINITY, 0.0, w_radps);
         for w in turns {
@@ -214,7 +245,7 @@ impl SafetyGuard {
                 let v = v_mps * scale;
                 let cost =
                     ((v - v_mps) / c.v_max_mps).powi(2) + ((w - w_radps) / c.w_max_radps).powi(2);
-                if cost < best.0 && self.admissible(&points, gap_now, v, w) {
+                if cost < best.0 && self.admissible(&points, v, w) {
                     best = (cost, v, w);
                 }
             }
@@ -263,7 +294,7 @@ mod tests {
         assert!(out.intervened);
         // The replacement is admissible and no other candidate is closer to (0.3, 0).
         let pts = g.nearby(&Odometry::default());
-        assert!(g.admissible(&pts, 0.12, out.v_mps, out.w_radps));
+        assert!(g.admissible(&pts, out.v_mps, out.w_radps));
         let cost = (((out.v_mps - 0.3) / 0.3).powi(2)) + (out.w_radps / 0.5).powi(2);
         for k in 0..11 {
             let w: f64 = -0.5 + 0.1 * k as f64;
@@ -271,7 +302,7 @@ mod tests {
                 let c: f64 = ((0.3 * s - 0.3) / 0.3f64).powi(2) + (w / 0.5f64).powi(2);
                 if c < cost - 1e-12 {
                     assert!(
-                        !g.admissible(&pts, 0.12, 0.3 * s, w),
+                        !g.admissible(&pts, 0.3 * s, w),
                         "missed ({}, {w})",
                         0.3 * s
                     );
@@ -329,5 +360,51 @@ mod tests {
             err.to_string(),
             "safety guard: margin_m must be finite and positive, got NaN"
         );
+    }
+
+    #[test]
+    fn faults_found_by_the_property_tests_stay_fixed() {
+        // A non-finite command used to come back as (0, NaN); a huge one hung the roll-out.
+        let g = guard_with(&[[0.25, 0.0]]);
+        let pose = Odometry::default();
+        for (v, w) in [(f64::NAN, 0.0), (0.1, f64::INFINITY)] {
+            let out = g.guard(&pose, v, w);
+            assert_eq!((out.v_mps, out.w_radps, out.intervened), (0.0, 0.0, true));
+        }
+        let out = g.guard(&pose, 1e300, 0.0);
+        assert!(out.intervened && out.v_mps.abs() <= 0.3 && out.w_radps.abs() <= 0.5);
+        // A non-finite pose: the points cannot be placed, so stand still.
+        let lost = Odometry {
+            x_m: f64::NAN,
+            ..pose
+        };
+        assert_eq!(g.guard(&lost, 0.3, 0.0).v_mps, 0.0);
+        // A scan from a non-finite pose is skipped, one with a NaN stamp kept, and neither
+        // forgets what was seen.
+        let mut g = guard_with(&[[0.25, 0.0]]);
+        g.observe(1.0, &lost, &[[0.0, 0.3]]);
+        assert_eq!(g.remembered(), 1);
+        g.observe(f64::NAN, &pose, &[[0.0, 0.3], [f64::INFINITY, 0.0]]);
+        assert_eq!(g.remembered(), 2);
+        // A stamp that goes back in time keeps each cell's latest sighting.
+        g.observe(-20.0, &pose, &[]);
+        assert_eq!(g.remembered(), 2);
+        // The ends of the turn candidates are ±ω_max exactly (they were 1 ulp over).
+        let w_max = 0.935_608_062_637_683_3;
+        let g = SafetyGuard::new(SafetyConfig {
+            w_max_radps: w_max,
+            ..SafetyConfig::default()
+        })
+        .expect("valid settings");
+        let mut g = g;
+        g.observe(0.0, &pose, &[[0.2, 0.0], [0.0, 0.2], [-0.2, 0.0], [0.0, -0.2]]);
+        let out = g.guard(&pose, 0.3, 100.0);
+        assert!(out.w_radps.abs() <= w_max, "{out:?}");
+        // Touching one point no longer licenses driving towards another within the margin:
+        // the body overlaps a point behind it, and straight on comes within 0.03 m of one
+        // ahead.
+        let g = guard_with(&[[-0.16, 0.0], [0.32, 0.0]]);
+        let out = g.guard(&pose, 0.3, 0.0);
+        assert!(out.intervened && out.v_mps < 0.3, "{out:?}");
     }
 }
