@@ -92,7 +92,7 @@ pub fn read_npy(bytes: &[u8]) -> Result<(usize, usize, Vec<f32>), String> {
         return Err("not a .npy file (no \\x93NUMPY magic)".into());
     }
     let (header_len, start) = match bytes[6] {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10usize),
         2 | 3 if bytes.len() >= 12 => (
             u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
             12,
@@ -101,7 +101,7 @@ pub fn read_npy(bytes: &[u8]) -> Result<(usize, usize, Vec<f32>), String> {
     };
     let header = std::str::from_utf8(
         bytes
-            .get(start..start + header_len)
+            .get(start..start.saturating_add(header_len))
             .ok_or("header runs past the end")?,
     )
     .map_err(|_| "header is not text")?;
@@ -141,11 +141,12 @@ pub fn read_npy(bytes: &[u8]) -> Result<(usize, usize, Vec<f32>), String> {
             ));
         }
     };
-    if data.len() < w * h * size {
+    let needed = w.checked_mul(h).and_then(|n| n.checked_mul(size));
+    if needed.is_none_or(|n| data.len() < n) {
         return Err(format!(
             "{} bytes of data for a {h}×{w} {descr} array ({} needed)",
             data.len(),
-            w * h * size
+            needed.map_or("more than memory holds".to_string(), |n| n.to_string())
         ));
     }
     Ok((

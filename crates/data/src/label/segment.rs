@@ -75,6 +75,10 @@ pub fn rle_counts_from_string(s: &str) -> Result<Vec<u32>, String> {
                     bytes[p] as char
                 ));
             }
+            if k >= 7 {
+                // Seven 5-bit groups already make 35 bits, beyond any u32 run length.
+                return Err(format!("RLE count at byte {p} runs past 35 bits"));
+            }
             x |= (c & 0x1f) << (5 * k);
             more = c & 0x20 != 0;
             p += 1;
@@ -84,7 +88,13 @@ pub fn rle_counts_from_string(s: &str) -> Result<Vec<u32>, String> {
             }
         }
         if counts.len() > 2 {
+            // Both terms stay within ±2^35: no overflow.
             x += counts[counts.len() - 2];
+            if !(0..=u32::MAX as i64).contains(&x) {
+                return Err(format!(
+                    "run length {x} ending at byte {p} is not in 0..=2^32-1"
+                ));
+            }
         }
         counts.push(x);
     }
@@ -116,13 +126,22 @@ pub fn rle_counts_to_string(counts: &[u32]) -> String {
     s
 }
 
+/// The largest mask [`mask_from_rle`] builds, pixels (8192 × 8192): a size field that claims
+/// more is refused before anything is allocated.
+pub const MAX_MASK_PIXELS: u64 = 1 << 26;
+
 /// A mask from COCO run lengths (column-major, starting with a run of zeros).
 pub fn mask_from_rle(counts: &[u32], height: usize, width: usize) -> Result<Mask, String> {
-    let total: u64 = counts.iter().map(|&c| c as u64).sum();
-    if total != (height * width) as u64 {
+    let pixels = (height as u64).saturating_mul(width as u64);
+    if pixels > MAX_MASK_PIXELS {
         return Err(format!(
-            "RLE runs cover {total} pixels, the mask has {height}×{width} = {}",
-            height * width
+            "a {height}×{width} mask is larger than the {MAX_MASK_PIXELS} pixels allowed"
+        ));
+    }
+    let total: u64 = counts.iter().map(|&c| c as u64).sum();
+    if total != pixels {
+        return Err(format!(
+            "RLE runs cover {total} pixels, the mask has {height}×{width} = {pixels}"
         ));
     }
     let mut bits = vec![false; height * width];
@@ -218,7 +237,16 @@ impl Segmenter for CocoRleFiles {
 
 /// Reads a 16-bit PNG (instance ids or millimetres) as `(width, height, values)`.
 pub fn read_png16(path: &Path) -> Result<(usize, usize, Vec<u16>), LabelError> {
-    let img = image::open(path).map_err(|e| LabelError::bad(path, e.to_string()))?;
+    let bytes = std::fs::read(path).map_err(|e| LabelError::bad(path, e.to_string()))?;
+    decode_png16(&bytes, path)
+}
+
+/// [`read_png16`] of bytes already read; `path` is only used in messages. The image crate's
+/// default limits apply (no more than 512 MiB allocated for a header that claims more).
+pub fn decode_png16(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<u16>), LabelError> {
+    let img = image::ImageReader::with_format(std::io::Cursor::new(bytes), image::ImageFormat::Png)
+        .decode()
+        .map_err(|e| LabelError::bad(path, e.to_string()))?;
     let img = match img {
         image::DynamicImage::ImageLuma16(i) => i,
         other => {

@@ -21,7 +21,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::{Device, Tensor, TensorData};
 
 pub use error::WeightError;
-pub use pth::read_pth;
+pub use pth::{read_pth, read_pth_from};
 pub use safetensors_io::{
     HostTensor, TensorFile, read_bytes, read_file, to_bytes, to_bytes_with_blobs, write_atomic,
 };

@@ -12,15 +12,24 @@ use super::safetensors_io::HostTensor;
 /// Reads every tensor of a `torch.save(state_dict)` file as contiguous f32 (fp16, bf16 and f64
 /// are converted; strided views are gathered).
 pub fn read_pth(path: &Path) -> Result<BTreeMap<String, HostTensor>, WeightError> {
-    let bad = |reason: String| WeightError::Pth {
-        path: path.to_owned(),
-        reason,
-    };
     let file = std::fs::File::open(path).map_err(|error| WeightError::Io {
         path: path.to_owned(),
         error,
     })?;
-    let mut zip = zip::ZipArchive::new(file).map_err(|e| {
+    read_pth_from(file, path)
+}
+
+/// [`read_pth`] of an open reader (a file, or bytes in a `Cursor`); `path` is only used in
+/// messages.
+pub fn read_pth_from<R: Read + std::io::Seek>(
+    reader: R,
+    path: &Path,
+) -> Result<BTreeMap<String, HostTensor>, WeightError> {
+    let bad = |reason: String| WeightError::Pth {
+        path: path.to_owned(),
+        reason,
+    };
+    let mut zip = zip::ZipArchive::new(reader).map_err(|e| {
         bad(format!(
             "not a zip archive ({e}); legacy non-zip torch.save files are not supported"
         ))
@@ -42,7 +51,8 @@ pub fn read_pth(path: &Path) -> Result<BTreeMap<String, HostTensor>, WeightError
         let mut entry = zip
             .by_name(name)
             .map_err(|e| bad(format!("entry {name}: {e}")))?;
-        let mut buf = Vec::with_capacity(entry.size() as usize);
+        // The size is the archive's claim: reserve no more than 64 MiB up front on its word.
+        let mut buf = Vec::with_capacity(entry.size().min(1 << 26) as usize);
         entry
             .read_to_end(&mut buf)
             .map_err(|e| bad(format!("entry {name}: {e}")))?;
@@ -216,16 +226,39 @@ impl TensorSpec {
     }
 
     fn gather(&self, bytes: &[u8]) -> Result<Vec<f32>, String> {
-        let n: usize = self.shape.iter().product();
         let elem = self.dtype.size();
-        let max_index = self.offset
-            + self
-                .shape
-                .iter()
-                .zip(&self.stride)
-                .map(|(d, s)| d.saturating_sub(1) * s)
-                .sum::<usize>();
-        if n > 0 && (max_index + 1) * elem > bytes.len() {
+        let view = || {
+            format!(
+                "view (offset {}, size {:?}, stride {:?})",
+                self.offset, self.shape, self.stride
+            )
+        };
+        // A view holds no more values than its storage: a broadcast (stride-0) view claiming
+        // terabytes of a few bytes is refused before anything is allocated.
+        let n = self
+            .shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .filter(|&n| n <= bytes.len() / elem)
+            .ok_or_else(|| {
+                format!(
+                    "{} holds more values than its storage of {} bytes",
+                    view(),
+                    bytes.len()
+                )
+            })?;
+        let max_index = self
+            .shape
+            .iter()
+            .zip(&self.stride)
+            .try_fold(self.offset, |m, (d, s)| {
+                m.checked_add(d.saturating_sub(1).checked_mul(*s)?)
+            });
+        if n > 0
+            && max_index
+                .and_then(|m| m.checked_add(1)?.checked_mul(elem))
+                .is_none_or(|end| end > bytes.len())
+        {
             return Err(format!(
                 "view (offset {}, size {:?}, stride {:?}) reads past its storage of {} bytes",
                 self.offset,
