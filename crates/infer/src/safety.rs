@@ -301,11 +301,7 @@ mod tests {
             for s in [1.0f64, 2.0 / 3.0, 1.0 / 3.0, 0.0] {
                 let c: f64 = ((0.3 * s - 0.3) / 0.3f64).powi(2) + (w / 0.5f64).powi(2);
                 if c < cost - 1e-12 {
-                    assert!(
-                        !g.admissible(&pts, 0.3 * s, w),
-                        "missed ({}, {w})",
-                        0.3 * s
-                    );
+                    assert!(!g.admissible(&pts, 0.3 * s, w), "missed ({}, {w})", 0.3 * s);
                 }
             }
         }
@@ -397,7 +393,11 @@ mod tests {
         })
         .expect("valid settings");
         let mut g = g;
-        g.observe(0.0, &pose, &[[0.2, 0.0], [0.0, 0.2], [-0.2, 0.0], [0.0, -0.2]]);
+        g.observe(
+            0.0,
+            &pose,
+            &[[0.2, 0.0], [0.0, 0.2], [-0.2, 0.0], [0.0, -0.2]],
+        );
         let out = g.guard(&pose, 0.3, 100.0);
         assert!(out.w_radps.abs() <= w_max, "{out:?}");
         // Touching one point no longer licenses driving towards another within the margin:
