@@ -2,9 +2,11 @@
 # Rebuilds weights/tiny.safetensors the way it was made: film action-free walks in training
 # worlds, label them with `lelan label`, pre-train tiny() without J_col, fine-tune with J_col
 # (10, then 20), add walks among obstacles, drive the J_col-20 policy through training worlds
-# and label the frames it visits (on-policy walks), fine-tune on all, evaluate on held-out
-# worlds. About 2 hours on a 2-core CPU (2026-12-20/21: 3 + 12 min filming and driving,
-# 9 + 7 + 6 min labeling, 33 + 3 + 3 × 19 min training). Usage: weights/reproduce.sh [WORK]
+# and label the frames it visits (on-policy walks), fine-tune on all; drive that policy
+# through other training worlds, label, and fine-tune once more with the swerving teachers
+# drawn a quarter of the time; evaluate on held-out worlds. About 2.5 hours on a 2-core CPU
+# (2026-12-20/21: 3 + 12 + 11 min filming and driving, 9 + 7 + 6 + 6 min labeling,
+# 33 + 3 + 4 × 19 min training). Usage: weights/reproduce.sh [WORK]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-runs/default}
@@ -52,7 +54,11 @@ $L sim drive --weights "$WORK/finetune_col/policy.safetensors" --first-seed 2000
   --out "$WORK/walks_policy"
 $L label --walk "$(ls -d "$WORK"/walks_policy/p* | paste -sd,)" --out "$WORK/labeled_policy" --quality
 $L train --config weights/finetune_on_policy.toml --root "$WORK"
-cp "$WORK/finetune_on_policy/policy.safetensors" weights/tiny.safetensors
+$L sim drive --weights "$WORK/finetune_on_policy/policy.safetensors" --first-seed 2400 --seeds 400 \
+  --out "$WORK/walks_policy2"
+$L label --walk "$(ls -d "$WORK"/walks_policy2/p* | paste -sd,)" --out "$WORK/labeled_policy2" --quality
+$L train --config weights/finetune_swerve.toml --root "$WORK"
+cp "$WORK/finetune_swerve/policy.safetensors" weights/tiny.safetensors
 for first in 0 100 200 300; do
   $L eval --weights weights/tiny.safetensors --seeds 4 --first-seed $first --start wide,narrow \
     --out "$WORK/eval/s$first"

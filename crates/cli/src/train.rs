@@ -113,7 +113,7 @@ fn evaluate(
     device: burn::tensor::Device,
 ) -> anyhow::Result<()> {
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display()
@@ -132,7 +132,7 @@ fn evaluate(
             .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
         let g = &v.geometry;
         md += &format!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) |\n",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} of {} ({:.2}) |\n",
             file.display(),
             v.pose,
             v.collision,
@@ -145,6 +145,9 @@ fn evaluate(
             g.off_axis,
             g.teacher_followed,
             g.with_teacher,
+            g.swerve_side_correct,
+            g.swerve_gain,
+            g.swerves,
             grounding.rate(),
             grounding.prompts,
             grounding.chance()
@@ -259,7 +262,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if trainer.step == 0 {
         writeln!(
             csv,
-            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed"
+            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain"
         )?;
     }
     let (mut curve, mut val_curve) = (Vec::new(), Vec::new());
@@ -297,7 +300,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             });
             let g = &v.geometry;
             row += &format!(
-                ",{},{},{},{},{},{g_rate},{g_chance},{},{},{},{},{}",
+                ",{},{},{},{},{},{g_rate},{g_chance},{},{},{},{},{},{},{}",
                 v.pose,
                 v.smooth,
                 v.collision,
@@ -307,7 +310,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 g.cross_track_m,
                 g.bearing_slope,
                 g.first_turn_correct,
-                g.teacher_followed
+                g.teacher_followed,
+                g.swerve_side_correct,
+                g.swerve_gain
             );
             write_bins(&run.out_dir.join("validation_bins.csv"), done, &v.bins)?;
             crate::charts::save(

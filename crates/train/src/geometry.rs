@@ -15,6 +15,9 @@ pub const TEACHER_FOLLOW_M: f64 = 0.25;
 /// metres ([`lelan_model::objective::COLLISION_MASK_MAX_Z_M`]).
 const MASK_Z_M: f64 = lelan_model::objective::COLLISION_MASK_MAX_Z_M;
 
+/// A teacher swerves when its last waypoint lies this far or farther from the straight line to
+/// the target, metres (as `min_teacher_offset_m` selects in a run file).
+pub const SWERVE_M: f64 = 0.3;
 /// Distance bins of [`geometry_bins`], metres (upper ends; the last is open).
 pub const DISTANCE_BINS_M: [f64; 3] = [1.5, 3.0, f64::INFINITY];
 /// Bearing-magnitude bins of [`geometry_bins`], radians (upper ends; the last is open).
@@ -75,6 +78,15 @@ pub struct Geometry {
     pub teacher_followed: f64,
     /// Samples of `teacher_followed`.
     pub with_teacher: usize,
+    /// Of those, the ones whose teacher swerves ([`SWERVE_M`]): the teacher's offset from
+    /// the straight line to the target at its last waypoint.
+    pub swerves: usize,
+    /// Of the swerves, the fraction whose path is off the line to the teacher's side at the
+    /// same step; NaN if there are none.
+    pub swerve_side_correct: f64,
+    /// Least-squares slope of the path's signed offset against the teacher's over the
+    /// swerves (1: swerves followed in full, 0: straight through); NaN with fewer than two.
+    pub swerve_gain: f64,
 }
 
 /// The summary of `samples` ([`Geometry`]).
@@ -124,6 +136,22 @@ pub fn geometry(samples: &[SampleGeometry]) -> Geometry {
                 .all(|(p, t)| (p[0] - t[0]).hypot(p[1] - t[1]) <= TEACHER_FOLLOW_M)
         })
         .count();
+    // Signed offsets (+ = left) from the straight line to the target of the teacher's last
+    // waypoint and of the path's pose at the same step, for the swerving teachers.
+    let swerve_pairs: Vec<(f64, f64)> = samples
+        .iter()
+        .filter(|s| s.target_m[1] > MASK_Z_M)
+        .filter_map(|s| {
+            let (path, teacher) = s.teacher.as_ref()?;
+            let step = path.len().min(teacher.len()).checked_sub(1)?;
+            let d = s.distance_m().max(1e-9);
+            // Robot-frame direction to the target: (forward, left) = (z, −x) / d.
+            let left_of = |q: &[f64; 2]| (s.target_m[1] * q[1] + s.target_m[0] * q[0]) / d;
+            let taught = left_of(&teacher[step]);
+            (taught.abs() >= SWERVE_M).then(|| (taught, left_of(&path[step])))
+        })
+        .collect();
+    let side = swerve_pairs.iter().filter(|(t, p)| t * p > 0.0).count();
     let rate = |k: usize, of: usize| {
         if of == 0 {
             f64::NAN
@@ -141,6 +169,9 @@ pub fn geometry(samples: &[SampleGeometry]) -> Geometry {
         off_axis: off.len(),
         teacher_followed: rate(followed, taught.len()),
         with_teacher: taught.len(),
+        swerves: swerve_pairs.len(),
+        swerve_side_correct: rate(side, swerve_pairs.len()),
+        swerve_gain: slope(&swerve_pairs),
     }
 }
 
@@ -273,5 +304,32 @@ mod tests {
         for b in &bins {
             assert!(b.geometry.end_error_m.abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn swerves_count_teachers_off_the_line_and_the_gain_is_the_paths_share_of_their_offset() {
+        // Targets 2 m straight ahead; teachers end 0.4 m left, 0.6 m right or 0.1 m left of
+        // the line (not a swerve). Paths end 0.2 m left, 0.3 m right (half of each swerve) and
+        // on the line.
+        let taught = |teacher_left: f64, path_left: f64| {
+            let mut s = sample([0.0, 2.0], [0.0, 2.0], 0.0);
+            s.teacher = Some((
+                vec![[0.5, 0.0], [1.0, path_left]],
+                vec![[0.5, 0.0], [1.0, teacher_left]],
+            ));
+            s
+        };
+        let g = geometry(&[taught(0.4, 0.2), taught(-0.6, -0.3), taught(0.1, 0.0)]);
+        assert_eq!(g.swerves, 2);
+        assert!((g.swerve_side_correct - 1.0).abs() < 1e-12);
+        assert!((g.swerve_gain - 0.5).abs() < 1e-12, "{}", g.swerve_gain);
+        // Straight through both: the side is right for none, the gain 0.
+        let g = geometry(&[taught(0.4, 0.0), taught(-0.6, 0.0)]);
+        assert!(g.swerve_side_correct.abs() < 1e-12 && g.swerve_gain.abs() < 1e-12);
+        // A target 45° to the right (x = z): a teacher ending on the way there is no swerve.
+        let d = std::f64::consts::FRAC_1_SQRT_2;
+        let mut diagonal = sample([2.0 * d, 2.0 * d], [2.0 * d, 2.0 * d], 0.0);
+        diagonal.teacher = Some((vec![[1.0, -1.0]], vec![[1.0, -1.0]]));
+        assert_eq!(geometry(&[diagonal]).swerves, 0);
     }
 }
