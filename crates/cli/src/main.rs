@@ -139,7 +139,8 @@ const KEEP_FREED_MEMORY: (&str, &str) = ("MIMALLOC_PURGE_DELAY", "-1");
 /// 16 went from 6.4 and 6.9 to 8.0 and 8.6 samples/s on the host FiLM path (two back-to-back
 /// pairs of `bench --train`). mimalloc reads its options before `main`, and setting them from
 /// here would need `unsafe`, so `train` and `bench --train` run this binary again with the
-/// variable set, unless the user has set it. `None`: go on in this process.
+/// variable set (in place of this process on Unix), unless the user has set it. `None`: go on
+/// in this process.
 fn rerun_keeping_freed_memory(command: &Command) -> Option<ExitCode> {
     let trains = match command {
         Command::Train(_) => true,
@@ -154,11 +155,19 @@ fn rerun_keeping_freed_memory(command: &Command) -> Option<ExitCode> {
     eprintln!(
         "lelan: training with {key}={value} (mimalloc keeps freed memory; set {key} to choose otherwise)"
     );
-    match std::process::Command::new(exe)
-        .args(std::env::args_os().skip(1))
-        .env(key, value)
-        .status()
+    let mut again = std::process::Command::new(exe);
+    again.args(std::env::args_os().skip(1)).env(key, value);
+    // On Unix the process becomes its second run (the same pid): a signal to it, SIGKILL
+    // included, reaches the training itself, not a parent that would leave it running.
+    #[cfg(unix)]
     {
+        use std::os::unix::process::CommandExt;
+        let e = again.exec();
+        eprintln!("lelan: could not run itself again ({e}); training with mimalloc's defaults");
+        None
+    }
+    #[cfg(not(unix))]
+    match again.status() {
         Ok(status) => Some(match status.code() {
             Some(0) => ExitCode::SUCCESS,
             Some(code) => ExitCode::from(u8::try_from(code).unwrap_or(1)),

@@ -71,6 +71,67 @@ pub fn training_device(backend: &str, run: &mut RunFile) -> anyhow::Result<burn:
 }
 
 /// Appends a validation's bins to `path` (header first when it is new).
+/// The header of `metrics.csv`.
+const METRICS_HEADER: &str = "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain";
+
+/// Loss curve points `(step, value)`.
+type Curve = Vec<(usize, f64)>;
+
+/// Opens `metrics.csv` of a run at `step` for appending, and reads back the loss curves so far:
+/// a run from step 0 starts both logs afresh; a resumed one keeps the metrics rows of the
+/// steps before its checkpoint and the validation bins up to it, and drops what a killed run
+/// wrote after it, so each step is logged once, as in an uninterrupted run.
+fn open_metrics(out_dir: &Path, step: usize) -> anyhow::Result<(std::fs::File, Curve, Curve)> {
+    let csv_path = out_dir.join("metrics.csv");
+    let bins_path = out_dir.join("validation_bins.csv");
+    let (mut curve, mut val_curve) = (Vec::new(), Vec::new());
+    let mut kept = format!("{METRICS_HEADER}\n");
+    if step > 0 {
+        let text = std::fs::read_to_string(&csv_path)
+            .with_context(|| format!("reading {} to resume it", csv_path.display()))?;
+        for line in text.lines().skip(1) {
+            let fields: Vec<&str> = line.split(',').collect();
+            let Some(row_step) = fields.first().and_then(|f| f.parse::<usize>().ok()) else {
+                continue;
+            };
+            if row_step >= step || fields.len() < 6 {
+                continue;
+            }
+            kept += line;
+            kept.push('\n');
+            if let Ok(pose) = fields[2].parse() {
+                curve.push((row_step, pose));
+            }
+            if let Ok(pose) = fields[5].parse() {
+                val_curve.push((row_step, pose));
+            }
+        }
+        if let Ok(bins) = std::fs::read_to_string(&bins_path) {
+            let mut lines = bins.lines();
+            let mut out: String = lines.next().map(|h| format!("{h}\n")).unwrap_or_default();
+            for line in lines.filter(|l| {
+                l.split(',')
+                    .next()
+                    .and_then(|f| f.parse::<usize>().ok())
+                    .is_some_and(|s| s <= step)
+            }) {
+                out += line;
+                out.push('\n');
+            }
+            lelan_model::weights::write_atomic(&bins_path, out.as_bytes())?;
+        }
+    } else if bins_path.exists() {
+        std::fs::remove_file(&bins_path)
+            .with_context(|| format!("starting {} afresh", bins_path.display()))?;
+    }
+    lelan_model::weights::write_atomic(&csv_path, kept.as_bytes())?;
+    let csv = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&csv_path)
+        .with_context(|| format!("opening {}", csv_path.display()))?;
+    Ok((csv, curve, val_curve))
+}
+
 fn write_bins(path: &Path, step: usize, bins: &[GeometryBin]) -> anyhow::Result<()> {
     let new = !path.exists();
     let mut f = std::fs::OpenOptions::new()
@@ -253,19 +314,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         run.trainer.preset,
         input_px
     );
-    let csv_path = run.out_dir.join("metrics.csv");
-    let mut csv = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&csv_path)
-        .with_context(|| format!("opening {}", csv_path.display()))?;
-    if trainer.step == 0 {
-        writeln!(
-            csv,
-            "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain"
-        )?;
-    }
-    let (mut curve, mut val_curve) = (Vec::new(), Vec::new());
+    let (mut csv, mut curve, mut val_curve) = open_metrics(&run.out_dir, trainer.step)?;
     let start = Instant::now();
     let first = trainer.step;
     while trainer.step < trainer.config.total_steps {
@@ -274,6 +323,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("step {}: {e}", trainer.step))?;
         curve.push((s.step, s.pose));
         let done = trainer.step;
+        let mut save_now = false;
         let mut row = format!(
             "{},{:e},{},{},{}",
             s.step, s.learning_rate, s.pose, s.smooth, s.collision
@@ -319,24 +369,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
                 &crate::charts::bearing_scatter(&v.bearings, done)?,
                 &run.out_dir.join("bearing.png"),
             )?;
-            trainer.save(&checkpoint)?;
-            // The policy alone, as `Policy::load` and `lelan act` / `eval` / `demo` read it
-            // (with its text tower; frozen-CLIP runs load with `--clip`).
-            let bundle = run.out_dir.join("policy.safetensors");
-            match &trainer.model.text {
-                Some(text) => lelan_model::weights::save_native_bundle(
-                    &trainer.model.policy,
-                    &trainer.policy_config,
-                    text,
-                    &trainer.text_config,
-                    &bundle,
-                )?,
-                None => lelan_model::weights::save_native(
-                    &trainer.model.policy,
-                    &trainer.policy_config,
-                    &bundle,
-                )?,
-            }
+            save_now = true;
             let rate = (done - first) as f64 / start.elapsed().as_secs_f64();
             let eta = (trainer.config.total_steps - done) as f64 / rate.max(1e-9);
             println!(
@@ -364,6 +397,29 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             row += ",,,,,,,,,,,,";
         }
         writeln!(csv, "{row}")?;
+        if save_now {
+            // The metrics row first: a run killed after the checkpoint has every row before
+            // it, and a resumed run drops the rows after it (`open_metrics`).
+            csv.flush()?;
+            trainer.save(&checkpoint)?;
+            // The policy alone, as `Policy::load` and `lelan act` / `eval` / `demo` read it
+            // (with its text tower; frozen-CLIP runs load with `--clip`).
+            let bundle = run.out_dir.join("policy.safetensors");
+            match &trainer.model.text {
+                Some(text) => lelan_model::weights::save_native_bundle(
+                    &trainer.model.policy,
+                    &trainer.policy_config,
+                    text,
+                    &trainer.text_config,
+                    &bundle,
+                )?,
+                None => lelan_model::weights::save_native(
+                    &trainer.model.policy,
+                    &trainer.policy_config,
+                    &bundle,
+                )?,
+            }
+        }
     }
     println!(
         "done: {} steps; checkpoint.safetensors, policy.safetensors, metrics.csv and loss.png in {}",

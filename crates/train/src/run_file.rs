@@ -481,6 +481,24 @@ mod tests {
             (pre.trainer.collision_weight, fine.trainer.collision_weight),
             (0.0, 10.0)
         );
+        // Every committed run file of the recipe reads, and stays inside the work folder.
+        let mut files = 0;
+        for entry in std::fs::read_dir(&weights).expect("weights/") {
+            let path = entry.expect("entry").path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let run = RunFile::read(&path, Some(work)).expect("committed run file");
+                let inside = run
+                    .dataset
+                    .iter()
+                    .flat_map(|d| &d.paths)
+                    .chain([&run.out_dir]);
+                for p in inside.chain(run.init_from.as_ref()) {
+                    assert!(p.starts_with(work), "{}: {}", path.display(), p.display());
+                }
+                files += 1;
+            }
+        }
+        assert!(files >= 6, "{files} run files");
     }
 
     #[test]

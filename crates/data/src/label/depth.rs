@@ -116,7 +116,12 @@ pub fn read_npy(bytes: &[u8]) -> Result<(usize, usize, Vec<f32>), String> {
         return Err("Fortran-order arrays are not supported".into());
     }
     let shape = field("shape").ok_or("no shape in header")?;
-    let dims: Vec<usize> = shape[1..shape.find(')').ok_or("bad shape")?]
+    let inner = shape
+        .strip_prefix('(')
+        .and_then(|s| s.split_once(')'))
+        .map(|(inner, _)| inner)
+        .ok_or_else(|| format!("bad shape {shape:?}: not a tuple"))?;
+    let dims: Vec<usize> = inner
         .split(',')
         .filter(|s| !s.trim().is_empty())
         .map(|s| {

@@ -148,7 +148,8 @@ impl<'a> Machine<'a> {
     }
 
     fn take(&mut self, n: usize) -> Result<&'a [u8], PickleError> {
-        if self.pos + n > self.data.len() {
+        // `n` comes from the stream: compare without adding, which could overflow.
+        if n > self.data.len() - self.pos {
             return self.err(format!(
                 "needs {n} more bytes, stream ends at byte {}",
                 self.data.len()

@@ -220,8 +220,27 @@ pub fn to_bytes_with_blobs(
         )
     }));
     let meta: std::collections::HashMap<String, String> = metadata.clone().into_iter().collect();
-    safetensors::serialize(views, Some(meta))
-        .unwrap_or_else(|e| panic!("safetensors serialisation failed: {e}"))
+    let bytes = safetensors::serialize(views, Some(meta))
+        .unwrap_or_else(|e| panic!("safetensors serialisation failed: {e}"));
+    canonical_header(bytes)
+}
+
+/// The same file with its JSON header's keys sorted: safetensors writes the metadata in a
+/// hash map's order, which changes from process to process, so the same tensors and metadata
+/// would give other bytes in another run. Offsets are relative to the data, so only the
+/// header (padded with spaces to a multiple of 8, as the format asks) changes.
+fn canonical_header(bytes: Vec<u8>) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8-byte length")) as usize;
+    let header: serde_json::Value =
+        serde_json::from_slice(&bytes[8..8 + n]).expect("safetensors wrote a JSON header");
+    // serde_json's map is ordered by key (no `preserve_order` feature).
+    let mut json = serde_json::to_vec(&header).expect("JSON serialises");
+    json.resize(json.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - n);
+    out.extend((json.len() as u64).to_le_bytes());
+    out.extend(json);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
 }
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, fsync, then rename, so an
@@ -246,5 +265,62 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WeightError> {
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
-    result.map_err(io)
+    result.map_err(io)?;
+    // Temporary files of this name left by writers that were killed mid-write: never taken
+    // for the file itself (their names differ), removed once a write has succeeded.
+    let stale = format!(".{file_name}.tmp-");
+    if let Some(dir) = path.parent().and_then(|d| std::fs::read_dir(d).ok()) {
+        for entry in dir.flatten() {
+            if entry.file_name().to_string_lossy().starts_with(&stale) {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_same_tensors_and_metadata_give_the_same_bytes() {
+        let tensors: BTreeMap<String, HostTensor> = (0..5)
+            .map(|k| {
+                (
+                    format!("t{k}"),
+                    HostTensor::new(vec![2], vec![k as f32, 0.5]),
+                )
+            })
+            .collect();
+        let metadata: BTreeMap<String, String> = (0..40)
+            .map(|k| (format!("key{k}"), format!("value {k}")))
+            .collect();
+        // Each serialisation builds a hash map with its own random order.
+        let first = to_bytes(&tensors, &metadata);
+        for _ in 0..8 {
+            assert!(to_bytes(&tensors, &metadata) == first);
+        }
+        let n = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+        assert_eq!(n % 8, 0);
+        let file = read_bytes(&first, Path::new("t.safetensors")).expect("valid file");
+        assert_eq!((file.tensors, file.metadata), (tensors, metadata));
+    }
+
+    #[test]
+    fn a_write_clears_the_temporary_files_killed_writers_left() {
+        let dir = std::env::temp_dir().join(format!("lelan-atomic-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("scratch folder");
+        let path = dir.join("w.safetensors");
+        std::fs::write(dir.join(".w.safetensors.tmp-1"), b"half a file").expect("written");
+        std::fs::write(dir.join(".other.tmp-1"), b"not ours").expect("written");
+        write_atomic(&path, b"whole").expect("atomic write");
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .expect("listing")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(names, [".other.tmp-1", "w.safetensors"]);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
