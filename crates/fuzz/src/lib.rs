@@ -192,7 +192,7 @@ fn clip_tokenizer() -> &'static lelan_model::text::ClipTokenizer {
 
 /// The CLIP text cleaner and tokenizer on any text (invalid UTF-8 replaced, as a prompt
 /// taken from bytes is): ids within the vocabulary, `[SOT, …, EOT]` within the context, and
-/// the same ids from a tokenizer whose word cache is warm as from a fresh one.
+/// the same ids from two tokenizers whose word caches hold different words.
 pub fn tokenizer(data: &[u8]) {
     use lelan_model::text::{CONTEXT_LENGTH, ClipTokenizer, EOT, SOT, clean};
     let text = String::from_utf8_lossy(data);
@@ -206,12 +206,12 @@ pub fn tokenizer(data: &[u8]) {
     );
     let vocab = warm.vocab_size() as u32;
     assert!(tokens.ids.iter().all(|&id| id < vocab));
-    // A fresh tokenizer now and then (building one takes milliseconds).
+    // A second tokenizer, asked for one input in sixteen: its cache holds other words than
+    // the first one's, so the two agree only if the cache never changes a result.
+    static SECOND: OnceLock<ClipTokenizer> = OnceLock::new();
     if data.len() % 16 == 1 {
-        assert_eq!(
-            ClipTokenizer::openai().encode(&cleaned),
-            warm.encode(&cleaned)
-        );
+        let second = SECOND.get_or_init(ClipTokenizer::openai);
+        assert_eq!(second.encode(&cleaned), warm.encode(&cleaned));
     }
 }
 

@@ -387,12 +387,12 @@ mod tests {
         // An object 45° to the left, 2√2 m away: the line is forward = left. The end 1 m
         // forward, 0 m left lies 1/√2 m off it; an end on the line, 0 m.
         let left = object([-2.0, 0.3, 2.0], [1.0, 0.0]);
-        assert!((left.teacher_offset_m().unwrap() - 0.5f64.sqrt()).abs() < 1e-12);
+        assert!((left.teacher_offset_m().expect("a teacher") - 0.5f64.sqrt()).abs() < 1e-12);
         let on = object([-2.0, 0.3, 2.0], [0.7, 0.7]);
-        assert!(on.teacher_offset_m().unwrap().abs() < 1e-12);
+        assert!(on.teacher_offset_m().expect("a teacher").abs() < 1e-12);
         // Straight ahead: the offset is the end's lateral distance, on either side.
         let ahead = object([0.0, 0.3, 3.0], [0.9, -0.4]);
-        assert!((ahead.teacher_offset_m().unwrap() - 0.4).abs() < 1e-12);
+        assert!((ahead.teacher_offset_m().expect("a teacher") - 0.4).abs() < 1e-12);
         let none = OfficialObject {
             teacher: None,
             ..ahead

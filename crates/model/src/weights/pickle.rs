@@ -125,6 +125,34 @@ struct Machine<'a> {
     op_start: usize,
     stack: Vec<Item>,
     memo: std::collections::HashMap<u64, Value>,
+    /// Values and bytes copied so far by DUP, memo PUT and GET ([`MAX_COPIED`]).
+    copied: usize,
+}
+
+/// The most a pickle may copy through DUP and the memo, in values plus bytes of text: Python
+/// shares those objects, this reader copies them, so a few hundred DUPs of a growing list
+/// would otherwise take exponential time and memory. A state dict copies a few per tensor.
+const MAX_COPIED: usize = 1 << 22;
+
+/// Values and text bytes in `v` (iteratively: no recursion on deep values).
+fn weight(v: &Value) -> usize {
+    let mut total = 0;
+    let mut todo = vec![v];
+    while let Some(v) = todo.pop() {
+        total += 1;
+        match v {
+            Value::BigInt(b) | Value::Bytes(b) => total += b.len(),
+            Value::Str(t) => total += t.len(),
+            Value::Global { module, name } => total += module.len() + name.len(),
+            Value::List(items) | Value::Tuple(items) | Value::Set(items) => todo.extend(items),
+            Value::Dict(pairs) => todo.extend(pairs.iter().flat_map(|(k, v)| [k, v])),
+            Value::Call { callable, args } => todo.extend([&**callable, &**args]),
+            Value::Build { object, state } => todo.extend([&**object, &**state]),
+            Value::PersistentId(v) => todo.push(v),
+            Value::None | Value::Bool(_) | Value::Int(_) | Value::Float(_) => {}
+        }
+    }
+    total
 }
 
 /// Decodes one pickle from `data` (trailing bytes after STOP are ignored).
@@ -135,6 +163,7 @@ pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
         op_start: 0,
         stack: Vec::new(),
         memo: Default::default(),
+        copied: 0,
     };
     m.run()
 }
@@ -236,18 +265,33 @@ impl<'a> Machine<'a> {
         Ok(items)
     }
 
-    fn memo_get(&self, key: u64) -> Result<Value, PickleError> {
-        match self.memo.get(&key) {
-            Some(v) => Ok(v.clone()),
-            None => self.err(format!("memo key {key} was never stored")),
+    /// Counts a copy of `v` against [`MAX_COPIED`].
+    fn charge(&mut self, v: &Value) -> Result<(), PickleError> {
+        self.copied = self.copied.saturating_add(weight(v));
+        if self.copied > MAX_COPIED {
+            return self.err(format!(
+                "the pickle copies more than {MAX_COPIED} values through DUP and the memo"
+            ));
         }
+        Ok(())
+    }
+
+    fn memo_get(&mut self, key: u64) -> Result<Value, PickleError> {
+        let Some(v) = self.memo.get(&key) else {
+            return self.err(format!("memo key {key} was never stored"));
+        };
+        let v = v.clone();
+        self.charge(&v)?;
+        Ok(v)
     }
 
     fn memo_put(&mut self, key: u64) -> Result<(), PickleError> {
         let offset = self.op_start;
         match self.stack.last() {
             Some(Item::Value(v)) => {
-                self.memo.insert(key, v.clone());
+                let v = v.clone();
+                self.charge(&v)?;
+                self.memo.insert(key, v);
                 Ok(())
             }
             _ => Err(PickleError {
@@ -606,6 +650,7 @@ impl<'a> Machine<'a> {
                 }
                 b'2' => {
                     let v = self.pop()?;
+                    self.charge(&v)?;
                     self.push(v.clone());
                     self.push(v)
                 }
@@ -651,5 +696,18 @@ mod tests {
         let bytes = b"\x80\x02}q\x00(X\x09\x00\x00\x00ab";
         let e = parse(bytes).expect_err("truncated");
         assert_eq!(e.offset, 6, "{e}");
+    }
+
+    #[test]
+    fn a_pickle_that_doubles_itself_is_refused() {
+        // EMPTY_LIST, then 60 × (DUP, APPEND): each round appends a copy of the list to
+        // itself, 2^60 values in the end. Found by the `pickle` fuzz target (a timeout).
+        let mut data = b"\x80\x02]".to_vec();
+        for _ in 0..60 {
+            data.extend(b"2a");
+        }
+        data.push(b'.');
+        let e = parse(&data).expect_err("refused");
+        assert!(e.reason.contains("copies more than"), "{e:?}");
     }
 }

@@ -301,7 +301,7 @@ mod tests {
         for _ in 0..8 {
             assert!(to_bytes(&tensors, &metadata) == first);
         }
-        let n = u64::from_le_bytes(first[..8].try_into().unwrap()) as usize;
+        let n = u64::from_le_bytes(first[..8].try_into().expect("8 bytes")) as usize;
         assert_eq!(n % 8, 0);
         let file = read_bytes(&first, Path::new("t.safetensors")).expect("valid file");
         assert_eq!((file.tensors, file.metadata), (tensors, metadata));
