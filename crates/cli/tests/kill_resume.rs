@@ -44,6 +44,25 @@ fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     out
 }
 
+/// Every file name under `root`, relative (files may come and go while a run writes).
+fn names(root: &Path) -> std::collections::BTreeSet<PathBuf> {
+    let mut out = std::collections::BTreeSet::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
+        for path in entries.flatten().map(|e| e.path()) {
+            if path.is_dir() {
+                stack.push(path);
+            } else if let Ok(rel) = path.strip_prefix(root) {
+                out.insert(rel.to_path_buf());
+            }
+        }
+    }
+    out
+}
+
 /// xorshift64*: the kill delays, the same sequence on every run.
 struct Delays(u64);
 
@@ -68,11 +87,9 @@ fn kill_until_done(
 ) -> (usize, usize) {
     let mut delays = Delays(0x5eed_1e1a_u64);
     let (mut landed, mut in_write) = (0, 0);
+    let mut left = std::collections::BTreeSet::new();
     let temporaries = |out: &Path| -> std::collections::BTreeSet<PathBuf> {
-        if !out.exists() {
-            return Default::default();
-        }
-        files(out).into_keys().filter(|p| is_temporary(p)).collect()
+        names(out).into_iter().filter(|p| is_temporary(p)).collect()
     };
     for _ in 0..kills {
         let mut child = command().spawn().expect("lelan starts");
@@ -91,16 +108,15 @@ fn kill_until_done(
         if finished {
             return (landed, in_write);
         }
-        let before = temporaries(out);
         child.kill().expect("SIGKILL");
         child.wait().expect("reaped");
         landed += 1;
-        // A temporary file that was not there before this run: the kill hit a write.
-        if temporaries(out).difference(&before).next().is_some()
-            || temporaries(out).len() > before.len()
-        {
+        // A temporary file that was not there after the previous kill: this one hit a write.
+        let now = temporaries(out);
+        if now.difference(&left).next().is_some() {
             in_write += 1;
         }
+        left = now;
     }
     let status = command().status().expect("lelan runs");
     assert!(status.success(), "the last run exited with {status}");
@@ -150,7 +166,7 @@ fn killed_labeling_and_training_end_as_uninterrupted_runs() {
     assert!(label(&straight).status().expect("lelan label").success());
     let killed = dir.join("killed");
     let (label_kills, label_in_write) =
-        kill_until_done(|| label(&killed), 20, (20, 250), &killed, temporary_name);
+        kill_until_done(|| label(&killed), 20, (15, 200), &killed, temporary_name);
     eprintln!("lelan label: {label_kills} kills, {label_in_write} left a temporary file");
     assert!(label_kills >= 20, "only {label_kills} kills landed");
     let (a, b) = (files(&straight), files(&killed));
@@ -163,14 +179,14 @@ fn killed_labeling_and_training_end_as_uninterrupted_runs() {
         assert!(b[path] == *bytes, "{} differs", path.display());
     }
 
-    // Training on that dataset: 96 steps, a checkpoint every 4.
+    // Training on that dataset: 160 steps, a checkpoint every 4.
     let run_file = |name: &str| {
         let path = dir.join(format!("{name}.toml"));
         std::fs::write(
             &path,
             format!(
                 "out_dir = \"{name}\"\nevery = 4\nvalidation_batches = 1\ngrounding_frames = 0\n\
-                 [trainer]\npreset = \"tiny\"\nbatch_size = 8\ntotal_steps = 96\nwarmup_steps = 4\nseed = 3\n\
+                 [trainer]\npreset = \"tiny\"\nbatch_size = 8\ntotal_steps = 160\nwarmup_steps = 4\nseed = 3\n\
                  collision_weight = 10.0\n[[dataset]]\nkind = \"ours\"\npath = \"straight\"\nheld_out = 0.2\n"
             ),
         )
@@ -197,7 +213,7 @@ fn killed_labeling_and_training_end_as_uninterrupted_runs() {
         c
     };
     let (train_kills, train_in_write) =
-        kill_until_done(train, 20, (250, 1200), &out, temporary_name);
+        kill_until_done(train, 20, (200, 900), &out, temporary_name);
     eprintln!("lelan train: {train_kills} kills, {train_in_write} left a temporary file");
     assert!(train_kills >= 20, "only {train_kills} kills landed");
     let straight_run = dir.join("train_straight");
