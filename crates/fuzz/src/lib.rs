@@ -1,7 +1,7 @@
 //! Fuzz targets: one function per reader of bytes that come from elsewhere. Each takes any
 //! bytes, must neither panic, hang nor allocate what the input only claims, and asserts what
 //! it can beyond that (a decoded file re-encodes to the same values, sizes agree with the
-//! header, a tokenization is the same with a warm cache as with a cold one).
+//! header, two tokenizers with different words cached agree).
 //!
 //! `cargo +nightly fuzz run <target>` in `fuzz/` drives them with libFuzzer; the tests of
 //! this crate replay every kept input (`fuzz/corpus/<target>/`, seeded from the fixtures, and
