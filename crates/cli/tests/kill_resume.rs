@@ -24,24 +24,16 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-/// Every file under `root`, relative path → bytes.
+/// Every file under `root`, relative path → bytes (no run may be writing).
 fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(dir) = stack.pop() {
-        for entry in std::fs::read_dir(&dir).expect("readable folder") {
-            let path = entry.expect("entry").path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                let rel = path.strip_prefix(root).expect("under root").to_path_buf();
-                let bytes = std::fs::read(&path)
-                    .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
-                out.insert(rel, bytes);
-            }
-        }
-    }
-    out
+    names(root)
+        .into_iter()
+        .map(|rel| {
+            let bytes = std::fs::read(root.join(&rel))
+                .unwrap_or_else(|e| panic!("reading {}: {e}", rel.display()));
+            (rel, bytes)
+        })
+        .collect()
 }
 
 /// Every file name under `root`, relative (files may come and go while a run writes).

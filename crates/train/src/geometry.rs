@@ -3,6 +3,7 @@
 //! first turn goes to the target's side, and whether the first poses follow the teacher —
 //! overall and binned by the target's distance and bearing.
 
+use lelan_data::format::official::left_of_line_m;
 use serde::Serialize;
 
 /// Targets this far off the axis or more count as off-axis for [`Geometry::first_turn_correct`],
@@ -144,11 +145,9 @@ pub fn geometry(samples: &[SampleGeometry]) -> Geometry {
         .filter_map(|s| {
             let (path, teacher) = s.teacher.as_ref()?;
             let step = path.len().min(teacher.len()).checked_sub(1)?;
-            let d = s.distance_m().max(1e-9);
-            // Robot-frame direction to the target: (forward, left) = (z, −x) / d.
-            let left_of = |q: &[f64; 2]| (s.target_m[1] * q[1] + s.target_m[0] * q[0]) / d;
-            let taught = left_of(&teacher[step]);
-            (taught.abs() >= SWERVE_M).then(|| (taught, left_of(&path[step])))
+            let left_of = |q: [f64; 2]| left_of_line_m(s.target_m, q);
+            let taught = left_of(teacher[step]);
+            (taught.abs() >= SWERVE_M).then(|| (taught, left_of(path[step])))
         })
         .collect();
     let side = swerve_pairs.iter().filter(|(t, p)| t * p > 0.0).count();

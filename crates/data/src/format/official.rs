@@ -37,15 +37,23 @@ impl OfficialObject {
     pub fn teacher_offset_m(&self) -> Option<f64> {
         let end = self.teacher.as_ref()?.last()?;
         let spacing = lelan_model::objective::TEACHER_WAYPOINT_SPACING_M;
-        let (forward_m, left_m) = (end[0] * spacing, end[1] * spacing);
         let [x_right_m, _, z_forward_m] = self.pose_median;
-        let range_m = x_right_m.hypot(z_forward_m);
-        if range_m == 0.0 {
-            return Some(forward_m.hypot(left_m));
-        }
-        // The line's direction is (forward, left) = (z, -x) / range.
-        Some((z_forward_m * left_m + x_right_m * forward_m).abs() / range_m)
+        let end_m = [end[0] * spacing, end[1] * spacing];
+        Some(left_of_line_m([x_right_m, z_forward_m], end_m).abs())
     }
+}
+
+/// How far `point_m` (robot frame: forward, left) lies to the left (+) or right (−) of the
+/// straight line from the robot through `target_m` (camera frame: x right, z forward),
+/// metres; its distance from the robot when the target is at the robot.
+pub fn left_of_line_m(target_m: [f64; 2], point_m: [f64; 2]) -> f64 {
+    let [x_right_m, z_forward_m] = target_m;
+    let range_m = x_right_m.hypot(z_forward_m);
+    if range_m == 0.0 {
+        return point_m[0].hypot(point_m[1]);
+    }
+    // The line's direction is (forward, left) = (z, −x) / range.
+    (z_forward_m * point_m[1] + x_right_m * point_m[0]) / range_m
 }
 
 /// Why a frame's pickle could not be read.
