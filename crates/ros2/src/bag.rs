@@ -1,0 +1,306 @@
+//! rosbag2 recordings in MCAP (the default storage since Iron): the topics they hold and the
+//! camera frames of one topic, decoded from CDR.
+//!
+//! The whole file is read into memory. A file that does not end with MCAP's closing magic is
+//! refused as truncated, with how far it reaches; a message that does not decode names its
+//! topic, its number on that topic and its log time.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+use mcap::read::Options;
+
+use crate::Ros2Error;
+use crate::convert::{compressed_to_rgb, image_to_rgb};
+use crate::msg::{CompressedImage, Image, decode_cdr};
+
+/// A topic of a bag.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BagTopic {
+    /// Its name.
+    pub name: String,
+    /// The schema's name (`sensor_msgs/msg/Image`).
+    pub schema: String,
+    /// The message encoding (`cdr`).
+    pub encoding: String,
+    /// Messages on it.
+    pub messages: usize,
+}
+
+/// One camera frame of a bag.
+#[derive(Debug, Clone)]
+pub struct BagFrame {
+    /// Its number on the topic, from 0.
+    pub index: usize,
+    /// When the recorder received it, nanoseconds.
+    pub log_time_ns: u64,
+    /// The header's stamp, seconds (the log time where the stamp is zero).
+    pub stamp_s: f64,
+    /// The pixels.
+    pub rgb: RgbImage,
+}
+
+/// An MCAP file in memory.
+pub struct Bag {
+    path: PathBuf,
+    bytes: Vec<u8>,
+}
+
+impl Bag {
+    /// Reads `path`; a file without MCAP's magic at both ends is refused.
+    pub fn open(path: &Path) -> Result<Self, Ros2Error> {
+        let bytes = std::fs::read(path).map_err(|e| Ros2Error::Bag {
+            path: path.to_path_buf(),
+            reason: format!("cannot read: {e}"),
+        })?;
+        Self::from_bytes(path, bytes)
+    }
+
+    /// A bag from bytes already read (`path` names it in errors).
+    pub fn from_bytes(path: &Path, bytes: Vec<u8>) -> Result<Self, Ros2Error> {
+        let bag = Self {
+            path: path.to_path_buf(),
+            bytes,
+        };
+        const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+        if !bag.bytes.starts_with(MAGIC) {
+            return Err(bag.error("not an MCAP file (no MCAP magic at byte 0)".into()));
+        }
+        if bag.bytes.len() < 2 * MAGIC.len() || !bag.bytes.ends_with(MAGIC) {
+            let readable = bag.count_readable();
+            return Err(bag.error(format!(
+                "truncated: the file ends at byte {} without MCAP's closing magic ({readable} complete messages before the cut)",
+                bag.bytes.len()
+            )));
+        }
+        Ok(bag)
+    }
+
+    fn error(&self, reason: String) -> Ros2Error {
+        Ros2Error::Bag {
+            path: self.path.clone(),
+            reason,
+        }
+    }
+
+    fn count_readable(&self) -> usize {
+        match mcap::MessageStream::new_with_options(&self.bytes, Options::IgnoreEndMagic.into()) {
+            Ok(stream) => stream.take_while(|m| m.is_ok()).count(),
+            Err(_) => 0,
+        }
+    }
+
+    fn stream(&self) -> Result<mcap::MessageStream<'_>, Ros2Error> {
+        mcap::MessageStream::new(&self.bytes).map_err(|e| self.error(format!("cannot read: {e}")))
+    }
+
+    /// The topics with their schemas and message counts, by name.
+    pub fn topics(&self) -> Result<Vec<BagTopic>, Ros2Error> {
+        let mut topics: BTreeMap<String, BagTopic> = BTreeMap::new();
+        for (n, m) in self.stream()?.enumerate() {
+            let m = m.map_err(|e| self.error(format!("message {n} of the file: {e}")))?;
+            topics
+                .entry(m.channel.topic.clone())
+                .or_insert_with(|| BagTopic {
+                    name: m.channel.topic.clone(),
+                    schema: m
+                        .channel
+                        .schema
+                        .as_ref()
+                        .map(|s| s.name.clone())
+                        .unwrap_or_default(),
+                    encoding: m.channel.message_encoding.clone(),
+                    messages: 0,
+                })
+                .messages += 1;
+        }
+        Ok(topics.into_values().collect())
+    }
+
+    /// Calls `each` with every frame of `topic` (`sensor_msgs/Image` or
+    /// `sensor_msgs/CompressedImage`) in file order, stopping at the first error (its own or
+    /// `each`'s). A topic the bag lacks is an error listing the ones it has.
+    pub fn for_each_frame(
+        &self,
+        topic: &str,
+        mut each: impl FnMut(BagFrame) -> Result<(), Ros2Error>,
+    ) -> Result<usize, Ros2Error> {
+        let mut index = 0;
+        let mut seen_topic = false;
+        for (n, m) in self.stream()?.enumerate() {
+            let m = m.map_err(|e| {
+                self.error(format!(
+                    "message {n} of the file ({index} frames of {topic} read): {e}"
+                ))
+            })?;
+            if m.channel.topic != topic {
+                continue;
+            }
+            seen_topic = true;
+            let schema = m
+                .channel
+                .schema
+                .as_ref()
+                .map(|s| s.name.as_str())
+                .unwrap_or("");
+            let at = |reason: String| {
+                self.error(format!(
+                    "topic {topic}, message {index} (log time {} ns): {reason}",
+                    m.log_time
+                ))
+            };
+            if m.channel.message_encoding != "cdr" {
+                return Err(at(format!(
+                    "message encoding `{}` is not read (cdr only)",
+                    m.channel.message_encoding
+                )));
+            }
+            let (stamp, rgb) = match schema {
+                "sensor_msgs/msg/Image" | "sensor_msgs/Image" => {
+                    let msg: Image = decode_cdr(&m.data).map_err(|e| at(e.to_string()))?;
+                    let rgb = image_to_rgb(&msg).map_err(|e| at(e.to_string()))?;
+                    (msg.header.stamp.as_secs_f64(), rgb)
+                }
+                "sensor_msgs/msg/CompressedImage" | "sensor_msgs/CompressedImage" => {
+                    let msg: CompressedImage =
+                        decode_cdr(&m.data).map_err(|e| at(e.to_string()))?;
+                    let rgb = compressed_to_rgb(&msg).map_err(|e| at(e.to_string()))?;
+                    (msg.header.stamp.as_secs_f64(), rgb)
+                }
+                other => {
+                    return Err(at(format!(
+                        "schema `{other}` is not a camera image (sensor_msgs/msg/Image or CompressedImage)"
+                    )));
+                }
+            };
+            let stamp_s = if stamp > 0.0 {
+                stamp
+            } else {
+                m.log_time as f64 * 1e-9
+            };
+            each(BagFrame {
+                index,
+                log_time_ns: m.log_time,
+                stamp_s,
+                rgb,
+            })?;
+            index += 1;
+        }
+        if !seen_topic {
+            let names: Vec<String> = self
+                .topics()?
+                .into_iter()
+                .map(|t| format!("{} ({})", t.name, t.schema))
+                .collect();
+            return Err(self.error(format!(
+                "no topic {topic}; the bag holds: {}",
+                if names.is_empty() {
+                    "no messages".to_string()
+                } else {
+                    names.join(", ")
+                }
+            )));
+        }
+        Ok(index)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msg::{Header, Time, encode_cdr};
+    use std::borrow::Cow;
+    use std::collections::BTreeMap;
+    use std::sync::Arc;
+
+    /// A bag with `frames` 2×1 rgb8 images on /cam, written by the `mcap` crate.
+    fn bag(frames: u32) -> Vec<u8> {
+        let mut out = Vec::new();
+        {
+            let mut w = mcap::Writer::new(std::io::Cursor::new(&mut out)).expect("writer");
+            let schema = Arc::new(mcap::Schema {
+                id: 1,
+                name: "sensor_msgs/msg/Image".into(),
+                encoding: "ros2msg".into(),
+                data: Cow::Borrowed(b""),
+            });
+            let channel = Arc::new(mcap::Channel {
+                id: 1,
+                topic: "/cam".into(),
+                schema: Some(schema),
+                message_encoding: "cdr".into(),
+                metadata: BTreeMap::new(),
+            });
+            for k in 0..frames {
+                let image = Image {
+                    header: Header {
+                        stamp: Time {
+                            sec: 10 + k as i32,
+                            nanosec: 0,
+                        },
+                        frame_id: "cam".into(),
+                    },
+                    height: 1,
+                    width: 2,
+                    encoding: "rgb8".into(),
+                    is_bigendian: 0,
+                    step: 6,
+                    data: vec![k as u8; 6],
+                };
+                w.write(&mcap::Message {
+                    channel: channel.clone(),
+                    sequence: k,
+                    log_time: 1_000 + k as u64,
+                    publish_time: 1_000 + k as u64,
+                    data: Cow::Owned(encode_cdr(&image).expect("encodes")),
+                })
+                .expect("write");
+            }
+            w.finish().expect("finish");
+        }
+        out
+    }
+
+    #[test]
+    fn frames_come_back_in_order_with_their_stamps() {
+        let b = Bag::from_bytes(Path::new("t.mcap"), bag(3)).expect("opens");
+        let topics = b.topics().expect("topics");
+        assert_eq!(topics.len(), 1);
+        assert_eq!((topics[0].name.as_str(), topics[0].messages), ("/cam", 3));
+        let mut got = Vec::new();
+        let n = b
+            .for_each_frame("/cam", |f| {
+                got.push((f.index, f.stamp_s, f.rgb.as_raw()[0]));
+                Ok(())
+            })
+            .expect("frames");
+        assert_eq!(n, 3);
+        assert_eq!(got, vec![(0, 10.0, 0), (1, 11.0, 1), (2, 12.0, 2)]);
+        let e = b.for_each_frame("/nope", |_| Ok(())).expect_err("no topic");
+        assert!(
+            e.to_string().contains("/cam (sensor_msgs/msg/Image)"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_truncated_bag_is_refused_with_where_it_ends() {
+        let full = bag(3);
+        let cut = full[..full.len() - 40].to_vec();
+        let len = cut.len();
+        let e = Bag::from_bytes(Path::new("cut.mcap"), cut)
+            .err()
+            .expect("refused");
+        let text = e.to_string();
+        assert!(
+            text.contains("cut.mcap") && text.contains("truncated"),
+            "{text}"
+        );
+        assert!(text.contains(&format!("byte {len}")), "{text}");
+        let e = Bag::from_bytes(Path::new("x.mcap"), b"not a bag".to_vec())
+            .err()
+            .expect("no magic");
+        assert!(e.to_string().contains("not an MCAP file"), "{e}");
+    }
+}
