@@ -8,5 +8,6 @@ pub mod charts;
 pub mod eval;
 pub mod fixture;
 pub mod label;
+pub mod ros2;
 pub mod sim;
 pub mod train;

@@ -1,7 +1,7 @@
 //! `lelan`: run, convert and benchmark LeLaN policies. A thin layer over the library crates:
 //! parse arguments, build the objects, report; exit codes are decided in `main` alone.
 
-use lelan::{act, backend, bench, eval, fixture, label, sim, train};
+use lelan::{act, backend, bench, eval, fixture, label, ros2, sim, train};
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -52,6 +52,10 @@ enum Command {
     Sim(sim::SimCommand),
     /// Train a policy on datasets in the official LeLaN layout (TOML run file).
     Train(train::TrainArgs),
+    /// Run a policy as a ROS 2 node: camera and prompt topics in, `cmd_vel`, the predicted
+    /// path and a status out (pure-Rust DDS; no ROS installation needed). `--help` lists the
+    /// topics, types and QoS.
+    Ros2(Box<ros2::Ros2Args>),
     /// Encode a prompt with a CLIP text tower from a weight file (OpenAI, LeLaN or Hugging
     /// Face names; safetensors or .pth) and print its feature.
     Encode {
@@ -84,6 +88,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(args) => bench::run(args),
         Command::Act(args) => act::run(args),
         Command::Train(args) => train::run(args),
+        Command::Ros2(args) => ros2::run(*args),
         Command::Sim(command) => sim::run(command),
         Command::Label(args) => label::run(args),
         Command::Demo(args) => eval::demo(args),
