@@ -9,5 +9,6 @@ pub mod eval;
 pub mod fixture;
 pub mod label;
 pub mod ros2;
+pub mod ros2_robot;
 pub mod sim;
 pub mod train;

@@ -30,6 +30,9 @@ pub enum SimCommand {
     Eval(EvalArgs),
     /// Renderer frames per second at 224×224 and 96×96, one thread and both cores.
     Bench(BenchArgs),
+    /// Held-out episodes as a ROS 2 robot: camera, odometry and clock out, `cmd_vel` in, in
+    /// lock-step with a node run with `--use-sim-time` (`lelan ros2`).
+    Ros2Robot(crate::ros2_robot::Ros2RobotArgs),
 }
 
 fn parse_scene(s: &str) -> anyhow::Result<SceneKind> {
@@ -194,6 +197,7 @@ pub fn run(command: SimCommand) -> anyhow::Result<()> {
         SimCommand::Drive(a) => drive(a),
         SimCommand::Eval(a) => eval(a),
         SimCommand::Bench(a) => bench(a),
+        SimCommand::Ros2Robot(a) => crate::ros2_robot::run(a),
     }
 }
 

@@ -418,7 +418,8 @@ pub fn run_node(
                     newest_stamp = f64::NEG_INFINITY;
                 }
                 sim_clock = Some(t);
-                if next_tick_s.is_none_or(|n| t >= n - 1e-9) {
+                // Half a period of slack: a simulator's clock in f32 steps rounds either way.
+                if next_tick_s.is_none_or(|n| t >= n - period / 2.0) {
                     due = Some((t, Instant::now()));
                     next_tick_s = Some(t + period);
                 }

@@ -22,3 +22,5 @@ pub mod msg;
 pub mod node;
 
 pub use error::Ros2Error;
+/// The DDS endpoints of `ros2-client`, as [`dds::Ros2`] creates them.
+pub use ros2_client::{Publisher, Subscription};

@@ -144,15 +144,13 @@ impl NodeCore {
         self.prompt.as_deref()
     }
 
-    /// A new prompt: the target switches at once (the last image is acted on again with it on
-    /// the next tick). An empty or blank prompt stops the robot until the next one.
+    /// A prompt starts a new approach, even in the same words as before: the target switches
+    /// at once (the last image is acted on again with it on the next tick), and the arrival
+    /// count and a history policy's frames start afresh. An empty or blank prompt stops the
+    /// robot until the next one.
     pub fn set_prompt(&mut self, prompt: &str) {
         let prompt = prompt.trim();
-        let new = (!prompt.is_empty()).then(|| prompt.to_string());
-        if new == self.prompt {
-            return;
-        }
-        self.prompt = new;
+        self.prompt = (!prompt.is_empty()).then(|| prompt.to_string());
         self.action = None;
         self.controller.reset();
         self.policy.reset_stream();
