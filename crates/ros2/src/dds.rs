@@ -396,10 +396,10 @@ pub fn run_node(
                 }
             }
         }
-        if let Some(sub) = &odoms {
-            if let Some(o) = take_all(sub)?.last() {
-                core.on_odometry(guard_odometry(o));
-            }
+        if let Some(sub) = &odoms
+            && let Some(o) = take_all(sub)?.last()
+        {
+            core.on_odometry(guard_odometry(o));
         }
         if let Some(sub) = &scans {
             for s in take_all(sub)? {
