@@ -16,17 +16,32 @@ pub struct ActArgs {
     #[arg(long)]
     pub clip: Option<PathBuf>,
     /// The current camera image (PNG or JPEG, any size, read as RGB).
+    #[arg(long, required_unless_present = "bag", conflicts_with = "bag")]
+    pub image: Option<PathBuf>,
+    /// A rosbag2 recording (MCAP) to replay through the policy instead of one image: the
+    /// node's loop at `--rate-hz` on the frames of `--image-topic`, written to `--out` (a
+    /// folder) as `commands.csv` and `frames/<tick>.png` with the path drawn.
     #[arg(long)]
-    pub image: PathBuf,
+    pub bag: Option<PathBuf>,
+    /// Camera topic of `--bag` (`sensor_msgs/Image` or `CompressedImage`).
+    #[arg(long, default_value = "/camera/image_raw")]
+    pub image_topic: String,
+    /// Control rate of the replay, Hz.
+    #[arg(long, default_value_t = 10.0)]
+    pub rate_hz: f64,
+    /// With `--bag`, draw every this many acted frames (0: none).
+    #[arg(long, default_value_t = 1)]
+    pub draw_every: usize,
     /// The frame from about 1 s before (policies with a history encoder).
     #[arg(long)]
     pub history: Option<PathBuf>,
     /// What to go to.
     #[arg(long)]
     pub prompt: String,
-    /// Where to write the image with the predicted path drawn on it.
-    #[arg(long, default_value = "act.png")]
-    pub out: PathBuf,
+    /// Where to write the image with the predicted path drawn on it (with `--bag`: the
+    /// output folder; default `act_bag`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// Horizontal field of view of the camera, degrees, for drawing the path.
     #[arg(long, default_value_t = 90.0)]
     pub fov_deg: f64,
@@ -74,6 +89,30 @@ pub fn describe_end_point(x_m: f32, z_m: f32) -> String {
     )
 }
 
+/// Draws a path (camera frame: `x` right, `z` forward, metres) on a picture as discs from
+/// orange to red.
+pub fn draw_path(
+    picture: &mut image::RgbImage,
+    x_m: &[f32],
+    z_m: &[f32],
+    fov_deg: f64,
+    camera_height_m: f64,
+) {
+    let (w, h) = (picture.width(), picture.height());
+    let r = (w.max(h) as f64 / 150.0).max(2.0);
+    for (k, (x, z)) in x_m.iter().zip(z_m).enumerate() {
+        if let Some((u, v)) = project_floor(*x as f64, *z as f64, w, h, fov_deg, camera_height_m) {
+            let t = k as f64 / x_m.len() as f64;
+            lelan_sim::draw::disc(
+                picture,
+                (u as f32, v as f32),
+                r as f32,
+                [255, (220.0 * (1.0 - t)) as u8, 0],
+            );
+        }
+    }
+}
+
 /// Runs the command.
 pub fn run(args: ActArgs) -> anyhow::Result<()> {
     let options = lelan_infer::PrepareOptions {
@@ -81,7 +120,12 @@ pub fn run(args: ActArgs) -> anyhow::Result<()> {
     };
     let policy =
         crate::backend::load_policy(&args.weights, args.clip.as_deref(), &args.backend, options)?;
-    let current = read_image(&args.image)?;
+    if let Some(bag) = args.bag.clone() {
+        return replay_bag(policy, &bag, &args);
+    }
+    let image_path = args.image.clone().context("--image or --bag")?;
+    let out = args.out.clone().unwrap_or_else(|| "act.png".into());
+    let current = read_image(&image_path)?;
     let history = args.history.as_deref().map(read_image).transpose()?;
     let action = policy.act_rgb(&current, history.as_ref(), &args.prompt)?;
     if action.dropped_tokens > 0 {
@@ -95,7 +139,7 @@ pub fn run(args: ActArgs) -> anyhow::Result<()> {
     println!(
         "policy {} on {}",
         policy.config().name,
-        args.image.display()
+        image_path.display()
     );
     println!(
         "command: v = {:.3} m/s, ω = {:.3} rad/s (first step {:.3} / {:.3}, clamped to 0.3 m/s, 0.5 rad/s keeping the radius){}",
@@ -119,30 +163,126 @@ pub fn run(args: ActArgs) -> anyhow::Result<()> {
     let (fx, fz) = action.final_position_m();
     println!("predicted end point: {}", describe_end_point(fx, fz));
     let mut picture = current.clone();
-    let (w, h) = (picture.width(), picture.height());
-    let r = (w.max(h) as f64 / 150.0).max(2.0);
-    for (k, (x, z)) in action.x_m.iter().zip(&action.z_m).enumerate() {
-        if let Some((u, v)) = project_floor(
-            *x as f64,
-            *z as f64,
-            w,
-            h,
-            args.fov_deg,
-            args.camera_height_m,
-        ) {
-            let t = k as f64 / action.x_m.len() as f64;
-            lelan_sim::draw::disc(
-                &mut picture,
-                (u as f32, v as f32),
-                r as f32,
-                [255, (220.0 * (1.0 - t)) as u8, 0],
-            );
-        }
-    }
+    draw_path(
+        &mut picture,
+        &action.x_m,
+        &action.z_m,
+        args.fov_deg,
+        args.camera_height_m,
+    );
     picture
-        .save(&args.out)
-        .with_context(|| format!("writing {}", args.out.display()))?;
-    println!("wrote {}", args.out.display());
+        .save(&out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `lelan act --bag`: the node's loop over a recording. Ticks at `--rate-hz` from the first
+/// frame's stamp; a tick acts on the newest frame stamped at or before it (once per frame),
+/// exactly as `lelan ros2` would live; every tick is a row of `commands.csv`.
+fn replay_bag(
+    policy: lelan_infer::Policy,
+    bag_path: &std::path::Path,
+    args: &ActArgs,
+) -> anyhow::Result<()> {
+    use lelan_ros2::node::{NodeConfig, NodeCore};
+    use std::io::Write;
+    anyhow::ensure!(
+        args.rate_hz.is_finite() && args.rate_hz > 0.0,
+        "--rate-hz {} must be positive",
+        args.rate_hz
+    );
+    let out = args.out.clone().unwrap_or_else(|| "act_bag".into());
+    let frames_dir = out.join("frames");
+    std::fs::create_dir_all(&frames_dir)
+        .with_context(|| format!("creating {}", frames_dir.display()))?;
+    let bag = lelan_ros2::bag::Bag::open(bag_path)?;
+    let mut config = NodeConfig::default();
+    config.controller.rate_hz = args.rate_hz;
+    let period = args.rate_hz.recip();
+    let mut core = NodeCore::new(policy, config)?;
+    core.set_prompt(&args.prompt);
+    let csv_path = out.join("commands.csv");
+    let mut csv = std::io::BufWriter::new(
+        std::fs::File::create(&csv_path)
+            .with_context(|| format!("creating {}", csv_path.display()))?,
+    );
+    writeln!(
+        csv,
+        "tick,time_s,frame,frame_stamp_s,v_mps,w_radps,end_forward_m,end_left_m,status"
+    )?;
+    let mut next_tick: Option<f64> = None;
+    let mut tick = 0usize;
+    let mut acted = 0usize;
+    // The newest frame handed to the node: (index, stamp, pixels).
+    let mut newest: Option<(usize, f64, image::RgbImage)> = None;
+    let mut end = (f64::NAN, f64::NAN);
+    let mut do_tick = |core: &mut NodeCore,
+                       t: f64,
+                       newest: &Option<(usize, f64, image::RgbImage)>,
+                       csv: &mut dyn Write|
+     -> anyhow::Result<()> {
+        let o = core.tick(t);
+        let (frame, stamp) = newest.as_ref().map_or((String::new(), String::new()), |f| {
+            (f.0.to_string(), format!("{:.6}", f.1))
+        });
+        if let Some(path) = &o.path {
+            if let Some(last) = path.poses.last() {
+                end = (last.pose.position.x, last.pose.position.y);
+            }
+            if let Some((index, _, rgb)) = newest
+                && args.draw_every > 0
+                && acted % args.draw_every == 0
+            {
+                let (x, z): (Vec<f32>, Vec<f32>) = path
+                    .poses
+                    .iter()
+                    .map(|p| (-p.pose.position.y as f32, p.pose.position.x as f32))
+                    .unzip();
+                let mut picture = rgb.clone();
+                draw_path(&mut picture, &x, &z, args.fov_deg, args.camera_height_m);
+                let file = frames_dir.join(format!("{tick:06}_frame{index:06}.png"));
+                picture
+                    .save(&file)
+                    .with_context(|| format!("writing {}", file.display()))?;
+            }
+            acted += 1;
+        }
+        writeln!(
+            csv,
+            "{tick},{t:.6},{frame},{stamp},{:.6},{:.6},{:.4},{:.4},\"{}\"",
+            o.twist.linear.x, o.twist.angular.z, end.0, end.1, o.status
+        )?;
+        tick += 1;
+        Ok(())
+    };
+    // Tick k falls at start + k·period (not a running sum, which drifts); a frame stamped
+    // within a microsecond of a tick counts as there for it.
+    let mut k = 0u64;
+    let frames = bag.for_each_frame(&args.image_topic, |f| {
+        let start = *next_tick.get_or_insert(f.stamp_s);
+        while start + k as f64 * period < f.stamp_s - 1e-6 {
+            do_tick(&mut core, start + k as f64 * period, &newest, &mut csv)
+                .map_err(|e| lelan_ros2::Ros2Error::Config(format!("{e:#}")))?;
+            k += 1;
+        }
+        core.on_image(f.stamp_s, f.rgb.clone());
+        newest = Some((f.index, f.stamp_s, f.rgb));
+        Ok(())
+    })?;
+    if let Some(start) = next_tick {
+        do_tick(&mut core, start + k as f64 * period, &newest, &mut csv)?;
+    }
+    csv.flush()?;
+    drop(do_tick);
+    println!(
+        "replayed {frames} frames of {} from {}: {tick} ticks at {} Hz, policy ran on {acted}; wrote {} and {}",
+        args.image_topic,
+        bag_path.display(),
+        args.rate_hz,
+        csv_path.display(),
+        frames_dir.display()
+    );
     Ok(())
 }
 
