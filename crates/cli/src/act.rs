@@ -232,7 +232,7 @@ fn replay_bag(
             }
             if let Some((index, _, rgb)) = newest
                 && args.draw_every > 0
-                && acted % args.draw_every == 0
+                && acted.is_multiple_of(args.draw_every)
             {
                 let (x, z): (Vec<f32>, Vec<f32>) = path
                     .poses
@@ -274,7 +274,6 @@ fn replay_bag(
         do_tick(&mut core, start + k as f64 * period, &newest, &mut csv)?;
     }
     csv.flush()?;
-    drop(do_tick);
     println!(
         "replayed {frames} frames of {} from {}: {tick} ticks at {} Hz, policy ran on {acted}; wrote {} and {}",
         args.image_topic,
