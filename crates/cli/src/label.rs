@@ -83,9 +83,25 @@ pub struct LabelArgs {
     /// A folder of frames (PNG/JPEG; sub-folders are sequences), with --camera.
     #[arg(long)]
     pub frames: Option<PathBuf>,
-    /// camera.json of --frames (model, fx, fy, cx, cy, width, height, height_m, pitch_down_deg).
+    /// camera.json of --frames or --bag (model, fx, fy, cx, cy, width, height, height_m,
+    /// pitch_down_deg).
     #[arg(long)]
     pub camera: Option<PathBuf>,
+    /// A rosbag2 recording (MCAP): the frames of --image-topic (and the depth of
+    /// --depth-topic, when given) are written to --bag-extract as a folder of frames (and of
+    /// 16-bit millimetre depth PNGs), then labeled as --frames would be, with --camera.
+    #[arg(long, conflicts_with = "frames")]
+    pub bag: Option<PathBuf>,
+    /// Camera topic of --bag (`sensor_msgs/Image` or `CompressedImage`).
+    #[arg(long, default_value = "/camera/image_raw")]
+    pub image_topic: String,
+    /// Depth topic of --bag (`sensor_msgs/Image`, 16UC1 mm or 32FC1 m): each frame takes the
+    /// depth image nearest in stamp, within 50 ms; it is the depth stage unless --depth is given.
+    #[arg(long)]
+    pub depth_topic: Option<String>,
+    /// Where --bag's frames are written (default: beside --out, `<out>.bag`).
+    #[arg(long)]
+    pub bag_extract: Option<PathBuf>,
     /// The stages and how their inputs are degraded.
     #[command(flatten)]
     pub stages: StageArgs,
@@ -167,6 +183,22 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
         .with_context(|| format!("parsing {}", p.display()))?,
         None => LabelConfig::default(),
     };
+    let mut a = a;
+    if let Some(bag) = a.bag.clone() {
+        let dir = a.bag_extract.clone().unwrap_or_else(|| {
+            let mut d = a.out.clone().into_os_string();
+            d.push(".bag");
+            PathBuf::from(d)
+        });
+        let (frames, depth) = extract_bag(&bag, &a.image_topic, a.depth_topic.as_deref(), &dir)?;
+        a.frames = Some(frames);
+        if a.stages.depth.is_none() {
+            if let Some(depth) = depth {
+                a.stages.depth = Some(depth);
+                a.stages.depth_format = "png-mm".into();
+            }
+        }
+    }
     let choice = a.stages.choice()?;
     let mut inputs = Vec::new();
     let mut items = Vec::new();
@@ -182,7 +214,7 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
         let path = a
             .camera
             .as_ref()
-            .context("--frames needs --camera camera.json")?;
+            .context("--frames and --bag need --camera camera.json")?;
         let camera: CameraSpec = serde_json::from_str(
             &std::fs::read_to_string(path)
                 .with_context(|| format!("reading {}", path.display()))?,
@@ -193,7 +225,9 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
         inputs.push(LabelInput { camera, walk: None });
     }
     if items.is_empty() {
-        bail!("nothing to label: give --walk DIR or --frames DIR --camera FILE");
+        bail!(
+            "nothing to label: give --walk DIR, --frames DIR --camera FILE or --bag FILE --camera FILE"
+        );
     }
     let format = match a.image_format.as_str() {
         "jpg" | "jpeg" => ImageFormat::Jpeg,
@@ -413,4 +447,75 @@ pub fn quality_bench() -> anyhow::Result<()> {
     }
     let _ = std::fs::remove_dir_all(&root);
     Ok(())
+}
+
+/// Writes a bag's camera frames to `<dir>/frames/<index>.png` and, with a depth topic, the
+/// depth nearest each frame in stamp (within 50 ms) to `<dir>/depth/<index>.png` (16-bit
+/// millimetres). Returns the two folders.
+fn extract_bag(
+    bag: &std::path::Path,
+    image_topic: &str,
+    depth_topic: Option<&str>,
+    dir: &std::path::Path,
+) -> anyhow::Result<(PathBuf, Option<PathBuf>)> {
+    let bag = lelan_ros2::bag::Bag::open(bag)?;
+    let frames_dir = dir.join("frames");
+    std::fs::create_dir_all(&frames_dir)
+        .with_context(|| format!("creating {}", frames_dir.display()))?;
+    let mut stamps = Vec::new();
+    let n = bag.for_each_frame(image_topic, |f| {
+        let file = frames_dir.join(format!("{:06}.png", f.index));
+        f.rgb.save(&file).map_err(|e| {
+            lelan_ros2::Ros2Error::Config(format!("writing {}: {e}", file.display()))
+        })?;
+        stamps.push(f.stamp_s);
+        Ok(())
+    })?;
+    eprintln!(
+        "extracted {n} frames of {image_topic} to {}",
+        frames_dir.display()
+    );
+    let Some(topic) = depth_topic else {
+        return Ok((frames_dir, None));
+    };
+    let depth_dir = dir.join("depth");
+    std::fs::create_dir_all(&depth_dir)
+        .with_context(|| format!("creating {}", depth_dir.display()))?;
+    // Two passes, so that only one depth image is in memory at a time: the stamps, then the
+    // images nearest the frames.
+    let mut depth_stamps = Vec::new();
+    bag.for_each_depth(topic, |d| {
+        depth_stamps.push(d.stamp_s);
+        Ok(())
+    })?;
+    // For each depth image, the frames it is nearest to (within 50 ms).
+    let mut wanted: Vec<Vec<usize>> = vec![Vec::new(); depth_stamps.len()];
+    let mut matched = 0;
+    for (k, s) in stamps.iter().enumerate() {
+        let nearest = depth_stamps
+            .iter()
+            .enumerate()
+            .map(|(i, d)| (i, (s - d).abs()))
+            .filter(|(_, gap)| *gap <= 0.05)
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        if let Some((i, _)) = nearest {
+            wanted[i].push(k);
+            matched += 1;
+        }
+    }
+    bag.for_each_depth(topic, |d| {
+        for k in &wanted[d.index] {
+            let file = depth_dir.join(format!("{k:06}.png"));
+            d.mm.save(&file).map_err(|e| {
+                lelan_ros2::Ros2Error::Config(format!("writing {}: {e}", file.display()))
+            })?;
+        }
+        Ok(())
+    })?;
+    eprintln!(
+        "extracted {} depth images of {topic}; {matched} of {} frames have one within 50 ms",
+        depth_stamps.len(),
+        stamps.len()
+    );
+    Ok((frames_dir, Some(depth_dir)))
 }

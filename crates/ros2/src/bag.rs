@@ -8,7 +8,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use image::RgbImage;
+use image::{ImageBuffer, Luma, RgbImage};
 use mcap::read::Options;
 
 use crate::Ros2Error;
@@ -33,9 +33,7 @@ pub struct BagTopic {
 pub struct BagFrame {
     /// Its number on the topic, from 0.
     pub index: usize,
-    /// When the recorder received it, nanoseconds.
-    pub log_time_ns: u64,
-    /// The header's stamp, seconds (the log time where the stamp is zero).
+    /// The header's stamp, seconds.
     pub stamp_s: f64,
     /// The pixels.
     pub rgb: RgbImage,
@@ -118,32 +116,26 @@ impl Bag {
         Ok(topics.into_values().collect())
     }
 
-    /// Calls `each` with every frame of `topic` (`sensor_msgs/Image` or
-    /// `sensor_msgs/CompressedImage`) in file order, stopping at the first error (its own or
-    /// `each`'s). A topic the bag lacks is an error listing the ones it has.
-    pub fn for_each_frame(
+    /// Calls `each` with every message on `topic` in file order: its number on the topic, its
+    /// schema name, its log time and its CDR bytes. A topic the bag lacks is an error listing
+    /// the ones it has; `each`'s errors come back named by topic, number and log time.
+    fn for_each_message(
         &self,
         topic: &str,
-        mut each: impl FnMut(BagFrame) -> Result<(), Ros2Error>,
+        mut each: impl FnMut(usize, &str, &[u8]) -> Result<(), Ros2Error>,
     ) -> Result<usize, Ros2Error> {
         let mut index = 0;
         let mut seen_topic = false;
         for (n, m) in self.stream()?.enumerate() {
             let m = m.map_err(|e| {
                 self.error(format!(
-                    "message {n} of the file ({index} frames of {topic} read): {e}"
+                    "message {n} of the file ({index} messages of {topic} read): {e}"
                 ))
             })?;
             if m.channel.topic != topic {
                 continue;
             }
             seen_topic = true;
-            let schema = m
-                .channel
-                .schema
-                .as_ref()
-                .map(|s| s.name.as_str())
-                .unwrap_or("");
             let at = |reason: String| {
                 self.error(format!(
                     "topic {topic}, message {index} (log time {} ns): {reason}",
@@ -156,34 +148,15 @@ impl Bag {
                     m.channel.message_encoding
                 )));
             }
-            let (stamp, rgb) = match schema {
-                "sensor_msgs/msg/Image" | "sensor_msgs/Image" => {
-                    let msg: Image = decode_cdr(&m.data).map_err(|e| at(e.to_string()))?;
-                    let rgb = image_to_rgb(&msg).map_err(|e| at(e.to_string()))?;
-                    (msg.header.stamp.as_secs_f64(), rgb)
-                }
-                "sensor_msgs/msg/CompressedImage" | "sensor_msgs/CompressedImage" => {
-                    let msg: CompressedImage =
-                        decode_cdr(&m.data).map_err(|e| at(e.to_string()))?;
-                    let rgb = compressed_to_rgb(&msg).map_err(|e| at(e.to_string()))?;
-                    (msg.header.stamp.as_secs_f64(), rgb)
-                }
-                other => {
-                    return Err(at(format!(
-                        "schema `{other}` is not a camera image (sensor_msgs/msg/Image or CompressedImage)"
-                    )));
-                }
-            };
-            let stamp_s = if stamp > 0.0 {
-                stamp
-            } else {
-                m.log_time as f64 * 1e-9
-            };
-            each(BagFrame {
-                index,
-                log_time_ns: m.log_time,
-                stamp_s,
-                rgb,
+            let schema = m
+                .channel
+                .schema
+                .as_ref()
+                .map(|s| s.name.as_str())
+                .unwrap_or("");
+            each(index, schema, &m.data).map_err(|e| match e {
+                Ros2Error::Bag { .. } => e,
+                other => at(other.to_string()),
             })?;
             index += 1;
         }
@@ -204,6 +177,132 @@ impl Bag {
         }
         Ok(index)
     }
+
+    /// Calls `each` with every frame of `topic` (`sensor_msgs/Image` or
+    /// `sensor_msgs/CompressedImage`) in file order, stopping at the first error (its own or
+    /// `each`'s). A topic the bag lacks is an error listing the ones it has.
+    pub fn for_each_frame(
+        &self,
+        topic: &str,
+        mut each: impl FnMut(BagFrame) -> Result<(), Ros2Error>,
+    ) -> Result<usize, Ros2Error> {
+        self.for_each_message(topic, |index, schema, data| {
+            let (stamp, rgb) = match schema {
+                "sensor_msgs/msg/Image" | "sensor_msgs/Image" => {
+                    let msg: Image = decode_cdr(data)?;
+                    (msg.header.stamp.as_secs_f64(), image_to_rgb(&msg)?)
+                }
+                "sensor_msgs/msg/CompressedImage" | "sensor_msgs/CompressedImage" => {
+                    let msg: CompressedImage = decode_cdr(data)?;
+                    (msg.header.stamp.as_secs_f64(), compressed_to_rgb(&msg)?)
+                }
+                other => {
+                    return Err(Ros2Error::Config(format!(
+                        "schema `{other}` is not a camera image (sensor_msgs/msg/Image or CompressedImage)"
+                    )));
+                }
+            };
+            each(BagFrame {
+                index,
+                stamp_s: stamp,
+                rgb,
+            })
+        })
+    }
+
+    /// Calls `each` with every depth image of `topic` (`sensor_msgs/Image` in `16UC1`
+    /// millimetres or `32FC1` metres) as millimetres, 0 where there is no return.
+    pub fn for_each_depth(
+        &self,
+        topic: &str,
+        mut each: impl FnMut(DepthFrame) -> Result<(), Ros2Error>,
+    ) -> Result<usize, Ros2Error> {
+        self.for_each_message(topic, |index, schema, data| {
+            if !matches!(schema, "sensor_msgs/msg/Image" | "sensor_msgs/Image") {
+                return Err(Ros2Error::Config(format!(
+                    "schema `{schema}` is not a depth image (sensor_msgs/msg/Image)"
+                )));
+            }
+            let msg: Image = decode_cdr(data)?;
+            each(DepthFrame {
+                index,
+                stamp_s: msg.header.stamp.as_secs_f64(),
+                mm: depth_to_mm(&msg)?,
+            })
+        })
+    }
+}
+
+/// One depth image of a bag.
+#[derive(Debug, Clone)]
+pub struct DepthFrame {
+    /// Its number on the topic, from 0.
+    pub index: usize,
+    /// The header's stamp, seconds.
+    pub stamp_s: f64,
+    /// Depth, millimetres (0: no return).
+    pub mm: ImageBuffer<Luma<u16>, Vec<u16>>,
+}
+
+/// A depth `sensor_msgs/Image` as millimetres: `16UC1`/`mono16` is millimetres already,
+/// `32FC1` metres (rounded; non-finite, negative or beyond 65.535 m become 0). Either byte
+/// order, padded rows.
+pub fn depth_to_mm(image: &Image) -> Result<ImageBuffer<Luma<u16>, Vec<u16>>, Ros2Error> {
+    let bytes_per = match image.encoding.as_str() {
+        "16UC1" | "mono16" => 2,
+        "32FC1" => 4,
+        other => {
+            return Err(Ros2Error::Encoding {
+                encoding: other.into(),
+                supported: "16UC1 (mm), mono16 (mm), 32FC1 (m)".into(),
+            });
+        }
+    };
+    let (w, h, step) = (
+        image.width as usize,
+        image.height as usize,
+        image.step as usize,
+    );
+    let row = w.saturating_mul(bytes_per);
+    let need = step.saturating_mul(h.saturating_sub(1)).saturating_add(row);
+    if w == 0 || h == 0 || step < row || image.data.len() < need {
+        return Err(Ros2Error::BadImage(format!(
+            "{w}×{h} {} depth image with step {step} holds {} bytes",
+            image.encoding,
+            image.data.len()
+        )));
+    }
+    let big = image.is_bigendian != 0;
+    let mut mm = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            let at = y * step + x * bytes_per;
+            let b = &image.data[at..at + bytes_per];
+            mm.push(if bytes_per == 2 {
+                let v = [b[0], b[1]];
+                if big {
+                    u16::from_be_bytes(v)
+                } else {
+                    u16::from_le_bytes(v)
+                }
+            } else {
+                let v = [b[0], b[1], b[2], b[3]];
+                let m = if big {
+                    f32::from_be_bytes(v)
+                } else {
+                    f32::from_le_bytes(v)
+                };
+                let mm = (m as f64 * 1000.0).round();
+                if mm.is_finite() && (0.0..=65535.0).contains(&mm) {
+                    mm as u16
+                } else {
+                    0
+                }
+            });
+        }
+    }
+    ImageBuffer::from_raw(w as u32, h as u32, mm)
+        .ok_or_else(|| Ros2Error::BadImage(format!("{w}×{h} depth image")))
 }
 
 #[cfg(test)]
@@ -302,5 +401,44 @@ mod tests {
             .err()
             .expect("no magic");
         assert!(e.to_string().contains("not an MCAP file"), "{e}");
+    }
+}
+
+#[cfg(test)]
+mod depth_tests {
+    use super::*;
+
+    #[test]
+    fn depth_reads_millimetres_and_metres() {
+        let mm = Image {
+            encoding: "16UC1".into(),
+            width: 2,
+            height: 1,
+            step: 4,
+            data: [1500u16.to_le_bytes(), 7u16.to_le_bytes()].concat(),
+            ..Image::default()
+        };
+        assert_eq!(depth_to_mm(&mm).expect("16UC1").as_raw(), &vec![1500, 7]);
+        let m = Image {
+            encoding: "32FC1".into(),
+            width: 3,
+            height: 1,
+            step: 12,
+            is_bigendian: 1,
+            data: [
+                1.2345f32.to_be_bytes(),
+                f32::NAN.to_be_bytes(),
+                70.0f32.to_be_bytes(),
+            ]
+            .concat(),
+            ..Image::default()
+        };
+        assert_eq!(depth_to_mm(&m).expect("32FC1").as_raw(), &vec![1235, 0, 0]);
+        let e = depth_to_mm(&Image {
+            encoding: "rgb8".into(),
+            ..Image::default()
+        })
+        .expect_err("rgb8");
+        assert!(e.to_string().contains("rgb8"), "{e}");
     }
 }
