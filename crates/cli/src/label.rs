@@ -192,11 +192,11 @@ pub fn run(a: LabelArgs) -> anyhow::Result<()> {
         });
         let (frames, depth) = extract_bag(&bag, &a.image_topic, a.depth_topic.as_deref(), &dir)?;
         a.frames = Some(frames);
-        if a.stages.depth.is_none() {
-            if let Some(depth) = depth {
-                a.stages.depth = Some(depth);
-                a.stages.depth_format = "png-mm".into();
-            }
+        if a.stages.depth.is_none()
+            && let Some(depth) = depth
+        {
+            a.stages.depth = Some(depth);
+            a.stages.depth_format = "png-mm".into();
         }
     }
     let choice = a.stages.choice()?;
