@@ -141,3 +141,57 @@ regression("rle", "huge_mask.rle", struct.pack("<HH", 65535, 65535) + rle_string
 regression("rle", "endless_count.rle", struct.pack("<HH", 1, 1) + b"o" * 20 + b"0")
 # A shape whose byte count overflows usize.
 regression("npy", "overflowing_shape.npy", npy("<f4", (2**62, 4), b"\x00" * 16))
+
+# ROS 2 messages and bags (needs `rosbags`, as in target/interop-venv): CDR bodies serialised
+# by rosbags, behind the target's selector byte (0 Image, 1 CompressedImage, 2 Twist,
+# 3 LaserScan, 4 Odometry, 5 Path, 6 String; the high bit keeps the encapsulation header).
+try:
+    import numpy as np
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+except ImportError:
+    print("rosbags not installed: ros2_msg and mcap_bag seeds not written")
+    sys.exit(0)
+ts = get_typestore(Stores.ROS2_HUMBLE)
+T = ts.types
+def cdr(msg):
+    return bytes(ts.serialize_cdr(msg, msg.__msgtype__))
+hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=5), frame_id="cam")
+img = T["sensor_msgs/msg/Image"](header=hdr, height=2, width=3, encoding="rgb8", is_bigendian=0, step=9,
+                                 data=np.arange(18, dtype=np.uint8))
+depth = T["sensor_msgs/msg/Image"](header=hdr, height=2, width=2, encoding="32FC1", is_bigendian=0, step=8,
+                                   data=np.frombuffer(struct.pack("<4f", 1.0, 2.5, float("nan"), 0.2), dtype=np.uint8))
+png = bytes.fromhex("89504e470d0a1a0a0000000d49484452000000010000000108020000009077"
+                    "53de0000000c4944415408d763f8cfc000000301010018dd8db00000000049454e44ae426082")
+comp = T["sensor_msgs/msg/CompressedImage"](header=hdr, format="png", data=np.frombuffer(png, dtype=np.uint8))
+v3 = T["geometry_msgs/msg/Vector3"]
+twist = T["geometry_msgs/msg/Twist"](linear=v3(x=0.2, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=-0.4))
+scan = T["sensor_msgs/msg/LaserScan"](header=hdr, angle_min=-1.0, angle_max=1.0, angle_increment=1.0,
+                                      time_increment=0.0, scan_time=0.1, range_min=0.1, range_max=5.0,
+                                      ranges=np.array([1.0, float("inf"), 2.0], dtype=np.float32),
+                                      intensities=np.array([], dtype=np.float32))
+P, Q = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"]
+pose = T["geometry_msgs/msg/Pose"](position=P(x=1.0, y=2.0, z=0.0), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0))
+cov = np.zeros(36, dtype=np.float64)
+odom = T["nav_msgs/msg/Odometry"](header=hdr, child_frame_id="base_link",
+                                  pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov),
+                                  twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov))
+path = T["nav_msgs/msg/Path"](header=hdr, poses=[T["geometry_msgs/msg/PoseStamped"](header=hdr, pose=pose)] * 2)
+string = T["std_msgs/msg/String"](data="go to the red chair")
+for sel, name, m in [(0, "image", img), (0, "depth", depth), (1, "compressed", comp), (2, "twist", twist),
+                     (3, "scan", scan), (4, "odometry", odom), (5, "path", path), (6, "string", string)]:
+    body = cdr(m)
+    put("ros2_msg", f"{name}.bin", bytes([sel]) + body[4:])
+    put("ros2_msg", f"{name}_header.bin", bytes([sel | 0x80]) + body)
+import tempfile
+with tempfile.TemporaryDirectory() as d:
+    out = Path(d) / "bag"
+    with Writer(out, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        c_img = w.add_connection("/camera/image_raw", img.__msgtype__, typestore=ts)
+        c_comp = w.add_connection("/camera/compressed", comp.__msgtype__, typestore=ts)
+        c_depth = w.add_connection("/camera/depth", depth.__msgtype__, typestore=ts)
+        for k in range(2):
+            w.write(c_img, 1000 + k, cdr(img))
+            w.write(c_comp, 1000 + k, cdr(comp))
+            w.write(c_depth, 1000 + k, cdr(depth))
+    put("mcap_bag", "rosbags.mcap", next(out.glob("*.mcap")).read_bytes())

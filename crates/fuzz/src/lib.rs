@@ -26,6 +26,8 @@ pub const TARGETS: &[Target] = &[
     ("tokenizer", tokenizer),
     ("npy", npy),
     ("png16", png16),
+    ("ros2_msg", ros2_msg),
+    ("mcap_bag", mcap_bag),
 ];
 
 /// The pickle reader of `.pth` checkpoints and the official dataset.
@@ -235,5 +237,90 @@ pub fn png16(data: &[u8]) {
         lelan_data::label::segment::decode_png16(data, Path::new("fuzz.png"))
     {
         assert_eq!(values.len(), w * h);
+    }
+}
+
+/// The ROS 2 message decoders (CDR behind its encapsulation header, as bags store messages):
+/// the first byte after the header picks the type, the rest is decoded as it. A message that
+/// decodes re-encodes (little-endian) to bytes that decode to the same message; an `Image`
+/// that converts to RGB has the size its header says.
+pub fn ros2_msg(data: &[u8]) {
+    use lelan_ros2::msg::{
+        CompressedImage, Image, LaserScan, Odometry, Path as RosPath, RosMessage, StringMsg,
+        Twist, decode_cdr, encode_cdr,
+    };
+    fn round_trip<T: RosMessage + PartialEq>(bytes: &[u8]) -> Option<T> {
+        let m: T = decode_cdr(bytes).ok()?;
+        let again: T = decode_cdr(&encode_cdr(&m).expect("a decoded message encodes"))
+            .expect("what was encoded decodes");
+        // NaN fields compare unequal to themselves; compare the encodings instead.
+        assert_eq!(
+            encode_cdr(&again).expect("encodes"),
+            encode_cdr(&m).expect("encodes")
+        );
+        Some(m)
+    }
+    let Some((&pick, rest)) = data.split_first() else {
+        return;
+    };
+    let mut bytes = vec![0u8, 1, 0, 0];
+    bytes.extend_from_slice(rest);
+    // Half the inputs keep their own encapsulation header (big-endian, unknown kinds).
+    let bytes = if pick & 0x80 != 0 { rest } else { &bytes[..] };
+    match pick % 7 {
+        0 => {
+            if let Some(m) = round_trip::<Image>(bytes)
+                && let Ok(rgb) = lelan_ros2::convert::image_to_rgb(&m)
+            {
+                assert_eq!((rgb.width(), rgb.height()), (m.width, m.height));
+            }
+            if let Ok(m) = decode_cdr::<Image>(bytes)
+                && let Ok(mm) = lelan_ros2::bag::depth_to_mm(&m)
+            {
+                assert_eq!(mm.dimensions(), (m.width, m.height));
+            }
+        }
+        1 => {
+            if let Some(m) = round_trip::<CompressedImage>(bytes) {
+                let _ = lelan_ros2::convert::compressed_to_rgb(&m);
+            }
+        }
+        2 => {
+            round_trip::<Twist>(bytes);
+        }
+        3 => {
+            if let Some(m) = round_trip::<LaserScan>(bytes) {
+                for p in lelan_ros2::convert::scan_points(&m, (0.0, 0.0)) {
+                    assert!(p[0].is_finite() && p[1].is_finite());
+                }
+            }
+        }
+        4 => {
+            round_trip::<Odometry>(bytes);
+        }
+        5 => {
+            round_trip::<RosPath>(bytes);
+        }
+        _ => {
+            round_trip::<StringMsg>(bytes);
+        }
+    }
+}
+
+/// The rosbag2 MCAP reader: opening, listing topics, and decoding every topic's messages as
+/// camera frames and as depth. A frame it gives has pixels.
+pub fn mcap_bag(data: &[u8]) {
+    let Ok(bag) = lelan_ros2::bag::Bag::from_bytes(Path::new("fuzz.mcap"), data.to_vec()) else {
+        return;
+    };
+    let Ok(topics) = bag.topics() else {
+        return;
+    };
+    for t in topics {
+        let _ = bag.for_each_frame(&t.name, |f| {
+            assert!(f.rgb.width() > 0 && f.rgb.height() > 0);
+            Ok(())
+        });
+        let _ = bag.for_each_depth(&t.name, |_| Ok(()));
     }
 }
