@@ -15,7 +15,9 @@ Topics (names are the defaults; each has a flag):
               --compressed-image-topic  sensor_msgs/CompressedImage (jpeg, png)       best effort, volatile, keep last 1
               /lelan/prompt       std_msgs/String: a new prompt switches target; an empty one stops   reliable, keep last 10
               --scan-topic        sensor_msgs/LaserScan: with /odom, the collision guard             best effort, keep last 1
-              /odom               nav_msgs/Odometry (only with --scan-topic)                        best effort, keep last 1
+              --depth-topic       sensor_msgs/Image depth (16UC1 mm, 32FC1 m): with its camera info and /odom, the guard
+              /camera/depth/camera_info  sensor_msgs/CameraInfo (only with --depth-topic)          best effort, keep last 1
+              /odom               nav_msgs/Odometry (only with --scan-topic or --depth-topic)       best effort, keep last 1
               /clock              rosgraph_msgs/Clock (only with --use-sim-time)                    best effort, keep last 1
   publishes   /cmd_vel            geometry_msgs/Twist at --rate-hz (linear.x, angular.z; REP 103)   reliable, keep last 10
               /lelan/path         nav_msgs/Path: the predicted path in --frame-id (x forward, y left), per new image
@@ -65,6 +67,16 @@ pub struct Ros2Args {
     /// Laser scan topic (`sensor_msgs/LaserScan`): switches the collision guard on.
     #[arg(long)]
     pub scan_topic: Option<String>,
+    /// Depth topic (`sensor_msgs/Image`, 16UC1 mm or 32FC1 m): switches the collision guard
+    /// on, with its camera info.
+    #[arg(long)]
+    pub depth_topic: Option<String>,
+    /// Camera info of the depth camera (`sensor_msgs/CameraInfo`).
+    #[arg(long, default_value = "/camera/depth/camera_info")]
+    pub depth_info_topic: String,
+    /// Where the depth camera sits: `forward,left,height` metres (looking ahead, level).
+    #[arg(long, default_value = "0,0,0.5", value_parser = parse_triple)]
+    pub depth_mount_m: (f64, f64, f64),
     /// Odometry topic (`nav_msgs/Odometry`), for the guard.
     #[arg(long, default_value = "/odom")]
     pub odom_topic: String,
@@ -96,6 +108,15 @@ pub struct Ros2Args {
     /// Stop after this many ticks (tests).
     #[arg(long)]
     pub max_ticks: Option<u64>,
+}
+
+fn parse_triple(s: &str) -> Result<(f64, f64, f64), String> {
+    let (a, rest) = s
+        .split_once(',')
+        .ok_or_else(|| format!("`{s}`: expected forward,left,height"))?;
+    let (b, c) = parse_pair(rest)?;
+    let (a, _) = parse_pair(&format!("{a},0"))?;
+    Ok((a, b, c))
 }
 
 fn parse_pair(s: &str) -> Result<(f64, f64), String> {
@@ -183,6 +204,8 @@ pub fn run(args: Ros2Args) -> anyhow::Result<()> {
         path: args.path_topic,
         status: args.status_topic,
         scan: args.scan_topic,
+        depth: args.depth_topic,
+        depth_info: args.depth_info_topic,
         odom: args.odom_topic,
         clock: args.clock_topic,
     };
@@ -203,6 +226,11 @@ pub fn run(args: Ros2Args) -> anyhow::Result<()> {
     let options = RunOptions {
         use_sim_time: args.use_sim_time,
         laser_offset_m: args.laser_offset_m,
+        depth_mount: lelan_ros2::convert::DepthMount {
+            offset_m: (args.depth_mount_m.0, args.depth_mount_m.1),
+            height_m: args.depth_mount_m.2,
+            ..Default::default()
+        },
         max_ticks: args.max_ticks,
         ..RunOptions::default()
     };

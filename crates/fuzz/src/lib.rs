@@ -246,8 +246,8 @@ pub fn png16(data: &[u8]) {
 /// that converts to RGB has the size its header says.
 pub fn ros2_msg(data: &[u8]) {
     use lelan_ros2::msg::{
-        CompressedImage, Image, LaserScan, Odometry, Path as RosPath, RosMessage, StringMsg,
-        Twist, decode_cdr, encode_cdr,
+        CompressedImage, Image, LaserScan, Odometry, Path as RosPath, RosMessage, StringMsg, Twist,
+        decode_cdr, encode_cdr,
     };
     fn round_trip<T: RosMessage + PartialEq>(bytes: &[u8]) -> Option<T> {
         let m: T = decode_cdr(bytes).ok()?;

@@ -5,7 +5,9 @@ use image::{ImageBuffer, Rgb, RgbImage};
 use lelan_infer::{ImageRef, Odometry as GuardOdometry, PixelLayout};
 
 use crate::Ros2Error;
-use crate::msg::{CompressedImage, Header, Image, LaserScan, Odometry, Path, Pose, PoseStamped};
+use crate::msg::{
+    CameraInfo, CompressedImage, Header, Image, LaserScan, Odometry, Path, Pose, PoseStamped,
+};
 use crate::msg::{Point, Quaternion};
 
 /// The raw encodings the node reads, and their pixel layouts.
@@ -164,6 +166,81 @@ pub fn scan_points(scan: &LaserScan, laser_offset_m: (f64, f64)) -> Vec<[f64; 2]
         .collect()
 }
 
+/// Where a depth camera sits on the robot: looking straight ahead, level.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DepthMount {
+    /// Its position in the robot's frame, `(forward, left)` metres.
+    pub offset_m: (f64, f64),
+    /// Its height above the floor, metres.
+    pub height_m: f64,
+    /// Points this high above the floor or higher count (the floor itself does not), metres.
+    pub min_height_m: f64,
+    /// Points higher than this do not count (the body passes under them), metres.
+    pub max_height_m: f64,
+    /// Every this many pixels in each direction.
+    pub stride_px: usize,
+}
+
+impl Default for DepthMount {
+    fn default() -> Self {
+        Self {
+            offset_m: (0.0, 0.0),
+            height_m: 0.5,
+            min_height_m: 0.05,
+            max_height_m: 1.0,
+            stride_px: 4,
+        }
+    }
+}
+
+/// A depth image (millimetres, 0 = no return) as obstacle points in the robot's frame (`x`
+/// forward, `y` left, metres), through the pinhole intrinsics of `info` (`fx, fy, cx, cy` of
+/// `k`; distortion is ignored): the points between the mount's height limits. An image whose
+/// size differs from `info`'s, or intrinsics that are not finite and positive, is an error.
+pub fn depth_points(
+    depth_mm: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
+    info: &CameraInfo,
+    mount: &DepthMount,
+) -> Result<Vec<[f64; 2]>, Ros2Error> {
+    let (w, h) = depth_mm.dimensions();
+    if (w, h) != (info.width, info.height) {
+        return Err(Ros2Error::BadImage(format!(
+            "depth image is {w}×{h}, its camera info {}×{}",
+            info.width, info.height
+        )));
+    }
+    let (fx, fy, cx, cy) = (info.k[0], info.k[4], info.k[2], info.k[5]);
+    if !(fx.is_finite()
+        && fy.is_finite()
+        && fx > 0.0
+        && fy > 0.0
+        && cx.is_finite()
+        && cy.is_finite())
+    {
+        return Err(Ros2Error::BadImage(format!(
+            "camera info intrinsics fx {fx}, fy {fy}, cx {cx}, cy {cy} are not a pinhole"
+        )));
+    }
+    let stride = mount.stride_px.max(1);
+    let mut out = Vec::new();
+    for v in (0..h).step_by(stride) {
+        for u in (0..w).step_by(stride) {
+            let mm = depth_mm.get_pixel(u, v).0[0];
+            if mm == 0 {
+                continue;
+            }
+            let z = mm as f64 / 1000.0;
+            let x = (u as f64 - cx) * z / fx;
+            let y_down = (v as f64 - cy) * z / fy;
+            let above_floor = mount.height_m - y_down;
+            if (mount.min_height_m..=mount.max_height_m).contains(&above_floor) {
+                out.push([mount.offset_m.0 + z, mount.offset_m.1 - x]);
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// A `nav_msgs/Odometry` as the guard's planar pose (position x, y and yaw).
 pub fn guard_odometry(odometry: &Odometry) -> GuardOdometry {
     let p = &odometry.pose.pose;
@@ -250,6 +327,30 @@ mod tests {
         // From (1, 0) to (1, −0.5): heading −90°.
         assert!((p.orientation.yaw_rad() + std::f64::consts::FRAC_PI_2).abs() < 1e-12);
         assert_eq!(path.poses[0].pose.orientation.yaw_rad(), 0.0);
+    }
+
+    #[test]
+    fn depth_pixels_unproject_through_the_intrinsics() {
+        // 4×2 image, fx = fy = 2, cx = 2, cy = 1: pixel (3, 1) at 1 m is 0.5 m right, level
+        // with the camera; pixel (0, 0) at 2 m is 2 m left and 1 m up (1.5 m above the floor:
+        // too high); pixel (1, 1) is 0 (no return).
+        let mut mm = image::ImageBuffer::from_pixel(4, 2, image::Luma([0u16]));
+        mm.put_pixel(3, 1, image::Luma([1000]));
+        mm.put_pixel(0, 0, image::Luma([2000]));
+        let info = CameraInfo {
+            width: 4,
+            height: 2,
+            k: [2.0, 0.0, 2.0, 0.0, 2.0, 1.0, 0.0, 0.0, 1.0],
+            ..CameraInfo::default()
+        };
+        let mount = DepthMount {
+            stride_px: 1,
+            ..DepthMount::default()
+        };
+        let pts = depth_points(&mm, &info, &mount).expect("points");
+        assert_eq!(pts, vec![[1.0, -0.5]]);
+        let wrong = CameraInfo { width: 5, ..info };
+        assert!(depth_points(&mm, &wrong, &mount).is_err());
     }
 
     #[test]

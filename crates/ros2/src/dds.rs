@@ -12,9 +12,13 @@ use ros2_client::{
 };
 
 use crate::Ros2Error;
-use crate::convert::{compressed_to_rgb, guard_odometry, image_to_rgb, scan_points};
+use crate::bag::depth_to_mm;
+use crate::convert::{
+    DepthMount, compressed_to_rgb, depth_points, guard_odometry, image_to_rgb, scan_points,
+};
 use crate::msg::{
-    Clock, CompressedImage, Image, LaserScan, Odometry, Path, RosMessage, StringMsg, Twist,
+    CameraInfo, Clock, CompressedImage, Image, LaserScan, Odometry, Path, RosMessage, StringMsg,
+    Twist,
 };
 use crate::node::{NodeCore, Status};
 
@@ -61,6 +65,11 @@ pub struct Topics {
     pub status: String,
     /// `sensor_msgs/LaserScan` for the collision guard (with `odom`); none by default.
     pub scan: Option<String>,
+    /// `sensor_msgs/Image` depth (16UC1 mm, 32FC1 m) for the collision guard (with `odom`
+    /// and `depth_info`); none by default.
+    pub depth: Option<String>,
+    /// `sensor_msgs/CameraInfo` of the depth camera.
+    pub depth_info: String,
     /// `nav_msgs/Odometry` for the collision guard.
     pub odom: String,
     /// `rosgraph_msgs/Clock`, read with `use_sim_time`.
@@ -77,6 +86,8 @@ impl Default for Topics {
             path: "/lelan/path".into(),
             status: "/lelan/status".into(),
             scan: None,
+            depth: None,
+            depth_info: "/camera/depth/camera_info".into(),
             odom: "/odom".into(),
             clock: "/clock".into(),
         }
@@ -262,6 +273,8 @@ pub struct RunOptions {
     pub sim_image_wait: Duration,
     /// Where the laser sits in the robot's frame (`x` forward, `y` left), metres.
     pub laser_offset_m: (f64, f64),
+    /// Where the depth camera sits, and which heights count as obstacles.
+    pub depth_mount: DepthMount,
     /// Stop after this many ticks (tests); `None`: until `stop` is set.
     pub max_ticks: Option<u64>,
 }
@@ -272,6 +285,7 @@ impl Default for RunOptions {
             use_sim_time: false,
             sim_image_wait: Duration::from_secs(1),
             laser_offset_m: (0.0, 0.0),
+            depth_mount: DepthMount::default(),
             max_ticks: None,
         }
     }
@@ -311,10 +325,19 @@ pub fn run_node(
         .as_deref()
         .map(|t| ros.subscription::<LaserScan>(t, SENSOR_QOS))
         .transpose()?;
-    let odoms = scans
-        .as_ref()
-        .map(|_| ros.subscription::<Odometry>(&topics.odom, SENSOR_QOS))
+    let depths = topics
+        .depth
+        .as_deref()
+        .map(|t| ros.subscription::<Image>(t, SENSOR_QOS))
         .transpose()?;
+    let depth_infos = depths
+        .as_ref()
+        .map(|_| ros.subscription::<CameraInfo>(&topics.depth_info, SENSOR_QOS))
+        .transpose()?;
+    let odoms = (scans.is_some() || depths.is_some())
+        .then(|| ros.subscription::<Odometry>(&topics.odom, SENSOR_QOS))
+        .transpose()?;
+    let mut depth_info: Option<CameraInfo> = None;
     let clocks = options
         .use_sim_time
         .then(|| ros.subscription::<Clock>(&topics.clock, SENSOR_QOS))
@@ -405,6 +428,28 @@ pub fn run_node(
             for s in take_all(sub)? {
                 let t = stamp_or(s.header.stamp.as_secs_f64(), receipt);
                 core.on_ranges(t, &scan_points(&s, options.laser_offset_m))?;
+            }
+        }
+        if let Some(sub) = &depth_infos
+            && let Some(info) = take_all(sub)?.pop()
+        {
+            depth_info = Some(info);
+        }
+        if let Some(sub) = &depths {
+            for d in take_all(sub)? {
+                let t = stamp_or(d.header.stamp.as_secs_f64(), receipt);
+                let Some(info) = &depth_info else {
+                    once.warn(format!(
+                        "depth on {} waits for its camera info on {}",
+                        topics.depth.as_deref().unwrap_or(""),
+                        topics.depth_info
+                    ));
+                    continue;
+                };
+                match depth_to_mm(&d).and_then(|mm| depth_points(&mm, info, &options.depth_mount)) {
+                    Ok(points) => core.on_ranges(t, &points)?,
+                    Err(e) => once.warn(format!("{}: {e}", topics.depth.as_deref().unwrap_or(""))),
+                }
             }
         }
         // Is a tick due?

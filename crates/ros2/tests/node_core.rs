@@ -142,3 +142,38 @@ fn a_bad_image_stops_and_says_why() {
     // It does not drive on the older prediction afterwards either.
     assert_eq!(core.tick(1.2).status, Status::NoImage);
 }
+
+#[test]
+fn with_range_points_and_odometry_the_guard_replaces_a_command_into_a_wall() {
+    let mut core = NodeCore::new(policy(), NodeConfig::default()).expect("node");
+    core.set_prompt("go to the red chair");
+    let img = picture(0);
+    core.on_image(1.0, img.clone());
+    let free = core.tick(1.0);
+    assert_eq!(free.status, Status::Moving, "no range data: no guard");
+    assert!(free.twist.linear.x > 0.0);
+    // A wall 0.25 m ahead (body radius 0.18 m, margin 0.03 m, 0.4 s rolled out): driving on
+    // would come within the margin.
+    core.on_odometry(lelan_infer::Odometry::default());
+    let wall: Vec<[f64; 2]> = (-30..=30).map(|k| [0.25, k as f64 * 0.01]).collect();
+    core.on_ranges(1.0, &wall).expect("observed");
+    core.on_image(1.1, img);
+    let guarded = core.tick(1.1);
+    assert_eq!(
+        guarded.status,
+        Status::Guarded,
+        "free {:?}, guarded {:?}",
+        free.twist,
+        guarded.twist
+    );
+    assert_eq!(
+        guarded.command.v_mps, free.command.v_mps,
+        "the controller's own command"
+    );
+    assert!(
+        guarded.twist.linear.x < free.twist.linear.x,
+        "slowed: {} against {}",
+        guarded.twist.linear.x,
+        free.twist.linear.x
+    );
+}
