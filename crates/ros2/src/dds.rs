@@ -150,20 +150,28 @@ impl Ros2 {
         &self.node
     }
 
+    /// The DDS topic of `M` on `topic`.
+    fn topic<M: RosMessage>(
+        &self,
+        topic: &str,
+        qos: &QosProfile,
+    ) -> Result<rustdds::Topic, Ros2Error> {
+        self.node
+            .create_topic(
+                &topic_name(topic)?,
+                MessageTypeName::new(M::TYPE.0, M::TYPE.1),
+                qos,
+            )
+            .map_err(|e| Ros2Error::Dds(format!("topic {topic}: {e:?}")))
+    }
+
     /// A publisher of `M` on `topic`.
     pub fn publisher<M: RosMessage>(
         &mut self,
         topic: &str,
         qos: QosProfile,
     ) -> Result<Publisher<M>, Ros2Error> {
-        let t = self
-            .node
-            .create_topic(
-                &topic_name(topic)?,
-                MessageTypeName::new(M::TYPE.0, M::TYPE.1),
-                &qos,
-            )
-            .map_err(|e| Ros2Error::Dds(format!("topic {topic}: {e:?}")))?;
+        let t = self.topic::<M>(topic, &qos)?;
         self.node
             .create_publisher::<M>(&t, Some(qos))
             .map_err(|e| Ros2Error::Dds(format!("publisher on {topic}: {e:?}")))
@@ -175,14 +183,7 @@ impl Ros2 {
         topic: &str,
         qos: QosProfile,
     ) -> Result<Subscription<M>, Ros2Error> {
-        let t = self
-            .node
-            .create_topic(
-                &topic_name(topic)?,
-                MessageTypeName::new(M::TYPE.0, M::TYPE.1),
-                &qos,
-            )
-            .map_err(|e| Ros2Error::Dds(format!("topic {topic}: {e:?}")))?;
+        let t = self.topic::<M>(topic, &qos)?;
         self.node
             .create_subscription::<M>(&t, Some(qos))
             .map_err(|e| Ros2Error::Dds(format!("subscription to {topic}: {e:?}")))
@@ -388,34 +389,33 @@ pub fn run_node(
             }
             parameter = p;
         }
-        for m in take_all(&images)? {
-            let stamp = stamp_or(m.header.stamp.as_secs_f64(), receipt);
-            match image_to_rgb(&m) {
+        let mut frames: Vec<(f64, Result<image::RgbImage, Ros2Error>, &str)> = take_all(&images)?
+            .iter()
+            .map(|m| {
+                (
+                    m.header.stamp.as_secs_f64(),
+                    image_to_rgb(m),
+                    topics.image.as_str(),
+                )
+            })
+            .collect();
+        if let (Some(sub), Some(topic)) = (&compressed, topics.compressed_image.as_deref()) {
+            frames.extend(
+                take_all(sub)?
+                    .iter()
+                    .map(|m| (m.header.stamp.as_secs_f64(), compressed_to_rgb(m), topic)),
+            );
+        }
+        for (stamp, rgb, topic) in frames {
+            let stamp = stamp_or(stamp, receipt);
+            match rgb {
                 Ok(rgb) => {
                     newest_stamp = newest_stamp.max(stamp);
                     core.on_image(stamp, rgb);
                 }
                 Err(e) => {
-                    once.warn(format!("{}: {e}", topics.image));
+                    once.warn(format!("{topic}: {e}"));
                     core.on_bad_image(&e);
-                }
-            }
-        }
-        if let Some(sub) = &compressed {
-            for m in take_all(sub)? {
-                let stamp = stamp_or(m.header.stamp.as_secs_f64(), receipt);
-                match compressed_to_rgb(&m) {
-                    Ok(rgb) => {
-                        newest_stamp = newest_stamp.max(stamp);
-                        core.on_image(stamp, rgb);
-                    }
-                    Err(e) => {
-                        once.warn(format!(
-                            "{}: {e}",
-                            topics.compressed_image.as_deref().unwrap_or("")
-                        ));
-                        core.on_bad_image(&e);
-                    }
                 }
             }
         }
