@@ -1,9 +1,7 @@
 //! `lelan train --config FILE`: train on official-layout datasets with progress lines, a
 //! metrics CSV, a loss-curve PNG and checkpoints that `--resume` continues exactly.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::Context;
 use lelan_data::batch::{Sampler, SamplerConfig};
@@ -11,7 +9,6 @@ use lelan_data::format::official::Frame;
 use lelan_data::format::official_split::Split;
 use lelan_model::LelanConfig;
 use lelan_model::text::ClipTextConfig;
-use lelan_train::geometry::GeometryBin;
 use lelan_train::{GroundingConfig, RunFile, SplitFrames, Trainer};
 
 /// Arguments of `lelan train`.
@@ -72,100 +69,6 @@ pub fn training_device(backend: &str, run: &mut RunFile) -> anyhow::Result<burn:
 
 /// Appends a validation's bins to `path` (header first when it is new).
 /// The header of `metrics.csv`.
-const METRICS_HEADER: &str = "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain";
-
-/// Loss curve points `(step, value)`.
-type Curve = Vec<(usize, f64)>;
-
-/// Opens `metrics.csv` of a run at `step` for appending, and reads back the loss curves so far:
-/// a run from step 0 starts both logs afresh; a resumed one keeps the metrics rows of the
-/// steps before its checkpoint and the validation bins up to it, and drops what a killed run
-/// wrote after it, so each step is logged once, as in an uninterrupted run.
-fn open_metrics(out_dir: &Path, step: usize) -> anyhow::Result<(std::fs::File, Curve, Curve)> {
-    let csv_path = out_dir.join("metrics.csv");
-    let bins_path = out_dir.join("validation_bins.csv");
-    let (mut curve, mut val_curve) = (Vec::new(), Vec::new());
-    let mut kept = format!("{METRICS_HEADER}\n");
-    if step > 0 {
-        let text = std::fs::read_to_string(&csv_path)
-            .with_context(|| format!("reading {} to resume it", csv_path.display()))?;
-        for line in text.lines().skip(1) {
-            let fields: Vec<&str> = line.split(',').collect();
-            let Some(row_step) = fields.first().and_then(|f| f.parse::<usize>().ok()) else {
-                continue;
-            };
-            if row_step >= step || fields.len() < 6 {
-                continue;
-            }
-            kept += line;
-            kept.push('\n');
-            if let Ok(pose) = fields[2].parse() {
-                curve.push((row_step, pose));
-            }
-            if let Ok(pose) = fields[5].parse() {
-                val_curve.push((row_step, pose));
-            }
-        }
-        if let Ok(bins) = std::fs::read_to_string(&bins_path) {
-            let mut lines = bins.lines();
-            let mut out: String = lines.next().map(|h| format!("{h}\n")).unwrap_or_default();
-            for line in lines.filter(|l| {
-                l.split(',')
-                    .next()
-                    .and_then(|f| f.parse::<usize>().ok())
-                    .is_some_and(|s| s <= step)
-            }) {
-                out += line;
-                out.push('\n');
-            }
-            lelan_model::weights::write_atomic(&bins_path, out.as_bytes())?;
-        }
-    } else if bins_path.exists() {
-        std::fs::remove_file(&bins_path)
-            .with_context(|| format!("starting {} afresh", bins_path.display()))?;
-    }
-    lelan_model::weights::write_atomic(&csv_path, kept.as_bytes())?;
-    let csv = std::fs::OpenOptions::new()
-        .append(true)
-        .open(&csv_path)
-        .with_context(|| format!("opening {}", csv_path.display()))?;
-    Ok((csv, curve, val_curve))
-}
-
-fn write_bins(path: &Path, step: usize, bins: &[GeometryBin]) -> anyhow::Result<()> {
-    let new = !path.exists();
-    let mut f = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .with_context(|| format!("opening {}", path.display()))?;
-    if new {
-        writeln!(
-            f,
-            "step,distance_from_m,distance_to_m,bearing_from_rad,bearing_to_rad,samples,end_error_m,along_track_m,cross_track_m,bearing_slope,first_turn_correct,teacher_followed"
-        )?;
-    }
-    for b in bins {
-        let g = &b.geometry;
-        writeln!(
-            f,
-            "{step},{},{},{},{},{},{},{},{},{},{},{}",
-            b.distance_m[0],
-            b.distance_m[1],
-            b.bearing_rad[0],
-            b.bearing_rad[1],
-            g.samples,
-            g.end_error_m,
-            g.along_track_m,
-            g.cross_track_m,
-            g.bearing_slope,
-            g.first_turn_correct,
-            g.teacher_followed
-        )?;
-    }
-    Ok(())
-}
-
 /// `lelan train --evaluate`: the validation and grounding of each policy file on `val`.
 fn evaluate(
     files: &[PathBuf],
@@ -220,7 +123,7 @@ fn evaluate(
         if bins.exists() {
             std::fs::remove_file(&bins).with_context(|| format!("replacing {}", bins.display()))?;
         }
-        write_bins(&bins, 0, &v.bins)?;
+        lelan_train::write_bins(&bins, 0, &v.bins)?;
     }
     std::fs::write(run.out_dir.join("evaluate.md"), &md).context("writing evaluate.md")?;
     println!("{md}");
@@ -314,113 +217,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         run.trainer.preset,
         input_px
     );
-    let (mut csv, mut curve, mut val_curve) = open_metrics(&run.out_dir, trainer.step)?;
-    let start = Instant::now();
-    let first = trainer.step;
-    while trainer.step < trainer.config.total_steps {
-        let s = trainer
-            .step(&train)
-            .map_err(|e| anyhow::anyhow!("step {}: {e}", trainer.step))?;
-        curve.push((s.step, s.pose));
-        let done = trainer.step;
-        let mut save_now = false;
-        let mut row = format!(
-            "{},{:e},{},{},{}",
-            s.step, s.learning_rate, s.pose, s.smooth, s.collision
-        );
-        if done % run.every == 0 || done == trainer.config.total_steps {
-            let v = trainer
-                .validate(&val, run.validation_batches, 0xda7a)
-                .map_err(|e| anyhow::anyhow!("validation: {e}"))?;
-            val_curve.push((s.step, v.pose));
-            let grounding = if run.grounding_frames > 0 {
-                let config = GroundingConfig {
-                    max_frames: run.grounding_frames,
-                    ..GroundingConfig::default()
-                };
-                let g = trainer
-                    .grounding(&val, &config)
-                    .map_err(|e| anyhow::anyhow!("grounding: {e}"))?;
-                (g.frames > 0).then_some(g)
-            } else {
-                None
-            };
-            let (g_rate, g_chance) = grounding.map_or((String::new(), String::new()), |g| {
-                (g.rate().to_string(), g.chance().to_string())
-            });
-            let g = &v.geometry;
-            row += &format!(
-                ",{},{},{},{},{},{g_rate},{g_chance},{},{},{},{},{},{},{}",
-                v.pose,
-                v.smooth,
-                v.collision,
-                v.final_error_m,
-                v.straight_final_error_m,
-                g.along_track_m,
-                g.cross_track_m,
-                g.bearing_slope,
-                g.first_turn_correct,
-                g.teacher_followed,
-                g.swerve_side_correct,
-                g.swerve_gain
-            );
-            write_bins(&run.out_dir.join("validation_bins.csv"), done, &v.bins)?;
-            crate::charts::save(
-                &crate::charts::bearing_scatter(&v.bearings, done)?,
-                &run.out_dir.join("bearing.png"),
-            )?;
-            save_now = true;
-            let rate = (done - first) as f64 / start.elapsed().as_secs_f64();
-            let eta = (trainer.config.total_steps - done) as f64 / rate.max(1e-9);
-            println!(
-                "step {done}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m){} | {rate:.2} steps/s, ETA {:.0} s",
-                trainer.config.total_steps,
-                s.learning_rate,
-                s.pose,
-                s.smooth,
-                s.collision,
-                v.pose,
-                v.collision,
-                v.final_error_m,
-                v.straight_final_error_m,
-                grounding.map_or(String::new(), |g| format!(
-                    ", prompts followed {:.2} of {} (prompt-blind at most {:.2})",
-                    g.rate(),
-                    g.prompts,
-                    g.chance()
-                )),
-                eta
-            );
-            let chart = crate::charts::loss_curves(&curve, &val_curve)?;
-            crate::charts::save(&chart, &run.out_dir.join("loss.png"))?;
-        } else {
-            row += ",,,,,,,,,,,,";
-        }
-        writeln!(csv, "{row}")?;
-        if save_now {
-            // The metrics row first: a run killed after the checkpoint has every row before
-            // it, and a resumed run drops the rows after it (`open_metrics`).
-            csv.flush()?;
-            trainer.save(&checkpoint)?;
-            // The policy alone, as `Policy::load` and `lelan act` / `eval` / `demo` read it
-            // (with its text tower; frozen-CLIP runs load with `--clip`).
-            let bundle = run.out_dir.join("policy.safetensors");
-            match &trainer.model.text {
-                Some(text) => lelan_model::weights::save_native_bundle(
-                    &trainer.model.policy,
-                    &trainer.policy_config,
-                    text,
-                    &trainer.text_config,
-                    &bundle,
-                )?,
-                None => lelan_model::weights::save_native(
-                    &trainer.model.policy,
-                    &trainer.policy_config,
-                    &bundle,
-                )?,
-            }
-        }
-    }
+    lelan_train::session::train(&mut trainer, &run, &train, &val, |r| {
+        report(r, &run.out_dir).map_err(|e| format!("{e:#}"))
+    })?;
     println!(
         "done: {} steps; checkpoint.safetensors, policy.safetensors, metrics.csv and loss.png in {}",
         trainer.step,
@@ -513,6 +312,40 @@ fn multi_device(
         &bundle,
     )?;
     println!("done: {}", bundle.display());
+    Ok(())
+}
+
+/// Prints a validation step and draws `bearing.png` and `loss.png`.
+fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()> {
+    let (s, v) = (r.stats, r.validation);
+    crate::charts::save(
+        &crate::charts::bearing_scatter(&v.bearings, r.step)?,
+        &out_dir.join("bearing.png"),
+    )?;
+    let eta = (r.total_steps - r.step) as f64 / r.steps_per_s.max(1e-9);
+    println!(
+        "step {}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m){} | {:.2} steps/s, ETA {:.0} s",
+        r.step,
+        r.total_steps,
+        s.learning_rate,
+        s.pose,
+        s.smooth,
+        s.collision,
+        v.pose,
+        v.collision,
+        v.final_error_m,
+        v.straight_final_error_m,
+        r.grounding.map_or(String::new(), |g| format!(
+            ", prompts followed {:.2} of {} (prompt-blind at most {:.2})",
+            g.rate(),
+            g.prompts,
+            g.chance()
+        )),
+        r.steps_per_s,
+        eta
+    );
+    let chart = crate::charts::loss_curves(&r.log.train_curve, &r.log.val_curve)?;
+    crate::charts::save(&chart, &out_dir.join("loss.png"))?;
     Ok(())
 }
 

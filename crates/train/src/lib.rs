@@ -12,6 +12,7 @@ mod grounding;
 mod multi_device;
 pub mod run_file;
 mod schedule;
+pub mod session;
 mod trainer;
 
 pub use adamw::FusedAdamW;
@@ -22,6 +23,7 @@ pub use grounding::{
 pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device};
 pub use run_file::{DatasetEntry, RunFile, RunFileError, SplitFrames};
 pub use schedule::learning_rate;
+pub use session::{MetricsLog, SessionError, Validation, write_bins};
 pub use trainer::{
     StepStats, TrainModel, Trainer, TrainerConfig, ValidationStats, gradients_params,
 };
