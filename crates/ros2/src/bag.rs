@@ -83,10 +83,32 @@ impl Bag {
     }
 
     fn count_readable(&self) -> usize {
-        match mcap::MessageStream::new_with_options(&self.bytes, Options::IgnoreEndMagic.into()) {
-            Ok(stream) => stream.take_while(|m| m.is_ok()).count(),
-            Err(_) => 0,
-        }
+        let count = || {
+            Ok(
+                match mcap::MessageStream::new_with_options(
+                    &self.bytes,
+                    Options::IgnoreEndMagic.into(),
+                ) {
+                    Ok(stream) => stream.take_while(|m| m.is_ok()).count(),
+                    Err(_) => 0,
+                },
+            )
+        };
+        self.guarded(count).unwrap_or(0)
+    }
+
+    /// Runs the `mcap` reader, turning a panic inside it into an error: on malformed chunk
+    /// lengths it subtracts past zero, which panics where overflow checks are on (debug
+    /// builds; found by the `mcap_bag` fuzz target).
+    fn guarded<T>(&self, read: impl FnOnce() -> Result<T, Ros2Error>) -> Result<T, Ros2Error> {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(read)).unwrap_or_else(|panic| {
+            let why = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            Err(self.error(format!("malformed MCAP: the reader failed ({why})")))
+        })
     }
 
     fn stream(&self) -> Result<mcap::MessageStream<'_>, Ros2Error> {
@@ -95,6 +117,10 @@ impl Bag {
 
     /// The topics with their schemas and message counts, by name.
     pub fn topics(&self) -> Result<Vec<BagTopic>, Ros2Error> {
+        self.guarded(|| self.read_topics())
+    }
+
+    fn read_topics(&self) -> Result<Vec<BagTopic>, Ros2Error> {
         let mut topics: BTreeMap<String, BagTopic> = BTreeMap::new();
         for (n, m) in self.stream()?.enumerate() {
             let m = m.map_err(|e| self.error(format!("message {n} of the file: {e}")))?;
@@ -124,43 +150,8 @@ impl Bag {
         topic: &str,
         mut each: impl FnMut(usize, &str, &[u8]) -> Result<(), Ros2Error>,
     ) -> Result<usize, Ros2Error> {
-        let mut index = 0;
-        let mut seen_topic = false;
-        for (n, m) in self.stream()?.enumerate() {
-            let m = m.map_err(|e| {
-                self.error(format!(
-                    "message {n} of the file ({index} messages of {topic} read): {e}"
-                ))
-            })?;
-            if m.channel.topic != topic {
-                continue;
-            }
-            seen_topic = true;
-            let at = |reason: String| {
-                self.error(format!(
-                    "topic {topic}, message {index} (log time {} ns): {reason}",
-                    m.log_time
-                ))
-            };
-            if m.channel.message_encoding != "cdr" {
-                return Err(at(format!(
-                    "message encoding `{}` is not read (cdr only)",
-                    m.channel.message_encoding
-                )));
-            }
-            let schema = m
-                .channel
-                .schema
-                .as_ref()
-                .map(|s| s.name.as_str())
-                .unwrap_or("");
-            each(index, schema, &m.data).map_err(|e| match e {
-                Ros2Error::Bag { .. } => e,
-                other => at(other.to_string()),
-            })?;
-            index += 1;
-        }
-        if !seen_topic {
+        let messages = self.guarded(|| self.messages_on(topic))?;
+        if messages.is_empty() {
             let names: Vec<String> = self
                 .topics()?
                 .into_iter()
@@ -175,7 +166,53 @@ impl Bag {
                 }
             )));
         }
-        Ok(index)
+        for (index, m) in messages.iter().enumerate() {
+            let at = |reason: String| {
+                self.error(format!(
+                    "topic {topic}, message {index} (log time {} ns): {reason}",
+                    m.log_time_ns
+                ))
+            };
+            if m.encoding != "cdr" {
+                return Err(at(format!(
+                    "message encoding `{}` is not read (cdr only)",
+                    m.encoding
+                )));
+            }
+            each(index, &m.schema, &m.data).map_err(|e| match e {
+                Ros2Error::Bag { .. } => e,
+                other => at(other.to_string()),
+            })?;
+        }
+        Ok(messages.len())
+    }
+
+    /// The messages on `topic`, in file order.
+    fn messages_on(&self, topic: &str) -> Result<Vec<RawMessage>, Ros2Error> {
+        let mut out = Vec::new();
+        for (n, m) in self.stream()?.enumerate() {
+            let m = m.map_err(|e| {
+                self.error(format!(
+                    "message {n} of the file ({} messages of {topic} read): {e}",
+                    out.len()
+                ))
+            })?;
+            if m.channel.topic != topic {
+                continue;
+            }
+            out.push(RawMessage {
+                log_time_ns: m.log_time,
+                encoding: m.channel.message_encoding.clone(),
+                schema: m
+                    .channel
+                    .schema
+                    .as_ref()
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
+                data: m.data.into_owned(),
+            });
+        }
+        Ok(out)
     }
 
     /// Calls `each` with every frame of `topic` (`sensor_msgs/Image` or
@@ -231,6 +268,14 @@ impl Bag {
             })
         })
     }
+}
+
+/// A message as the bag holds it.
+struct RawMessage {
+    log_time_ns: u64,
+    encoding: String,
+    schema: String,
+    data: Vec<u8>,
 }
 
 /// One depth image of a bag.
@@ -440,5 +485,26 @@ mod depth_tests {
         })
         .expect_err("rgb8");
         assert!(e.to_string().contains("rgb8"), "{e}");
+    }
+}
+
+#[cfg(test)]
+mod malformed_tests {
+    use super::*;
+
+    #[test]
+    fn a_chunk_whose_records_overrun_it_is_an_error_naming_the_file() {
+        // Found by the mcap_bag fuzz target: the mcap reader subtracts past zero on it (a
+        // panic where overflow checks are on).
+        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../fuzz/regressions/mcap_bag/chunk_length_underflow.mcap");
+        let bytes = std::fs::read(&path).expect("regression input");
+        let bag = Bag::from_bytes(Path::new("bad.mcap"), bytes).expect("both magics are there");
+        let read = bag.topics().and_then(|ts| {
+            ts.iter()
+                .try_for_each(|t| bag.for_each_frame(&t.name, |_| Ok(())).map(|_| ()))
+        });
+        let e = read.expect_err("refused");
+        assert!(e.to_string().starts_with("bad.mcap: "), "{e}");
     }
 }
