@@ -63,6 +63,57 @@ fn expected(policy: &Policy, image: &RgbImage, prompt: &str) -> Twist {
     Twist::planar(c.v_mps, c.w_radps)
 }
 
+/// Calls `/lelan/set_parameters` (rcl_interfaces/SetParameters) with `prompt`, waiting at
+/// most 20 s for the answer.
+fn set_prompt_parameter(peer: &mut Ros2, prompt: &str) {
+    use ros2_client::rcl_interfaces::{SetParametersRequest, SetParametersResponse};
+    use ros2_client::{Name, Parameter, ParameterValue, ServiceMapping, ServiceTypeName};
+    let qos = ros2_client::QosProfile::publisher_default()
+        .history(ros2_client::qos::History::KeepLast { depth: 1 });
+    let client = peer
+        .node_mut()
+        .create_client::<SetParametersRequest, SetParametersResponse>(
+            ServiceMapping::Enhanced,
+            &Name::new("/lelan", "set_parameters").expect("name"),
+            &ServiceTypeName::new("rcl_interfaces", "SetParameters"),
+            qos.clone(),
+            qos,
+        )
+        .expect("parameter client");
+    let request = SetParametersRequest {
+        parameter: vec![
+            Parameter {
+                name: "prompt".into(),
+                value: ParameterValue::String(prompt.into()),
+            }
+            .into(),
+        ],
+    };
+    let (done, answer) = std::sync::mpsc::channel();
+    std::thread::scope(|scope| {
+        let node = peer.node();
+        let client = &client;
+        scope.spawn(move || {
+            let response = futures::executor::block_on(async {
+                client.wait_for_service(node).await;
+                let id = client
+                    .async_send_request(request)
+                    .await
+                    .expect("request sent");
+                client.async_receive_response(id).await.expect("response")
+            });
+            let _ = done.send(response);
+        });
+        let response = answer
+            .recv_timeout(Duration::from_secs(20))
+            .expect("the node answers set_parameters within 20 s");
+        assert!(
+            response.results.iter().all(|r| r.successful),
+            "the prompt parameter was refused"
+        );
+    });
+}
+
 #[test]
 fn the_node_over_dds_sends_the_policy_command_switches_prompts_and_stops() {
     let domain = 71;
@@ -74,6 +125,8 @@ fn the_node_over_dds_sends_the_policy_command_switches_prompts_and_stops() {
     assert_ne!(want_red, want_blue, "the two prompts give two commands");
 
     let mut peer = Ros2::new(domain, "lelan_test_peer", None).expect("peer node");
+    // Graph discovery for the parameter service client.
+    peer.spin_in_background().expect("peer spinner");
     let images = peer
         .publisher::<Image>("/camera/image_raw", SENSOR_QOS)
         .expect("image publisher");
@@ -151,6 +204,16 @@ fn the_node_over_dds_sends_the_policy_command_switches_prompts_and_stops() {
     let switched = stream(&|t, s| s == "moving" && *t == want_blue, "the blue command");
     assert!(switched.iter().all(|t| *t == want_blue));
 
+    // 2b. The `prompt` parameter, set through the node's parameter service as
+    // `ros2 param set /lelan prompt "…"` does.
+    // (A value other than the parameter's: the node follows the parameter's changes.)
+    let green = "go to the green sofa";
+    let want_green = expected(&policy, &img, green);
+    assert_ne!(want_green, want_blue, "the parameter's prompt gives another command");
+    set_prompt_parameter(&mut peer, green);
+    let by_parameter = stream(&|t, s| s == "moving" && *t == want_green, "the green command");
+    assert!(by_parameter.iter().all(|t| *t == want_green));
+
     // 3. An empty prompt stops it.
     publish(
         &prompts,
@@ -171,35 +234,43 @@ fn the_node_over_dds_sends_the_policy_command_switches_prompts_and_stops() {
     let last_image_s = wall_time_s();
     send_image(last_image_s);
     let start = Instant::now();
-    let mut last_moving_s = last_image_s;
-    let mut stale_at = None;
-    let mut status = String::new();
-    while start.elapsed() < Duration::from_secs(5) && stale_at.is_none() {
+    let (mut first_zero_s, mut stale_age_s, mut last_moving_s) = (None, None, last_image_s);
+    while start.elapsed() < Duration::from_secs(5)
+        && (first_zero_s.is_none() || stale_age_s.is_none())
+    {
         for s in take_all(&statuses).expect("status") {
-            status = s.data;
+            // The node's own measure: the image's age on the tick that stopped.
+            if let Some(age) = s
+                .data
+                .strip_prefix("stopped: stale image (")
+                .and_then(|r| r.strip_suffix(" s old)"))
+            {
+                stale_age_s.get_or_insert(age.parse::<f64>().expect("an age"));
+            }
         }
         for t in take_all(&twists).expect("twist") {
-            let now = wall_time_s();
-            if t == Twist::default() && status.starts_with("stopped: stale image") {
-                stale_at.get_or_insert(now);
-            } else if t != Twist::default() {
-                last_moving_s = now;
+            if t == Twist::default() {
+                first_zero_s.get_or_insert(wall_time_s());
+            } else if first_zero_s.is_none() {
+                last_moving_s = wall_time_s();
             }
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    let stale_at = stale_at.expect("a stale-image stop");
     let period = 0.1;
+    let age = stale_age_s.expect("a stale-image stop");
     assert!(
-        stale_at - last_image_s <= 0.5 + period + 0.05,
-        "stopped {:.3} s after the last image (watchdog 0.5 s, one tick 0.1 s)",
-        stale_at - last_image_s
+        age > 0.5 && age <= 0.5 + period + 0.03,
+        "the node stopped on an image {age:.3} s old (watchdog 0.5 s, ticks 0.1 s apart)"
     );
+    // Seen from here, transport and a loaded machine included.
+    let first_zero_s = first_zero_s.expect("a zero command");
     assert!(
-        last_moving_s - last_image_s <= 0.5 + 0.05,
-        "moved {:.3} s after the last image",
-        last_moving_s - last_image_s
+        first_zero_s - last_image_s <= 0.5 + period + 0.25,
+        "the first zero command came {:.3} s after the last image",
+        first_zero_s - last_image_s
     );
+    assert!(last_moving_s <= first_zero_s);
 
     // 5. SIGINT: a zero Twist and a clean exit.
     let pid = node.0.id().to_string();
@@ -208,21 +279,22 @@ fn the_node_over_dds_sends_the_policy_command_switches_prompts_and_stops() {
         .status()
         .expect("kill");
     assert!(killed.success());
-    let exit = node.0.wait().expect("exits");
-    assert!(exit.success(), "SIGINT ends the node cleanly: {exit:?}");
+    // Read while the node is still there (it lingers 0.2 s after its last samples): once its
+    // participant is gone, samples not yet taken may go with it.
     let start = Instant::now();
     let mut last = None;
     let mut saw_shutdown = false;
-    while start.elapsed() < Duration::from_secs(2) && !saw_shutdown {
+    while start.elapsed() < Duration::from_secs(5) && !saw_shutdown {
         if let Some(t) = take_all(&twists).expect("twist").pop() {
             last = Some(t);
         }
         for s in take_all(&statuses).expect("status") {
-            eprintln!("after SIGINT: {}", s.data);
             saw_shutdown |= s.data == "stopped: shut down";
         }
-        std::thread::sleep(Duration::from_millis(5));
+        std::thread::sleep(Duration::from_millis(2));
     }
+    let exit = node.0.wait().expect("exits");
+    assert!(exit.success(), "SIGINT ends the node cleanly: {exit:?}");
     assert!(saw_shutdown, "the node said it shut down");
     assert_eq!(last, Some(Twist::default()), "its last command is zero");
 }

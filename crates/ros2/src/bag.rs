@@ -493,18 +493,27 @@ mod malformed_tests {
     use super::*;
 
     #[test]
-    fn a_chunk_whose_records_overrun_it_is_an_error_naming_the_file() {
-        // Found by the mcap_bag fuzz target: the mcap reader subtracts past zero on it (a
-        // panic where overflow checks are on).
-        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("../../fuzz/regressions/mcap_bag/chunk_length_underflow.mcap");
-        let bytes = std::fs::read(&path).expect("regression input");
-        let bag = Bag::from_bytes(Path::new("bad.mcap"), bytes).expect("both magics are there");
-        let read = bag.topics().and_then(|ts| {
-            ts.iter()
-                .try_for_each(|t| bag.for_each_frame(&t.name, |_| Ok(())).map(|_| ()))
-        });
-        let e = read.expect_err("refused");
-        assert!(e.to_string().starts_with("bad.mcap: "), "{e}");
+    fn malformed_bags_the_fuzzer_found_are_errors_naming_the_file() {
+        // Found by the mcap_bag fuzz target: records and chunks whose lengths overrun them,
+        // on which the mcap reader adds or subtracts past the integer range (a panic where
+        // overflow checks are on) or slices out of bounds (a panic in every build).
+        let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../fuzz/regressions/mcap_bag");
+        let mut inputs: Vec<_> = std::fs::read_dir(&dir)
+            .expect("regressions")
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .collect();
+        inputs.sort();
+        assert!(inputs.len() >= 4, "{inputs:?}");
+        for path in inputs {
+            let bytes = std::fs::read(&path).expect("regression input");
+            let read = Bag::from_bytes(Path::new("bad.mcap"), bytes).and_then(|bag| {
+                bag.topics()?
+                    .iter()
+                    .try_for_each(|t| bag.for_each_frame(&t.name, |_| Ok(())).map(|_| ()))
+            });
+            let e = read.expect_err(&format!("{} is refused", path.display()));
+            assert!(e.to_string().starts_with("bad.mcap: "), "{e}");
+        }
     }
 }

@@ -150,6 +150,11 @@ impl Ros2 {
         &self.node
     }
 
+    /// The node, to create other endpoints (service clients) on it.
+    pub fn node_mut(&mut self) -> &mut Node {
+        &mut self.node
+    }
+
     /// The DDS topic of `M` on `topic`.
     fn topic<M: RosMessage>(
         &self,
