@@ -21,6 +21,14 @@ pub struct TeacherConfig {
     pub step_lengths_m: Vec<f64>,
     /// Heading changes per step tried, radians.
     pub turns_rad: Vec<f64>,
+    /// Pass what stands in the way on the side the image shows free: away from the obstacle
+    /// points' mean offset from the line to the goal, and to the left when they sit within
+    /// `side_dead_zone_m` of it (a fixed convention), so that the teacher's side does not
+    /// flip between frames of the same approach. Off by default (the planner then takes the
+    /// nearer-reaching side, whichever it is).
+    pub side_rule: bool,
+    /// See `side_rule`, metres.
+    pub side_dead_zone_m: f64,
 }
 
 impl Default for TeacherConfig {
@@ -30,6 +38,8 @@ impl Default for TeacherConfig {
             clearance_m: 0.25,
             step_lengths_m: vec![0.06, 0.09, 0.12, 0.15],
             turns_rad: (-4..=4).map(|k| k as f64 * 0.1).collect(),
+            side_rule: false,
+            side_dead_zone_m: 0.05,
         }
     }
 }
@@ -56,6 +66,10 @@ pub fn plan(
     config: &TeacherConfig,
 ) -> Option<Vec<[f64; 2]>> {
     let clear = config.clearance_m * config.clearance_m;
+    let side = config
+        .side_rule
+        .then(|| free_side(goal_m, obstacles_m, config))
+        .flatten();
     let mut best: Option<(f64, Vec<[f64; 2]>)> = None;
     for &step in &config.step_lengths_m {
         for &a in &config.turns_rad {
@@ -91,7 +105,14 @@ pub fn plan(
                     .iter()
                     .map(|p| ((p[0] - goal_m[0]).powi(2) + (p[1] - goal_m[1]).powi(2)).sqrt())
                     .fold(f64::INFINITY, f64::min);
-                let cost = reach + 0.01 * (a.abs() + b.abs());
+                let mut cost = reach + 0.01 * (a.abs() + b.abs());
+                // The side rule: a path that swerves to the other side costs as if it ended
+                // a metre further off.
+                if let Some(side) = side
+                    && swerve_side(goal_m, &path).is_some_and(|s| s != side)
+                {
+                    cost += 1.0;
+                }
                 if best.as_ref().is_none_or(|(c, _)| cost < *c) {
                     best = Some((cost, path));
                 }
@@ -102,6 +123,47 @@ pub fn plan(
         let s = TEACHER_WAYPOINT_SPACING_M;
         path.into_iter().map(|[x, y]| [x / s, y / s]).collect()
     })
+}
+
+/// Signed offset of `p` from the line from the origin to `goal` (positive: left of it).
+fn left_of_line(goal: [f64; 2], p: [f64; 2]) -> f64 {
+    let n = goal[0].hypot(goal[1]).max(1e-9);
+    (goal[0] * p[1] - goal[1] * p[0]) / n
+}
+
+/// The side the side rule passes on (+1 left, −1 right): away from the mean offset of the
+/// obstacle points in the corridor to the goal (ahead of the robot, short of the goal, within
+/// twice the clearance of the line), left within the dead zone; `None` with nothing in the
+/// corridor.
+fn free_side(goal: [f64; 2], obstacles: &[[f64; 2]], config: &TeacherConfig) -> Option<i8> {
+    let n = goal[0].hypot(goal[1]).max(1e-9);
+    let (sum, count) = obstacles
+        .iter()
+        .filter(|o| {
+            let along = (goal[0] * o[0] + goal[1] * o[1]) / n;
+            along > 0.0 && along < n && left_of_line(goal, **o).abs() < 2.0 * config.clearance_m
+        })
+        .fold((0.0, 0usize), |(s, c), o| {
+            (s + left_of_line(goal, *o), c + 1)
+        });
+    (count > 0).then(|| {
+        let mean = sum / count as f64;
+        if mean.abs() < config.side_dead_zone_m || mean < 0.0 {
+            1
+        } else {
+            -1
+        }
+    })
+}
+
+/// The side a path swerves to (+1 left, −1 right): that of its waypoint farthest from the
+/// line to the goal, `None` for a path within 1 cm of it.
+fn swerve_side(goal: [f64; 2], path: &[[f64; 2]]) -> Option<i8> {
+    let far = path
+        .iter()
+        .map(|p| left_of_line(goal, *p))
+        .max_by(|a, b| a.abs().total_cmp(&b.abs()))?;
+    (far.abs() >= 0.01).then_some(if far > 0.0 { 1 } else { -1 })
 }
 
 /// A teacher trajectory another planner wrote for one object: `<stem>.json` holds a list of
@@ -175,6 +237,46 @@ mod tests {
             "{:?}",
             t[7]
         );
+    }
+
+    #[test]
+    fn the_side_rule_passes_away_from_the_obstacle_and_left_when_it_is_centred() {
+        // A box 0.3 m wide 0.8 m ahead, its centre `offset` left of the line.
+        let block = |offset: f64| -> Vec<[f64; 2]> {
+            (0..7)
+                .flat_map(|i| {
+                    (0..4).map(move |j| [0.7 + j as f64 * 0.05, offset - 0.15 + i as f64 * 0.05])
+                })
+                .collect()
+        };
+        let ruled = TeacherConfig {
+            side_rule: true,
+            ..TeacherConfig::default()
+        };
+        let side = |t: &[[f64; 2]]| {
+            swerve_side(
+                [3.0, 0.0],
+                &t.iter()
+                    .map(|p| [p[0] * 0.12, p[1] * 0.12])
+                    .collect::<Vec<_>>(),
+            )
+        };
+        for (offset, want) in [(-0.1, 1), (0.1, -1), (0.02, 1), (-0.02, 1)] {
+            let t = plan([3.0, 0.0], &block(offset), &ruled).expect("a path");
+            assert_eq!(
+                side(&t),
+                Some(want),
+                "box centred {offset} m left of the line"
+            );
+        }
+        assert_eq!(free_side([3.0, 0.0], &block(0.1), &ruled), Some(-1));
+        assert_eq!(
+            free_side([3.0, 0.0], &[[4.0, 0.0]], &ruled),
+            None,
+            "beyond the goal"
+        );
+        // Off by default: the planner's own choice, whichever side reaches nearer.
+        assert!(!TeacherConfig::default().side_rule);
     }
 
     #[test]
