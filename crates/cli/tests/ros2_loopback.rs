@@ -209,9 +209,15 @@ fn the_node_over_dds_sends_the_policy_command_switches_prompts_and_stops() {
     // (A value other than the parameter's: the node follows the parameter's changes.)
     let green = "go to the green sofa";
     let want_green = expected(&policy, &img, green);
-    assert_ne!(want_green, want_blue, "the parameter's prompt gives another command");
+    assert_ne!(
+        want_green, want_blue,
+        "the parameter's prompt gives another command"
+    );
     set_prompt_parameter(&mut peer, green);
-    let by_parameter = stream(&|t, s| s == "moving" && *t == want_green, "the green command");
+    let by_parameter = stream(
+        &|t, s| s == "moving" && *t == want_green,
+        "the green command",
+    );
     assert!(by_parameter.iter().all(|t| *t == want_green));
 
     // 3. An empty prompt stops it.
