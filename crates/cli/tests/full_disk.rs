@@ -29,21 +29,29 @@ shift 3
 "$LELAN" "$@"; status=$?
 cp -a "$MNT/." "$COPY" || exit 92
 exit $status"#;
-    let out = Command::new("unshare")
-        .args(["-rm", "sh", "-c", script, "sh"])
-        .arg(mount)
-        .arg(size)
-        .arg("--")
-        .args(args)
-        .env("LELAN", env!("CARGO_BIN_EXE_lelan"))
-        .env("MNT", mount)
-        .env("COPY", copy)
-        .output()
-        .expect("unshare runs");
+    // A user namespace maps us to root for the mount; where those are off, root can still
+    // make a private mount namespace.
+    let run = |flags: &str| {
+        Command::new("unshare")
+            .args([flags, "sh", "-c", script, "sh"])
+            .arg(mount)
+            .arg(size)
+            .arg("--")
+            .args(args)
+            .env("LELAN", env!("CARGO_BIN_EXE_lelan"))
+            .env("MNT", mount)
+            .env("COPY", copy)
+            .output()
+            .expect("unshare runs")
+    };
+    let mut out = run("-rm");
+    if String::from_utf8_lossy(&out.stderr).starts_with("unshare:") {
+        out = run("-m");
+    }
     let code = out.status.code();
     assert!(
         !matches!(code, Some(90..=92)),
-        "the tmpfs could not be set up ({code:?}): {}",
+        "the tmpfs could not be set up ({code:?}; `unshare -rm` or, as root, `unshare -m`): {}",
         String::from_utf8_lossy(&out.stderr)
     );
     out
