@@ -125,25 +125,31 @@ struct Machine<'a> {
     op_start: usize,
     stack: Vec<Item>,
     memo: std::collections::HashMap<u64, Value>,
-    /// Values and bytes copied so far by DUP, memo PUT and GET ([`MAX_COPIED`]).
-    copied: usize,
+    /// Values and bytes copied so far by DUP, memo PUT and GET ([`MAX_COPIED_VALUES`],
+    /// [`MAX_COPIED_BYTES`]).
+    copied: (usize, usize),
 }
 
-/// The most a pickle may copy through DUP and the memo, in values plus bytes of text: Python
-/// shares those objects, this reader copies them, so a few hundred DUPs of a growing list
-/// would otherwise take exponential time and memory. A state dict copies a few per tensor.
-const MAX_COPIED: usize = 1 << 22;
+/// The most values a pickle may copy through DUP and the memo: Python shares those objects,
+/// this reader copies them, so a few hundred DUPs of a growing list would otherwise take
+/// exponential time and memory. A state dict copies a few per tensor. Each value is an
+/// allocation: 2²⁰ of them take about 0.2 s (2²² took 0.7 s on an input the fuzzer found,
+/// `fuzz/regressions/pickle/dup_build_slow.pkl`).
+const MAX_COPIED_VALUES: usize = 1 << 20;
 
-/// Values and text bytes in `v` (iteratively: no recursion on deep values).
-fn weight(v: &Value) -> usize {
-    let mut total = 0;
+/// The most bytes (of text, byte strings, big integers) a pickle may copy the same way.
+const MAX_COPIED_BYTES: usize = 1 << 26;
+
+/// Values and bytes in `v` (iteratively: no recursion on deep values).
+fn weight(v: &Value) -> (usize, usize) {
+    let (mut values, mut bytes) = (0, 0);
     let mut todo = vec![v];
     while let Some(v) = todo.pop() {
-        total += 1;
+        values += 1;
         match v {
-            Value::BigInt(b) | Value::Bytes(b) => total += b.len(),
-            Value::Str(t) => total += t.len(),
-            Value::Global { module, name } => total += module.len() + name.len(),
+            Value::BigInt(b) | Value::Bytes(b) => bytes += b.len(),
+            Value::Str(t) => bytes += t.len(),
+            Value::Global { module, name } => bytes += module.len() + name.len(),
             Value::List(items) | Value::Tuple(items) | Value::Set(items) => todo.extend(items),
             Value::Dict(pairs) => todo.extend(pairs.iter().flat_map(|(k, v)| [k, v])),
             Value::Call { callable, args } => todo.extend([&**callable, &**args]),
@@ -152,7 +158,7 @@ fn weight(v: &Value) -> usize {
             Value::None | Value::Bool(_) | Value::Int(_) | Value::Float(_) => {}
         }
     }
-    total
+    (values, bytes)
 }
 
 /// Decodes one pickle from `data` (trailing bytes after STOP are ignored).
@@ -163,7 +169,7 @@ pub fn parse(data: &[u8]) -> Result<Value, PickleError> {
         op_start: 0,
         stack: Vec::new(),
         memo: Default::default(),
-        copied: 0,
+        copied: (0, 0),
     };
     m.run()
 }
@@ -265,12 +271,16 @@ impl<'a> Machine<'a> {
         Ok(items)
     }
 
-    /// Counts a copy of `v` against [`MAX_COPIED`].
+    /// Counts a copy of `v` against [`MAX_COPIED_VALUES`] and [`MAX_COPIED_BYTES`].
     fn charge(&mut self, v: &Value) -> Result<(), PickleError> {
-        self.copied = self.copied.saturating_add(weight(v));
-        if self.copied > MAX_COPIED {
+        let (values, bytes) = weight(v);
+        self.copied = (
+            self.copied.0.saturating_add(values),
+            self.copied.1.saturating_add(bytes),
+        );
+        if self.copied.0 > MAX_COPIED_VALUES || self.copied.1 > MAX_COPIED_BYTES {
             return self.err(format!(
-                "the pickle copies more than {MAX_COPIED} values through DUP and the memo"
+                "the pickle copies more than {MAX_COPIED_VALUES} values or {MAX_COPIED_BYTES} bytes through DUP and the memo"
             ));
         }
         Ok(())
