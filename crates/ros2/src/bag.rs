@@ -128,12 +128,7 @@ impl Bag {
                 .entry(m.channel.topic.clone())
                 .or_insert_with(|| BagTopic {
                     name: m.channel.topic.clone(),
-                    schema: m
-                        .channel
-                        .schema
-                        .as_ref()
-                        .map(|s| s.name.clone())
-                        .unwrap_or_default(),
+                    schema: schema_name(&m.channel),
                     encoding: m.channel.message_encoding.clone(),
                     messages: 0,
                 })
@@ -203,12 +198,7 @@ impl Bag {
             out.push(RawMessage {
                 log_time_ns: m.log_time,
                 encoding: m.channel.message_encoding.clone(),
-                schema: m
-                    .channel
-                    .schema
-                    .as_ref()
-                    .map(|s| s.name.clone())
-                    .unwrap_or_default(),
+                schema: schema_name(&m.channel),
                 data: m.data.into_owned(),
             });
         }
@@ -268,6 +258,15 @@ impl Bag {
             })
         })
     }
+}
+
+/// The schema name of a channel (`sensor_msgs/msg/Image`), empty without one.
+fn schema_name(channel: &mcap::Channel<'_>) -> String {
+    channel
+        .schema
+        .as_ref()
+        .map(|s| s.name.clone())
+        .unwrap_or_default()
 }
 
 /// A message as the bag holds it.
