@@ -44,11 +44,6 @@ pub struct Ros2RobotArgs {
     pub out: Option<PathBuf>,
 }
 
-/// The topics the simulated robot uses (the node's defaults).
-fn topics() -> Topics {
-    Topics::default()
-}
-
 /// Topic the robot publishes each episode's ending on.
 pub const EPISODE_TOPIC: &str = "/lelan/episode";
 
@@ -162,7 +157,8 @@ impl Remote<'_> {
 
 impl Link {
     fn new(domain: u16) -> anyhow::Result<Self> {
-        let topics = topics();
+        // The node's default topics.
+        let topics = Topics::default();
         let mut ros = Ros2::new(domain, "lelan_sim_robot", None)?;
         Ok(Self {
             images: ros.publisher(&topics.image, RELIABLE_QOS)?,
