@@ -195,6 +195,11 @@ fn a_full_disk_stops_labeling_and_training_with_the_file_named_and_nothing_lost(
         .status()
         .expect("lelan train");
     assert!(status.success());
+    // Every row of the log, with or without validation, has the header's columns.
+    let metrics = std::fs::read_to_string(dir.join("train_straight/metrics.csv")).expect("log");
+    let columns: Vec<usize> = metrics.lines().map(|l| l.split(',').count()).collect();
+    assert_eq!(columns.len(), 9, "header and 8 steps");
+    assert!(columns.iter().all(|c| *c == columns[0]), "{columns:?}");
     let (mount, copy) = (dir.join("mnt_train"), dir.join("train_copy"));
     std::fs::create_dir_all(&copy).expect("copy dir");
     std::fs::write(

@@ -307,23 +307,6 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_metrics_row_has_the_header_s_columns() {
-        // A step without validation: 5 values then one empty field per held-out column.
-        let columns = METRICS_HEADER.split(',').count();
-        let row = format!(
-            "{},{:e},{},{},{}{}",
-            3,
-            1e-4,
-            0.5,
-            0.1,
-            0.2,
-            ",".repeat(columns - 5)
-        );
-        assert_eq!(row.split(',').count(), columns);
-        assert_eq!(",".repeat(columns - 5), ",,,,,,,,,,,,,,");
-    }
-
-    #[test]
     fn a_resumed_log_keeps_the_rows_before_its_step_only() {
         let dir = std::env::temp_dir().join(format!("lelan_metrics_{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("dir");
