@@ -387,13 +387,6 @@ pub fn run_node(
             };
             publish(&status, StringMsg { data: event }, &topics.status)?;
         }
-        let p = ros.prompt_parameter();
-        if p != parameter {
-            if let Some(p) = &p {
-                core.set_prompt(p);
-            }
-            parameter = p;
-        }
         let mut frames: Vec<(f64, Result<image::RgbImage, Ros2Error>, &str)> = take_all(&images)?
             .iter()
             .map(|m| {
@@ -499,6 +492,14 @@ pub fn run_node(
             std::thread::sleep(Duration::from_micros(500));
             continue;
         };
+        // The parameter once a tick, not every pass of the input loop (a lock and a copy).
+        let p = ros.prompt_parameter();
+        if p != parameter {
+            if let Some(p) = &p {
+                core.set_prompt(p);
+            }
+            parameter = p;
+        }
         let out = core.tick(now_s);
         publish(&cmd_vel, out.twist, &topics.cmd_vel)?;
         if let Some(path) = out.path {
