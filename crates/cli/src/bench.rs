@@ -60,7 +60,6 @@ impl BenchArgs {
 }
 
 fn train(args: &BenchArgs) -> anyhow::Result<()> {
-    use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
     use lelan_model::{pose_objective, smooth_objective};
     for backend in &args.backend {
         let device = crate::backend::device(backend)?.autodiff();
@@ -69,13 +68,9 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                 .ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
             for &batch in &args.batch {
                 let mut policy = config.init(&device);
-                let mut optims = [
-                    AdamWConfig::new()
-                        .with_epsilon(1e-8)
-                        .with_weight_decay(0.01)
-                        .init(),
-                    ModuleOptimizer::from(lelan_train::FusedAdamW::new(1e-8, 0.01)),
-                ];
+                // Each path with the optimiser `lelan train` gives it: burn's AdamW with the
+                // modules, the fused host AdamW with the host FiLM path.
+                let mut optims = [false, true].map(|host| lelan_train::path_optimizer(host, 0.01));
                 let x = input(&config, batch, &device);
                 let target = Tensor::<2>::random(
                     [batch, 2],
@@ -110,24 +105,22 @@ fn train(args: &BenchArgs) -> anyhow::Result<()> {
                     }
                     for (path, times) in times.iter_mut().enumerate() {
                         let t0 = Instant::now();
-                        let (grads, t1) = if path == 0 {
-                            let out = policy.forward(x.clone());
-                            let loss = loss(&out);
-                            let _ = loss.clone().into_scalar::<f32>();
-                            let t1 = Instant::now();
-                            (GradientsParams::from_grads(loss.backward(), &policy), t1)
-                        } else {
-                            let taped = policy.forward_taped(x.clone(), &rows)?;
-                            let loss = loss(&taped.output);
-                            let _ = loss.clone().into_scalar::<f32>();
-                            let t1 = Instant::now();
-                            let grads = taped
-                                .backward(&policy, loss)
-                                .map_err(|e| anyhow::anyhow!(e))?;
-                            (lelan_train::gradients_params(grads, &policy), t1)
-                        };
-                        // Each path with the optimiser `lelan train` gives it: burn's AdamW
-                        // with the modules, the fused host AdamW with the host FiLM path.
+                        // The forward ends when the loss is read back.
+                        let mut t1 = t0;
+                        let grads = lelan_train::forward_backward(
+                            &policy,
+                            &policy,
+                            x.clone(),
+                            path == 1,
+                            &rows,
+                            |out| {
+                                let loss = loss(out);
+                                let _ = loss.clone().into_scalar::<f32>();
+                                t1 = Instant::now();
+                                loss
+                            },
+                        )
+                        .map_err(|e| anyhow::anyhow!(e))?;
                         policy = optims[path].step(1e-4, policy, grads);
                         finish(policy.head.layers[0].weight.val());
                         let t2 = Instant::now();

@@ -196,17 +196,45 @@ impl std::fmt::Debug for Trainer {
 }
 
 pub(crate) fn optimizer(config: &TrainerConfig) -> ModuleOptimizer {
-    // PyTorch's AdamW: betas (0.9, 0.999), eps 1e-8 (burn's default is 1e-5). With the host
-    // FiLM path (a CPU device) fused on the host: the same bits and state, one pass per
-    // parameter (adamw.rs).
-    let (epsilon, decay) = (1e-8, config.weight_decay as f32);
-    if config.host_film {
-        ModuleOptimizer::from(crate::FusedAdamW::new(epsilon, decay))
+    path_optimizer(config.host_film, config.weight_decay as f32)
+}
+
+/// The optimiser a training step on one path takes: PyTorch's AdamW (betas (0.9, 0.999), eps
+/// 1e-8; burn's default eps is 1e-5) with `weight_decay`, through burn's modules, or fused on
+/// the host with the host FiLM path (`host_film`: the same bits and state, one pass per
+/// parameter, adamw.rs).
+pub fn path_optimizer(host_film: bool, weight_decay: f32) -> ModuleOptimizer {
+    let epsilon = 1e-8;
+    if host_film {
+        ModuleOptimizer::from(crate::FusedAdamW::new(epsilon, weight_decay))
     } else {
         AdamWConfig::new()
             .with_epsilon(epsilon)
-            .with_weight_decay(decay)
+            .with_weight_decay(weight_decay)
             .init()
+    }
+}
+
+/// One forward and backward of `policy` on `input`: through burn's modules and autodiff, or
+/// (`host_film`) through the host FiLM path's taped forward, whose row matrices come from
+/// `rows` (keep one for a whole run). `loss` turns the output into the objective; the
+/// gradients are those of `module`'s parameters (the module that holds `policy`, so that a
+/// text tower whose features entered `input` gets its share).
+pub fn forward_backward<M: Module>(
+    policy: &LelanPolicy,
+    module: &M,
+    input: PolicyInput,
+    host_film: bool,
+    rows: &std::sync::Arc<lelan_cpu::Scratch>,
+    loss: impl FnOnce(&lelan_model::PolicyOutput) -> Tensor<1>,
+) -> Result<GradientsParams, Box<dyn std::error::Error + Send + Sync>> {
+    if host_film {
+        let taped = policy.forward_taped(input, rows)?;
+        let loss = loss(&taped.output);
+        Ok(gradients_params(taped.backward(policy, loss)?, module))
+    } else {
+        let loss = loss(&policy.forward(input));
+        Ok(GradientsParams::from_grads(loss.backward(), module))
     }
 }
 
@@ -410,29 +438,33 @@ impl Trainer {
     ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
         let mut rng = self.rng.clone();
         let (input, batch) = self.draw_batch(sampler, &mut rng)?;
-        let (out, taped) = if self.config.host_film {
-            let taped = self.model.policy.forward_taped(input, &self.rows)?;
-            (taped.output.clone(), Some(taped))
-        } else {
-            (self.model.policy.forward(input), None)
-        };
+        let mut parts = None;
+        let collision_weight = self.config.collision_weight;
+        let grads = forward_backward(
+            &self.model.policy,
+            &self.model,
+            input,
+            self.config.host_film,
+            &self.rows,
+            |out| {
+                let pose = pose_objective(&out.trajectory, batch.target_m.clone());
+                let collision = collision_objective_masked(
+                    &out.trajectory,
+                    batch.target_m,
+                    batch.teacher,
+                    batch.teacher_valid,
+                );
+                let smooth = smooth_objective(out.v_mps.clone(), out.w_radps.clone());
+                let mut loss = pose.clone() + smooth.clone();
+                if collision_weight > 0.0 {
+                    loss = loss + collision.clone() * collision_weight;
+                }
+                parts = Some((pose, smooth, collision));
+                loss
+            },
+        )?;
         self.rng = rng;
-        let pose = pose_objective(&out.trajectory, batch.target_m.clone());
-        let collision = collision_objective_masked(
-            &out.trajectory,
-            batch.target_m,
-            batch.teacher,
-            batch.teacher_valid,
-        );
-        let smooth = smooth_objective(out.v_mps, out.w_radps);
-        let mut loss = pose.clone() + smooth.clone();
-        if self.config.collision_weight > 0.0 {
-            loss = loss + collision.clone() * self.config.collision_weight;
-        }
-        let grads = match taped {
-            Some(taped) => gradients_params(taped.backward(&self.model.policy, loss)?, &self.model),
-            None => GradientsParams::from_grads(loss.backward(), &self.model),
-        };
+        let (pose, smooth, collision) = parts.ok_or("the loss was not computed")?;
         let lr = learning_rate(
             self.step,
             self.config.learning_rate,
