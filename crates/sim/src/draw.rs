@@ -20,70 +20,75 @@ pub mod palette {
     pub const START: [u8; 3] = [200, 30, 200];
 }
 
-/// Draws a line of `width_px`.
+/// Draws a line of `width_px` with round ends: a filled quad along it and a disc at each end
+/// (imageproc's lines are one pixel wide).
 pub fn line(img: &mut RgbImage, a: (f32, f32), b: (f32, f32), colour: [u8; 3], width_px: f32) {
-    let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
-    for i in 0..=n {
-        let t = i as f32 / n as f32;
-        disc(
-            img,
-            (a.0 + (b.0 - a.0) * t, a.1 + (b.1 - a.1) * t),
-            width_px / 2.0,
-            colour,
-        );
+    let (dx, dy) = (b.0 - a.0, b.1 - a.1);
+    let length = dx.hypot(dy);
+    let half = width_px / 2.0;
+    if length > 0.0 && half > 0.5 {
+        let (nx, ny) = (-dy / length * half, dx / length * half);
+        let quad = [
+            (a.0 + nx, a.1 + ny),
+            (b.0 + nx, b.1 + ny),
+            (b.0 - nx, b.1 - ny),
+            (a.0 - nx, a.1 - ny),
+        ];
+        fill_polygon(img, &quad, colour);
+    } else if length > 0.0 {
+        imageproc::drawing::draw_line_segment_mut(img, a, b, Rgb(colour));
     }
+    disc(img, a, half, colour);
+    disc(img, b, half, colour);
 }
 
-/// Draws a filled disc.
+/// Draws a filled disc of radius `r` pixels (rounded to whole pixels).
 pub fn disc(img: &mut RgbImage, c: (f32, f32), r: f32, colour: [u8; 3]) {
-    let (w, h) = (img.width() as i64, img.height() as i64);
-    let ri = r.ceil() as i64;
-    for dy in -ri..=ri {
-        for dx in -ri..=ri {
-            let (x, y) = (c.0.round() as i64 + dx, c.1.round() as i64 + dy);
-            if ((dx * dx + dy * dy) as f32) <= r * r + 0.25 && x >= 0 && y >= 0 && x < w && y < h {
-                img.put_pixel(x as u32, y as u32, Rgb(colour));
-            }
-        }
-    }
-}
-
-/// Fills a polygon (even-odd rule at pixel centres).
-pub fn fill_polygon(img: &mut RgbImage, poly: &[(f32, f32)], colour: [u8; 3]) {
-    if poly.len() < 3 {
+    let (x, y) = (c.0.round(), c.1.round());
+    // Far outside the picture (a path point projected near the horizon) nothing is drawn;
+    // the bound also keeps the casts to i32 exact.
+    let reach = r.abs() + 1.0;
+    if !(x > -reach
+        && y > -reach
+        && x < img.width() as f32 + reach
+        && y < img.height() as f32 + reach)
+    {
         return;
     }
-    let (lo, hi) = poly
-        .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), p| {
-            (l.min(p.1), h.max(p.1))
-        });
-    let (y0, y1) = (
-        lo.floor().max(0.0) as u32,
-        hi.ceil().min(img.height() as f32) as u32,
+    imageproc::drawing::draw_filled_circle_mut(
+        img,
+        (x as i32, y as i32),
+        r.round() as i32,
+        Rgb(colour),
     );
-    for y in y0..y1 {
-        let yc = y as f32 + 0.5;
-        let mut xs: Vec<f32> = Vec::new();
-        for k in 0..poly.len() {
-            let (p, q) = (poly[k], poly[(k + 1) % poly.len()]);
-            if (p.1 <= yc) != (q.1 <= yc) {
-                xs.push(p.0 + (yc - p.1) * (q.0 - p.0) / (q.1 - p.1));
-            }
-        }
-        xs.sort_by(f32::total_cmp);
-        for pair in xs.chunks(2) {
-            if let [a, b] = pair {
-                let (a, b) = (
-                    (a - 0.5).ceil().max(0.0) as u32,
-                    ((b - 0.5).ceil().min(img.width() as f32)) as u32,
-                );
-                for x in a..b {
-                    img.put_pixel(x, y, Rgb(colour));
-                }
-            }
-        }
+}
+
+/// Fills a polygon (its corners rounded to whole pixels); fewer than three corners draw
+/// nothing.
+pub fn fill_polygon(img: &mut RgbImage, poly: &[(f32, f32)], colour: [u8; 3]) {
+    if poly.len() < 3 || poly.iter().any(|p| !p.0.is_finite() || !p.1.is_finite()) {
+        return;
     }
+    // Corners far outside are clamped so the integer corners stay representable.
+    let limit = 4.0 * (img.width().max(img.height()) as f32 + 16.0);
+    let mut corners: Vec<imageproc::point::Point<i32>> = poly
+        .iter()
+        .map(|p| {
+            imageproc::point::Point::new(
+                p.0.clamp(-limit, limit).round() as i32,
+                p.1.clamp(-limit, limit).round() as i32,
+            )
+        })
+        .collect();
+    // imageproc closes the outline itself and rejects a closing corner equal to the first.
+    corners.dedup();
+    while corners.len() > 1 && corners.first() == corners.last() {
+        corners.pop();
+    }
+    if corners.len() < 2 {
+        return;
+    }
+    imageproc::drawing::draw_polygon_mut(img, &corners, Rgb(colour));
 }
 
 /// A top-down map of a world at a fixed scale.
@@ -231,184 +236,64 @@ pub fn frame_with_path(frame: &Frame, rig: &CameraRig, path: &[V2], colour: [u8;
     img
 }
 
-/// 5×7 glyphs (rows top to bottom, bit 4 = left column) for the characters pictures label
-/// things with; lower case is drawn as upper case, anything else as a blank.
-fn glyph(c: char) -> [u8; 7] {
-    let rows: [&str; 7] = match c.to_ascii_uppercase() {
-        'A' => [
-            "01110", "10001", "10001", "11111", "10001", "10001", "10001",
-        ],
-        'B' => [
-            "11110", "10001", "10001", "11110", "10001", "10001", "11110",
-        ],
-        'C' => [
-            "01110", "10001", "10000", "10000", "10000", "10001", "01110",
-        ],
-        'D' => [
-            "11110", "10001", "10001", "10001", "10001", "10001", "11110",
-        ],
-        'E' => [
-            "11111", "10000", "10000", "11110", "10000", "10000", "11111",
-        ],
-        'F' => [
-            "11111", "10000", "10000", "11110", "10000", "10000", "10000",
-        ],
-        'G' => [
-            "01110", "10001", "10000", "10111", "10001", "10001", "01111",
-        ],
-        'H' => [
-            "10001", "10001", "10001", "11111", "10001", "10001", "10001",
-        ],
-        'I' => [
-            "01110", "00100", "00100", "00100", "00100", "00100", "01110",
-        ],
-        'J' => [
-            "00111", "00010", "00010", "00010", "00010", "10010", "01100",
-        ],
-        'K' => [
-            "10001", "10010", "10100", "11000", "10100", "10010", "10001",
-        ],
-        'L' => [
-            "10000", "10000", "10000", "10000", "10000", "10000", "11111",
-        ],
-        'M' => [
-            "10001", "11011", "10101", "10101", "10001", "10001", "10001",
-        ],
-        'N' => [
-            "10001", "10001", "11001", "10101", "10011", "10001", "10001",
-        ],
-        'O' => [
-            "01110", "10001", "10001", "10001", "10001", "10001", "01110",
-        ],
-        'P' => [
-            "11110", "10001", "10001", "11110", "10000", "10000", "10000",
-        ],
-        'Q' => [
-            "01110", "10001", "10001", "10001", "10101", "10010", "01101",
-        ],
-        'R' => [
-            "11110", "10001", "10001", "11110", "10100", "10010", "10001",
-        ],
-        'S' => [
-            "01111", "10000", "10000", "01110", "00001", "00001", "11110",
-        ],
-        'T' => [
-            "11111", "00100", "00100", "00100", "00100", "00100", "00100",
-        ],
-        'U' => [
-            "10001", "10001", "10001", "10001", "10001", "10001", "01110",
-        ],
-        'V' => [
-            "10001", "10001", "10001", "10001", "10001", "01010", "00100",
-        ],
-        'W' => [
-            "10001", "10001", "10001", "10101", "10101", "10101", "01010",
-        ],
-        'X' => [
-            "10001", "10001", "01010", "00100", "01010", "10001", "10001",
-        ],
-        'Y' => [
-            "10001", "10001", "01010", "00100", "00100", "00100", "00100",
-        ],
-        'Z' => [
-            "11111", "00001", "00010", "00100", "01000", "10000", "11111",
-        ],
-        '0' => [
-            "01110", "10001", "10011", "10101", "11001", "10001", "01110",
-        ],
-        '1' => [
-            "00100", "01100", "00100", "00100", "00100", "00100", "01110",
-        ],
-        '2' => [
-            "01110", "10001", "00001", "00010", "00100", "01000", "11111",
-        ],
-        '3' => [
-            "11111", "00010", "00100", "00010", "00001", "10001", "01110",
-        ],
-        '4' => [
-            "00010", "00110", "01010", "10010", "11111", "00010", "00010",
-        ],
-        '5' => [
-            "11111", "10000", "11110", "00001", "00001", "10001", "01110",
-        ],
-        '6' => [
-            "00110", "01000", "10000", "11110", "10001", "10001", "01110",
-        ],
-        '7' => [
-            "11111", "00001", "00010", "00100", "01000", "01000", "01000",
-        ],
-        '8' => [
-            "01110", "10001", "10001", "01110", "10001", "10001", "01110",
-        ],
-        '9' => [
-            "01110", "10001", "10001", "01111", "00001", "00010", "01100",
-        ],
-        '.' => [
-            "00000", "00000", "00000", "00000", "00000", "01100", "01100",
-        ],
-        ',' => [
-            "00000", "00000", "00000", "00000", "01100", "00100", "01000",
-        ],
-        '-' => [
-            "00000", "00000", "00000", "11111", "00000", "00000", "00000",
-        ],
-        '_' => [
-            "00000", "00000", "00000", "00000", "00000", "00000", "11111",
-        ],
-        ':' => [
-            "00000", "01100", "01100", "00000", "01100", "01100", "00000",
-        ],
-        '/' => [
-            "00001", "00010", "00010", "00100", "01000", "01000", "10000",
-        ],
-        '(' => [
-            "00010", "00100", "01000", "01000", "01000", "00100", "00010",
-        ],
-        ')' => [
-            "01000", "00100", "00010", "00010", "00010", "00100", "01000",
-        ],
-        '%' => [
-            "11000", "11001", "00010", "00100", "01000", "10011", "00011",
-        ],
-        '=' => [
-            "00000", "00000", "11111", "00000", "11111", "00000", "00000",
-        ],
-        '+' => [
-            "00000", "00100", "00100", "11111", "00100", "00100", "00000",
-        ],
-        _ => ["00000"; 7],
-    };
-    rows.map(|r| u8::from_str_radix(r, 2).unwrap_or(0))
-}
+#[cfg(test)]
+mod tests {
+    use super::*;
 
-/// Width of `text` drawn at `scale`, pixels.
-pub fn text_width(text: &str, scale: u32) -> u32 {
-    text.chars().count() as u32 * 6 * scale
-}
+    fn painted(img: &RgbImage, colour: [u8; 3]) -> usize {
+        img.pixels().filter(|p| p.0 == colour).count()
+    }
 
-/// Draws `text` with its top-left corner at `(x, y)`, each glyph pixel `scale` pixels wide.
-pub fn text(img: &mut RgbImage, x: i64, y: i64, text: &str, colour: [u8; 3], scale: u32) {
-    let s = scale.max(1) as i64;
-    for (k, c) in text.chars().enumerate() {
-        let rows = glyph(c);
-        for (r, bits) in rows.iter().enumerate() {
-            for col in 0..5 {
-                if bits & (1 << (4 - col)) == 0 {
-                    continue;
-                }
-                for dy in 0..s {
-                    for dx in 0..s {
-                        let (px, py) = (x + (k as i64 * 6 + col) * s + dx, y + r as i64 * s + dy);
-                        if px >= 0
-                            && py >= 0
-                            && (px as u32) < img.width()
-                            && (py as u32) < img.height()
-                        {
-                            img.put_pixel(px as u32, py as u32, Rgb(colour));
-                        }
-                    }
-                }
+    #[test]
+    fn a_square_fills_its_pixels_boundary_included() {
+        let mut img = RgbImage::new(40, 40);
+        let square = [(5.0, 5.0), (15.0, 5.0), (15.0, 15.0), (5.0, 15.0)];
+        fill_polygon(&mut img, &square, [9, 9, 9]);
+        // Integer corners 5..=15 on both axes: 11 × 11 pixels.
+        assert_eq!(painted(&img, [9, 9, 9]), 121);
+        assert_eq!(img.get_pixel(4, 10).0, [0, 0, 0]);
+        assert_eq!(img.get_pixel(16, 10).0, [0, 0, 0]);
+    }
+
+    #[test]
+    fn a_thick_line_covers_its_band_and_nothing_beyond() {
+        let mut img = RgbImage::new(40, 40);
+        line(&mut img, (10.0, 20.0), (30.0, 20.0), [1, 2, 3], 4.0);
+        for x in 10..=30 {
+            for y in 18..=22 {
+                assert_eq!(
+                    img.get_pixel(x, y).0,
+                    [1, 2, 3],
+                    "({x}, {y}) inside the band"
+                );
             }
+            assert_eq!(img.get_pixel(x, 24).0, [0, 0, 0], "({x}, 24) outside it");
         }
+        // The round ends reach half the width past each end point, no further.
+        assert_eq!(img.get_pixel(8, 20).0, [1, 2, 3]);
+        assert_eq!(img.get_pixel(7, 20).0, [0, 0, 0]);
+        assert_eq!(img.get_pixel(32, 20).0, [1, 2, 3]);
+        assert_eq!(img.get_pixel(33, 20).0, [0, 0, 0]);
+    }
+
+    #[test]
+    fn shapes_outside_or_not_finite_draw_nothing() {
+        let mut img = RgbImage::new(20, 20);
+        disc(&mut img, (1e9, -1e9), 3.0, [5, 5, 5]);
+        line(&mut img, (f32::NAN, 0.0), (1e12, 1e12), [5, 5, 5], 2.0);
+        fill_polygon(
+            &mut img,
+            &[(0.0, 0.0), (f32::INFINITY, 0.0), (5.0, 5.0)],
+            [5, 5, 5],
+        );
+        fill_polygon(&mut img, &[(1.0, 1.0), (1.0, 1.0), (1.0, 1.0)], [5, 5, 5]);
+        fill_polygon(
+            &mut img,
+            &[(-1e30, -1e30), (1e30, -1e30), (1e30, 1e30)],
+            [7, 7, 7],
+        );
+        assert_eq!(painted(&img, [5, 5, 5]), 0);
+        // A triangle far larger than the picture covers the half below its diagonal.
+        assert!(painted(&img, [7, 7, 7]) >= 200);
     }
 }
