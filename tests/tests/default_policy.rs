@@ -1,8 +1,8 @@
 //! The shipped default policy in closed loop: on a small fixed set of held-out episodes it
 //! must reach at least the floor set from its measured score (weights/README.md).
 
+use lelan_eval::baseline::StraightAhead;
 use lelan_eval::{GoalPlanner, PolicyDriver, eval_episodes, eval_rig};
-use lelan_sim::baseline::StraightAhead;
 use lelan_sim::catalog::Category;
 use lelan_sim::episode::{EpisodeKind, EpisodeSpec, StartDraw, run_episode, run_episode_in};
 use lelan_sim::geometry::{Pose2, V2};

@@ -1,9 +1,9 @@
 //! A policy file driving the simulated robot through the runtime a robot embeds.
 
+use crate::baseline::obstacle_points;
 use lelan_data::camera::point_cloud;
 use lelan_infer::{Controller as RateController, ControllerConfig, Policy};
 use lelan_infer::{InferError, Odometry, SafetyGuard};
-use lelan_sim::baseline::obstacle_points;
 use lelan_sim::episode::{Controller, ControllerError, Observation};
 use lelan_sim::geometry::V2;
 use lelan_sim::robot::Command;

@@ -24,7 +24,7 @@
 //! # Goal planner
 //!
 //! A learned policy as the goal source of the classical planner: the policy says where to go
-//! (the end point of its predicted path), the state-lattice planner of [`lelan_sim::baseline`]
+//! (the end point of its predicted path), the state-lattice planner of [`lelan_infer::planner`]
 //! says how to get there around what the depth camera sees.
 //!
 //! The policy sees only the RGB frame and the prompt; the planner adds depth, the way the
@@ -45,8 +45,8 @@
 //! what blocks it. On held-out seeds 0–7 that took the collisions of 362 episodes from 65 to
 //! 17 at the same successes (201 against 200).
 
+use crate::baseline::{ClassicalBaseline, Detector, keyword_category};
 use lelan_infer::{GoalWindow, LookAround as Search, LookAroundConfig as SearchConfig, Sighting};
-use lelan_sim::baseline::{ClassicalBaseline, Detector, keyword_category};
 use lelan_sim::catalog::Category;
 use lelan_sim::episode::{Controller, ControllerError, Observation};
 use lelan_sim::geometry::V2;

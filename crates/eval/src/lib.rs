@@ -21,6 +21,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod baseline;
 mod driver;
 mod episodes;
 mod error;

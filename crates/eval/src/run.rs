@@ -4,8 +4,8 @@
 use std::path::Path;
 use std::time::Instant;
 
+use crate::baseline::{ClassicalBaseline, Detector, StraightAhead};
 use lelan_infer::{SafetyConfig, SafetyGuard};
-use lelan_sim::baseline::{ClassicalBaseline, Detector, StraightAhead};
 use lelan_sim::episode::{Controller, EpisodeResult, EpisodeSpec, run_episode};
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;

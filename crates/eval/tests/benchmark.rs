@@ -3,6 +3,7 @@
 //! list on, and a policy that cannot act fails the run instead of scoring as standing still.
 
 use burn::tensor::Device;
+use lelan_eval::baseline::StraightAhead;
 use lelan_eval::{
     EvalError, PAIRED_GROUPS, PolicyDriver, Runner, eval_episodes, eval_rig, method_scores,
     paired_columns, paper_columns, shuffled_prompts,
@@ -10,7 +11,6 @@ use lelan_eval::{
 use lelan_infer::Policy;
 use lelan_model::LelanConfig;
 use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder};
-use lelan_sim::baseline::StraightAhead;
 use lelan_sim::episode::{EpisodeResult, EpisodeSpec, StartDraw, run_episode};
 use lelan_sim::robot::RobotConfig;
 

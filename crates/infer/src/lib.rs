@@ -27,6 +27,7 @@ mod error;
 mod frame_tokens;
 pub mod front;
 pub mod image;
+pub mod planner;
 mod policy;
 pub mod safety;
 
@@ -39,6 +40,7 @@ pub use front::{GOAL_WINDOW_S, GoalWindow, LookAround, LookAroundConfig, Sightin
 pub use image::{ImageRef, PixelLayout};
 #[cfg(feature = "cpu")]
 pub use lelan_cpu::PrepareOptions;
+pub use planner::{LatticePlanner, Plan};
 pub use policy::{
     Action, CpuPath, HISTORY_TICKS, LoadOptions, Observation, Policy, is_host_device,
 };

@@ -8,14 +8,11 @@
 //! - [`robot`]: the unicycle with the deployment limits, collisions, shortest paths;
 //! - [`episode`]: the [`episode::Controller`] trait, the paper's episode kinds, sampling,
 //!   running and judging; [`scores`]: the tables; [`prompt`]: the prompt grammar;
-//! - [`baseline`]: the classical baseline (detector + masked depth median + state lattice),
-//!   whose planner `lelan-eval`'s front ends also drive a policy's goal with;
 //! - [`walk`]: action-free walks for the labeling pipeline; [`draw`]: pictures.
 //!
 //! It uses `lelan-data`'s camera models (the same projection code the labeling pipeline uses
 //! on real video); walks reach the labeling pipeline as files, like any video.
 
-pub mod baseline;
 pub mod catalog;
 pub mod draw;
 pub mod episode;
