@@ -21,6 +21,7 @@ fn object(x: f64, z: f64, prompt: &str) -> OfficialObject {
         pose_median: [x, 0.3, z],
         prompt: vec![Some(prompt.into())],
         teacher: None,
+        obstacles_m: Vec::new(),
     }
 }
 

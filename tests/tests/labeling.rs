@@ -338,6 +338,7 @@ fn a_killed_labeling_run_resumes_without_writing_anything_twice() {
         description: format!("object {k}"),
         prompts: vec![format!("go to the object {k}")],
         teacher: Some(vec![[1.0, 0.0]; 8]),
+        obstacles_m: Vec::new(),
         area_px: 30,
         score: 0.9,
         instance: None,

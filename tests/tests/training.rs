@@ -123,6 +123,7 @@ mod mixing_and_teachers {
                 pose_median: [0.5, 0.2, 3.0],
                 prompt: vec![Some("go to the box".into())],
                 teacher,
+                obstacles_m: Vec::new(),
             }],
         }
     }
@@ -170,7 +171,7 @@ mod mixing_and_teachers {
     }
 
     #[test]
-    fn teachers_reach_the_batch_mirrored_with_the_image() {
+    fn teachers_and_obstacle_points_reach_the_batch_mirrored_with_the_image() {
         let dir = scratch_dir("teacher_batch");
         let img = dir.join("f.png");
         image::RgbImage::from_pixel(224, 224, image::Rgb([90, 90, 90]))
@@ -179,6 +180,7 @@ mod mixing_and_teachers {
         let teacher: Vec<[f64; 2]> = (1..=8).map(|k| [k as f64, 0.5 * k as f64]).collect();
         let mut with = frame("s", 0, Some(teacher.clone()));
         with.image = img.clone();
+        with.objects[0].obstacles_m = vec![[1.0, 0.25], [1.5, -0.5]];
         let mut without = frame("s", 1, None);
         without.image = img;
         let frames = [with, without];
@@ -225,6 +227,25 @@ mod mixing_and_teachers {
             );
             assert_eq!((t[32 + 2 * k], t[32 + 2 * k + 1]), (0.0, 0.0));
         }
+        // The obstacle points, mirrored with the image; the object without any is padding.
+        assert_eq!(batch.obstacles_m.dims(), [3, 2, 2]);
+        let points: Vec<f32> = batch
+            .obstacles_m
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("points");
+        assert_eq!(
+            points,
+            [
+                1.0, 0.25, 1.5, -0.5, 1.0, -0.25, 1.5, 0.5, 0.0, 0.0, 0.0, 0.0
+            ]
+        );
+        let present: Vec<f32> = batch
+            .obstacles_valid
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .expect("present");
+        assert_eq!(present, [1.0, 1.0, 1.0, 1.0, 0.0, 0.0]);
     }
 }
 

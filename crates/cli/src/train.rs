@@ -77,7 +77,7 @@ fn evaluate(
     device: burn::tensor::Device,
 ) -> anyhow::Result<()> {
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display()
@@ -96,7 +96,7 @@ fn evaluate(
             .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
         let g = &v.geometry;
         md += &format!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} of {} ({:.2}) |\n",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) |\n",
             file.display(),
             v.pose,
             v.collision,
@@ -112,6 +112,8 @@ fn evaluate(
             g.swerve_side_correct,
             g.swerve_gain,
             g.swerves,
+            g.path_hits,
+            g.with_points,
             grounding.rate(),
             grounding.prompts,
             grounding.chance()
@@ -324,17 +326,19 @@ fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()>
     )?;
     let eta = (r.total_steps - r.step) as f64 / r.steps_per_s.max(1e-9);
     println!(
-        "step {}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m){} | {:.2} steps/s, ETA {:.0} s",
+        "step {}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} J_clear {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m), path into an obstacle {:.2}{} | {:.2} steps/s, ETA {:.0} s",
         r.step,
         r.total_steps,
         s.learning_rate,
         s.pose,
         s.smooth,
         s.collision,
+        s.clearance,
         v.pose,
         v.collision,
         v.final_error_m,
         v.straight_final_error_m,
+        v.geometry.path_hits,
         r.grounding.map_or(String::new(), |g| format!(
             ", prompts followed {:.2} of {} (prompt-blind at most {:.2})",
             g.rate(),

@@ -335,6 +335,7 @@ mod tests {
             pose_median: [x, 0.3, z],
             prompt: vec![prompt.map(str::to_owned)],
             teacher: None,
+            obstacles_m: Vec::new(),
         }
     }
 
@@ -458,6 +459,12 @@ pub struct Batch {
     pub teacher: burn::tensor::Tensor<3>,
     /// `[batch]`: 1 where the sample's object has a teacher, else 0.
     pub teacher_valid: burn::tensor::Tensor<1>,
+    /// Obstacle points in the corridor to each sample's object `[batch, points, 2]`, robot
+    /// frame `(forward, left)` metres, left negated for flipped samples; `points` is the most
+    /// any sample has (at least 1), the rest zeros.
+    pub obstacles_m: burn::tensor::Tensor<3>,
+    /// `[batch, points]`: 1 for a real point of [`Batch::obstacles_m`], 0 for padding.
+    pub obstacles_valid: burn::tensor::Tensor<2>,
 }
 
 /// Waypoints per teacher trajectory.
@@ -560,6 +567,22 @@ impl Sampler<'_> {
             }
         }
         let n = draws.len();
+        let points = |d: &Draw| &self.frames[d.frame].objects[d.object].obstacles_m;
+        let most = draws
+            .iter()
+            .map(|d| points(d).len())
+            .max()
+            .unwrap_or(0)
+            .max(1);
+        let (mut obstacles, mut present) = (Vec::with_capacity(n * most * 2), Vec::new());
+        for d in draws {
+            let p = points(d);
+            for o in p {
+                obstacles.extend([o[0] as f32, if d.flip { -o[1] } else { o[1] } as f32]);
+            }
+            obstacles.extend(std::iter::repeat_n(0.0f32, 2 * (most - p.len())));
+            present.extend((0..most).map(|k| if k < p.len() { 1.0f32 } else { 0.0 }));
+        }
         Ok(Batch {
             image: burn::tensor::Tensor::cat(images, 0),
             history: (!histories.is_empty()).then(|| burn::tensor::Tensor::cat(histories, 0)),
@@ -574,6 +597,14 @@ impl Sampler<'_> {
             ),
             teacher_valid: burn::tensor::Tensor::from_data(
                 burn::tensor::TensorData::new(valid, [n]),
+                device,
+            ),
+            obstacles_m: burn::tensor::Tensor::from_data(
+                burn::tensor::TensorData::new(obstacles, [n, most, 2]),
+                device,
+            ),
+            obstacles_valid: burn::tensor::Tensor::from_data(
+                burn::tensor::TensorData::new(present, [n, most]),
                 device,
             ),
         })

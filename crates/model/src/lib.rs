@@ -35,7 +35,8 @@ pub mod weights;
 pub use config::{HistoryConfig, LelanConfig};
 pub use kinematics::{CameraTrajectory, integrate};
 pub use objective::{
-    Objectives, collision_objective, collision_objective_masked, pose_objective, smooth_objective,
+    Objectives, clearance_objective, collision_objective, collision_objective_masked,
+    pose_objective, smooth_objective,
 };
 pub use policy::{HistoryEncoder, LelanPolicy, PolicyInput, PolicyOutput};
 pub use weights::{LoadReport, WeightError};

@@ -40,7 +40,13 @@ pub struct SampleGeometry {
     /// The first predicted poses and the teacher's waypoints of the same steps, robot frame
     /// `(forward, left)` metres; `None` without a teacher.
     pub teacher: Option<TaughtPath>,
+    /// With obstacle points in the labels' corridor to the target: whether a pose of the
+    /// whole predicted path comes within [`PATH_CLEARANCE_M`] of one; `None` without points.
+    pub path_hits: Option<bool>,
 }
+
+/// The clearance of [`Geometry::path_hits`], metres (the teacher planner's).
+pub const PATH_CLEARANCE_M: f64 = 0.25;
 
 impl SampleGeometry {
     /// The target's bearing, radians, + = right (`atan2(x, z)`).
@@ -88,6 +94,12 @@ pub struct Geometry {
     /// Least-squares slope of the path's signed offset against the teacher's over the
     /// swerves (1: swerves followed in full, 0: straight through); NaN with fewer than two.
     pub swerve_gain: f64,
+    /// Of the samples with obstacle points in the corridor to a target beyond J_col's 1 m
+    /// mask, the fraction whose predicted path comes within [`PATH_CLEARANCE_M`] of one
+    /// (the teacher keeps that clearance); NaN if there are none.
+    pub path_hits: f64,
+    /// Samples of `path_hits`.
+    pub with_points: usize,
 }
 
 /// The summary of `samples` ([`Geometry`]).
@@ -151,6 +163,11 @@ pub fn geometry(samples: &[SampleGeometry]) -> Geometry {
         })
         .collect();
     let side = swerve_pairs.iter().filter(|(t, p)| t * p > 0.0).count();
+    let hits: Vec<bool> = samples
+        .iter()
+        .filter(|s| s.target_m[1] > MASK_Z_M)
+        .filter_map(|s| s.path_hits)
+        .collect();
     let rate = |k: usize, of: usize| {
         if of == 0 {
             f64::NAN
@@ -171,6 +188,8 @@ pub fn geometry(samples: &[SampleGeometry]) -> Geometry {
         swerves: swerve_pairs.len(),
         swerve_side_correct: rate(side, swerve_pairs.len()),
         swerve_gain: slope(&swerve_pairs),
+        path_hits: rate(hits.iter().filter(|h| **h).count(), hits.len()),
+        with_points: hits.len(),
     }
 }
 
@@ -238,6 +257,7 @@ mod tests {
             end_m: end,
             first_w_radps: w,
             teacher: None,
+            path_hits: None,
         }
     }
 
@@ -330,5 +350,23 @@ mod tests {
         let mut diagonal = sample([2.0 * d, 2.0 * d], [2.0 * d, 2.0 * d], 0.0);
         diagonal.teacher = Some((vec![[1.0, -1.0]], vec![[1.0, -1.0]]));
         assert_eq!(geometry(&[diagonal]).swerves, 0);
+    }
+
+    #[test]
+    fn path_hits_count_the_samples_with_points_beyond_the_mask() {
+        let with = |z: f64, hits: Option<bool>| SampleGeometry {
+            path_hits: hits,
+            ..sample([0.0, z], [0.0, z], 0.0)
+        };
+        let g = geometry(&[
+            with(2.0, Some(true)),
+            with(2.0, Some(false)),
+            with(3.0, Some(false)),
+            with(2.0, None),
+            with(0.8, Some(true)),
+        ]);
+        assert_eq!(g.with_points, 3);
+        assert!((g.path_hits - 1.0 / 3.0).abs() < 1e-12, "{}", g.path_hits);
+        assert!(geometry(&[with(2.0, None)]).path_hits.is_nan());
     }
 }

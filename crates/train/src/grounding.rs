@@ -221,6 +221,7 @@ mod tests {
             pose_median: [x, 0.2, z],
             prompt: vec![None, Some(prompt.into())],
             teacher: None,
+            obstacles_m: Vec::new(),
         }
     }
 

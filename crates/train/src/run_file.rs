@@ -524,6 +524,7 @@ mod tests {
             description: "red chair".into(),
             prompts: vec!["go to the red chair".into()],
             teacher: left_m.map(|l| vec![[1.0 / 0.12, l / 0.12]]),
+            obstacles_m: Vec::new(),
             area_px: 1,
             score: 1.0,
             instance: None,

@@ -53,7 +53,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
 
 /// Columns of `metrics.csv`: the step's losses, then (on validation steps) the held-out
 /// figures.
-pub const METRICS_HEADER: &str = "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain";
+pub const METRICS_HEADER: &str = "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain,val_path_hits,j_clear";
 
 /// Columns of `validation_bins.csv` (and `lelan train --evaluate`'s bins).
 pub const BINS_HEADER: &str = "step,distance_from_m,distance_to_m,bearing_from_rad,bearing_to_rad,samples,end_error_m,along_track_m,cross_track_m,bearing_slope,first_turn_correct,teacher_followed";
@@ -218,7 +218,8 @@ pub fn train(
         );
         let validating = done.is_multiple_of(run.every) || done == trainer.config.total_steps;
         if !validating {
-            row += &",".repeat(METRICS_HEADER.split(',').count() - 5);
+            row += &",".repeat(METRICS_HEADER.split(',').count() - 6);
+            row += &format!(",{}", s.clearance);
             log.row(&row)?;
             continue;
         }
@@ -251,7 +252,7 @@ pub fn train(
             });
         let g = &v.geometry;
         row += &format!(
-            ",{},{},{},{},{},{g_rate},{g_chance},{},{},{},{},{},{},{}",
+            ",{},{},{},{},{},{g_rate},{g_chance},{},{},{},{},{},{},{},{},{}",
             v.pose,
             v.smooth,
             v.collision,
@@ -263,7 +264,9 @@ pub fn train(
             g.first_turn_correct,
             g.teacher_followed,
             g.swerve_side_correct,
-            g.swerve_gain
+            g.swerve_gain,
+            g.path_hits,
+            s.clearance
         );
         write_bins(&run.out_dir.join("validation_bins.csv"), done, &v.bins)?;
         report(&Validation {

@@ -10,8 +10,8 @@ use lelan_model::text::{
 };
 use lelan_model::weights::WeightError;
 use lelan_model::{
-    LelanConfig, LelanPolicy, PolicyInput, collision_objective_masked, pose_objective,
-    smooth_objective,
+    LelanConfig, LelanPolicy, PolicyInput, clearance_objective, collision_objective_masked,
+    pose_objective, smooth_objective,
 };
 
 use crate::geometry::{Geometry, GeometryBin, SampleGeometry, geometry, geometry_bins};
@@ -49,6 +49,12 @@ pub struct TrainerConfig {
     pub seed: u64,
     /// Weight of J_col (0: pre-training without it; the paper's fine-tuning uses 10).
     pub collision_weight: f64,
+    /// Weight of J_clear, the predicted poses' intrusion into the clearance of the labeled
+    /// obstacle points ([`lelan_model::clearance_objective`]; labels made with `[teacher]
+    /// keep_obstacles`). 0, the default, leaves it out.
+    pub clearance_weight: f64,
+    /// The clearance J_clear keeps from each obstacle point, metres (the teacher's).
+    pub clearance_m: f64,
     /// Side of the network input, pixels (`None`: the preset's `image_size_px`).
     pub image_px: Option<usize>,
     /// CLIP ViT-B/32 weights: train with the frozen CLIP text tower (its features computed
@@ -75,6 +81,8 @@ impl Default for TrainerConfig {
             history_px: None,
             seed: 0,
             collision_weight: 0.0,
+            clearance_weight: 0.0,
+            clearance_m: 0.25,
             image_px: None,
             frozen_clip: None,
             host_film: true,
@@ -95,6 +103,8 @@ pub struct StepStats {
     pub smooth: f64,
     /// J_col of the batch (over samples with a teacher farther than 1 m; 0 if none).
     pub collision: f64,
+    /// J_clear of the batch (computed also when its weight is 0; 0 without obstacle points).
+    pub clearance: f64,
 }
 
 /// Held-out metrics.
@@ -145,6 +155,26 @@ fn sample_geometry(
     let path = host_values(out.trajectory.robot_forward_left(steps).into_data())?;
     let teacher = host_values(batch.teacher.clone().narrow(1, 0, steps).into_data())?;
     let valid = host_values(batch.teacher_valid.clone().into_data())?;
+    // The whole path against the obstacle points of the corridor.
+    let whole = host_values(out.trajectory.robot_forward_left(horizon).into_data())?;
+    let [_, most, _] = batch.obstacles_m.dims();
+    let points = host_values(batch.obstacles_m.clone().into_data())?;
+    let present = host_values(batch.obstacles_valid.clone().into_data())?;
+    let path_hits = |i: usize| -> Option<bool> {
+        let real: Vec<&[f64]> = (0..most)
+            .filter(|&k| present[i * most + k] > 0.5)
+            .map(|k| &points[(i * most + k) * 2..(i * most + k) * 2 + 2])
+            .collect();
+        (!real.is_empty()).then(|| {
+            whole[i * horizon * 2..(i + 1) * horizon * 2]
+                .chunks_exact(2)
+                .any(|p| {
+                    real.iter().any(|o| {
+                        (p[0] - o[0]).hypot(p[1] - o[1]) < crate::geometry::PATH_CLEARANCE_M
+                    })
+                })
+        })
+    };
     let spacing = lelan_model::objective::TEACHER_WAYPOINT_SPACING_M;
     let pairs = |values: &[f64], i: usize, scale: f64| -> Vec<[f64; 2]> {
         values[i * steps * 2..(i + 1) * steps * 2]
@@ -158,6 +188,7 @@ fn sample_geometry(
             end_m: [end[2 * i], end[2 * i + 1]],
             first_w_radps: w[i * horizon],
             teacher: (valid[i] > 0.5).then(|| (pairs(&path, i, 1.0), pairs(&teacher, i, spacing))),
+            path_hits: path_hits(i),
         })
         .collect())
 }
@@ -440,6 +471,8 @@ impl Trainer {
         let (input, batch) = self.draw_batch(sampler, &mut rng)?;
         let mut parts = None;
         let collision_weight = self.config.collision_weight;
+        let (clearance_weight, clearance_m) =
+            (self.config.clearance_weight, self.config.clearance_m);
         let grads = forward_backward(
             &self.model.policy,
             &self.model,
@@ -450,7 +483,7 @@ impl Trainer {
                 let pose = pose_objective(&out.trajectory, batch.target_m.clone());
                 let collision = collision_objective_masked(
                     &out.trajectory,
-                    batch.target_m,
+                    batch.target_m.clone(),
                     batch.teacher,
                     batch.teacher_valid,
                 );
@@ -459,12 +492,23 @@ impl Trainer {
                 if collision_weight > 0.0 {
                     loss = loss + collision.clone() * collision_weight;
                 }
-                parts = Some((pose, smooth, collision));
+                // Logged also when it is not trained on (weight 0).
+                let clear = clearance_objective(
+                    &out.trajectory,
+                    batch.target_m.clone(),
+                    batch.obstacles_m,
+                    batch.obstacles_valid,
+                    clearance_m,
+                );
+                if clearance_weight > 0.0 {
+                    loss = loss + clear.clone() * clearance_weight;
+                }
+                parts = Some((pose, smooth, collision, clear));
                 loss
             },
         )?;
         self.rng = rng;
-        let (pose, smooth, collision) = parts.ok_or("the loss was not computed")?;
+        let (pose, smooth, collision, clear) = parts.ok_or("the loss was not computed")?;
         let lr = learning_rate(
             self.step,
             self.config.learning_rate,
@@ -479,6 +523,7 @@ impl Trainer {
             pose: pose.into_scalar::<f64>(),
             smooth: smooth.into_scalar::<f64>(),
             collision: collision.into_scalar::<f64>(),
+            clearance: clear.into_scalar::<f64>(),
         };
         self.step += 1;
         Ok(stats)
@@ -590,6 +635,8 @@ mod tests {
             prompts: vec![String::new(); n],
             teacher,
             teacher_valid: Tensor::ones([n], &device),
+            obstacles_m: Tensor::zeros([n, 1, 2], &device),
+            obstacles_valid: Tensor::zeros([n, 1], &device),
         };
         let g = sample_geometry(&out, &batch, &[-1.0, 3.0, 1.0, 3.0]).expect("geometry");
         let end = trajectory

@@ -28,6 +28,11 @@ pub struct OfficialObject {
     /// code runs NoMaD online instead).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub teacher: Option<Vec<[f64; 2]>>,
+    /// Obstacle points in the corridor to the object, robot frame `(forward, left)`, metres,
+    /// for the clearance objective: our format only, and only when labeled with `[teacher]
+    /// keep_obstacles` (empty otherwise).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obstacles_m: Vec<[f64; 2]>,
 }
 
 impl OfficialObject {
@@ -252,6 +257,7 @@ pub fn decode_frame(bytes: &[u8], path: &Path) -> Result<Option<Vec<OfficialObje
             pose_median: floats(get("pose_median"), "pose_median").map_err(at)?,
             prompt,
             teacher: None,
+            obstacles_m: Vec::new(),
         });
     }
     Ok(Some(out))
@@ -391,6 +397,7 @@ mod tests {
             pose_median,
             prompt: vec![],
             teacher: Some(vec![[0.0, 0.0], [end_m[0] / 0.12, end_m[1] / 0.12]]),
+            obstacles_m: Vec::new(),
         };
         // An object 45° to the left, 2√2 m away: the line is forward = left. The end 1 m
         // forward, 0 m left lies 1/√2 m off it; an end on the line, 0 m.

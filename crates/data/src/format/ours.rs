@@ -370,6 +370,7 @@ pub fn read_dataset(
                         pose_median: o.pose_median,
                         prompt: o.prompts.iter().cloned().map(Some).collect(),
                         teacher: o.teacher.clone(),
+                        obstacles_m: o.obstacles_m.clone(),
                     })
                     .collect(),
             });

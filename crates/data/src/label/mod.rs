@@ -155,6 +155,10 @@ pub struct ObjectLabel {
     pub prompts: Vec<String>,
     /// Teacher waypoints (forward, left) / 0.12 m; `None` when every candidate collided.
     pub teacher: Option<Vec<[f64; 2]>>,
+    /// The obstacle points in the corridor to the object ([`teacher::corridor_points`]),
+    /// robot frame `(forward, left)`, metres; empty unless `[teacher] keep_obstacles`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obstacles_m: Vec<[f64; 2]>,
     /// Mask area, pixels.
     pub area_px: usize,
     /// Segmenter score.
@@ -306,13 +310,20 @@ pub fn label_frame(
             continue;
         }
         let obstacles = obstacle_cells(&level, &segment.mask.bits, height, config);
-        let teacher = teacher::plan([pose.z, -pose.x], &obstacles, &config.teacher);
+        let goal = [pose.z, -pose.x];
+        let teacher = teacher::plan(goal, &obstacles, &config.teacher);
+        let obstacles_m = if config.teacher.keep_obstacles {
+            teacher::corridor_points(goal, &obstacles)
+        } else {
+            Vec::new()
+        };
         out.objects.push(ObjectLabel {
             bbox,
             pose_median: [pose.x, pose.y, pose.z],
             description,
             prompts,
             teacher,
+            obstacles_m,
             area_px: area,
             score: segment.score,
             instance: segment.instance,

@@ -29,6 +29,10 @@ pub struct TeacherConfig {
     pub side_rule: bool,
     /// See `side_rule`, metres.
     pub side_dead_zone_m: f64,
+    /// Store with each label the obstacle points in the corridor to its object
+    /// ([`corridor_points`]), for the clearance objective of training. Off by default (the
+    /// labels are then as before).
+    pub keep_obstacles: bool,
 }
 
 impl Default for TeacherConfig {
@@ -40,6 +44,7 @@ impl Default for TeacherConfig {
             turns_rad: (-4..=4).map(|k| k as f64 * 0.1).collect(),
             side_rule: false,
             side_dead_zone_m: 0.05,
+            keep_obstacles: false,
         }
     }
 }
@@ -123,6 +128,56 @@ pub fn plan(
         let s = TEACHER_WAYPOINT_SPACING_M;
         path.into_iter().map(|[x, y]| [x / s, y / s]).collect()
     })
+}
+
+/// Half-width of the corridor whose obstacle points [`corridor_points`] keeps, metres.
+pub const CORRIDOR_HALF_WIDTH_M: f64 = 1.0;
+/// Side of the cells [`corridor_points`] thins the points to, metres.
+pub const CORRIDOR_CELL_M: f64 = 0.1;
+/// The most points [`corridor_points`] keeps per label.
+pub const CORRIDOR_MAX_POINTS: usize = 64;
+
+/// The obstacle points a path to `goal_m` may run into (robot frame `(forward, left)`,
+/// metres): those within [`CORRIDOR_HALF_WIDTH_M`] of the segment from the robot to the goal,
+/// thinned to one per [`CORRIDOR_CELL_M`] cell (the cell's centre), the [`CORRIDOR_MAX_POINTS`]
+/// nearest the segment, in the order of their cells.
+pub fn corridor_points(goal_m: [f64; 2], obstacles_m: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let n2 = goal_m[0] * goal_m[0] + goal_m[1] * goal_m[1];
+    let to_segment = |p: [f64; 2]| {
+        let t = if n2 > 0.0 {
+            ((p[0] * goal_m[0] + p[1] * goal_m[1]) / n2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        (p[0] - t * goal_m[0]).hypot(p[1] - t * goal_m[1])
+    };
+    let mut cells: Vec<(f64, (i64, i64))> = obstacles_m
+        .iter()
+        .filter(|p| p[0].is_finite() && p[1].is_finite())
+        .map(|p| {
+            let cell = (
+                (p[0] / CORRIDOR_CELL_M).round() as i64,
+                (p[1] / CORRIDOR_CELL_M).round() as i64,
+            );
+            let centre = [
+                cell.0 as f64 * CORRIDOR_CELL_M,
+                cell.1 as f64 * CORRIDOR_CELL_M,
+            ];
+            (to_segment(centre), cell)
+        })
+        .filter(|(d, _)| *d <= CORRIDOR_HALF_WIDTH_M)
+        .collect();
+    cells.sort_by_key(|c| c.1);
+    cells.dedup_by_key(|c| c.1);
+    if cells.len() > CORRIDOR_MAX_POINTS {
+        cells.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        cells.truncate(CORRIDOR_MAX_POINTS);
+        cells.sort_by_key(|c| c.1);
+    }
+    cells
+        .into_iter()
+        .map(|(_, (f, l))| [f as f64 * CORRIDOR_CELL_M, l as f64 * CORRIDOR_CELL_M])
+        .collect()
 }
 
 /// Signed offset of `p` from the line from the origin to `goal` (positive: left of it).
@@ -277,6 +332,7 @@ mod tests {
         );
         // Off by default: the planner's own choice, whichever side reaches nearer.
         assert!(!TeacherConfig::default().side_rule);
+        assert!(!TeacherConfig::default().keep_obstacles);
     }
 
     #[test]
@@ -304,5 +360,38 @@ mod tests {
             })
             .collect();
         assert!(plan([3.0, 0.0], &ring, &config).is_none());
+    }
+
+    #[test]
+    fn corridor_points_keep_what_lies_near_the_way_one_per_cell() {
+        let goal = [3.0, 0.0];
+        let points = [
+            [1.02, 0.04],  // cell (10, 0), on the way
+            [0.98, -0.04], // the same cell
+            [1.5, 0.97],   // cell (15, 10): 1.0 m off the way, kept
+            [1.5, 1.2],    // 1.2 m off, dropped
+            [3.9, 0.0],    // 0.9 m beyond the goal, kept
+            [4.5, 0.0],    // 1.5 m beyond it, dropped
+            [-0.5, 0.3],   // behind the robot, 0.58 m from it, kept
+            [f64::NAN, 0.0],
+        ];
+        let cells: Vec<(i64, i64)> = corridor_points(goal, &points)
+            .iter()
+            .map(|p| ((p[0] / 0.1).round() as i64, (p[1] / 0.1).round() as i64))
+            .collect();
+        assert_eq!(cells, vec![(-5, 3), (10, 0), (15, 10), (39, 0)]);
+        // A wall of 200 cells keeps the 64 nearest the way.
+        let wall: Vec<[f64; 2]> = (0..200).map(|k| [1.0, -1.0 + 0.01 * k as f64]).collect();
+        let kept = corridor_points(goal, &wall);
+        assert_eq!(kept.len(), 21, "one per 0.1 m cell across ±1 m");
+        let many: Vec<[f64; 2]> = (0..30)
+            .flat_map(|i| (0..10).map(move |j| [0.1 * i as f64, -0.45 + 0.1 * j as f64]))
+            .collect();
+        let kept = corridor_points(goal, &many);
+        assert_eq!(kept.len(), CORRIDOR_MAX_POINTS);
+        assert!(
+            kept.iter().all(|p| p[1].abs() <= 0.25),
+            "the nearest: {kept:?}"
+        );
     }
 }
