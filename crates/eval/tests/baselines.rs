@@ -2,13 +2,11 @@
 //! planner reaching an unobstructed target.
 
 use lelan_eval::baseline::{ClassicalBaseline, Detector, StraightAhead};
-use lelan_sim::catalog::{Category, Colour, Finish};
-use lelan_sim::episode::{EpisodeKind, EpisodeSpec, run_episode_in};
+use lelan_sim::episode::{EpisodeSpec, run_episode_in};
 use lelan_sim::geometry::{Pose2, V2};
-use lelan_sim::prompt::{Prompt, PromptKind};
 use lelan_sim::render::CameraRig;
 use lelan_sim::robot::{Contact, RobotConfig};
-use lelan_sim::world::{Object, SceneKind, Split, World};
+use lelan_sim::world::{Object, World};
 
 /// A 10 × 8 m room.
 fn room() -> World {
@@ -17,37 +15,12 @@ fn room() -> World {
 
 /// A red box `side_m` wide at `at`; its instance.
 fn cube(world: &mut World, at: V2, side_m: f32) -> u16 {
-    // Box variant 0 is 0.5 × 0.5 × 0.4 m (plus a 2 mm tape strip); scale it to `side_m` wide.
-    let mut o = Object::new(
-        0,
-        Category::Box,
-        0,
-        Colour::Red,
-        Colour::Red,
-        Finish::Plastic,
-        side_m / 0.5,
-    );
-    o.position_m = at;
-    world.add_object(o)
+    world.add_object(Object::red_box(at, side_m))
 }
 
 /// A last-mile episode toward `target` from `start`.
 fn spec(target: u16, start: Pose2, limit_s: f32) -> EpisodeSpec {
-    EpisodeSpec {
-        scene_seed: 0,
-        split: Split::Eval,
-        scene: SceneKind::Home,
-        kind: EpisodeKind::LastMile,
-        prompt: Prompt {
-            text: "go to the red box".into(),
-            kind: PromptKind::Simple,
-            target,
-        },
-        start,
-        time_limit_s: limit_s,
-        motion: None,
-        obstacle: None,
-    }
+    EpisodeSpec::red_box(target, start, limit_s)
 }
 
 /// The episode ran for `t_s` seconds (to the tick).

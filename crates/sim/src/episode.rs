@@ -190,6 +190,27 @@ pub struct EpisodeSpec {
 }
 
 impl EpisodeSpec {
+    /// A last-mile episode with the simple prompt "go to the red box" toward `target` from
+    /// `start` (scene fields of held-out home seed 0, unused by `run_episode_in`'s own world):
+    /// the episode of hand-built test scenes ([`Object::red_box`]).
+    pub fn red_box(target: u16, start: Pose2, time_limit_s: f32) -> Self {
+        Self {
+            scene_seed: 0,
+            split: Split::Eval,
+            scene: SceneKind::Home,
+            kind: EpisodeKind::LastMile,
+            prompt: Prompt {
+                text: "go to the red box".into(),
+                kind: PromptKind::Simple,
+                target,
+            },
+            start,
+            time_limit_s,
+            motion: None,
+            obstacle: None,
+        }
+    }
+
     /// The episode's world at its start (obstacle included).
     pub fn world(&self) -> World {
         let mut world = World::generate(self.scene_seed, self.split, self.scene);

@@ -187,6 +187,22 @@ pub struct Object {
 }
 
 impl Object {
+    /// A plain red box `side_m` wide (box variant 0, 0.5 × 0.5 × 0.4 m, scaled) centred at
+    /// `at`: the object of hand-built test scenes.
+    pub fn red_box(at: V2, side_m: f32) -> Self {
+        let mut o = Self::new(
+            0,
+            Category::Box,
+            0,
+            Colour::Red,
+            Colour::Red,
+            Finish::Plastic,
+            side_m / 0.5,
+        );
+        o.position_m = at;
+        o
+    }
+
     /// A new object at the origin; place it with `position_m` / `yaw_rad`.
     #[allow(clippy::too_many_arguments)]
     pub fn new(

@@ -1,12 +1,11 @@
 //! The simulator against closed forms: projection, depth, motion, collisions, episodes.
 
 use lelan_data::batch::SampleRng;
-use lelan_sim::catalog::{Category, Colour, Finish};
 use lelan_sim::episode::{
     Controller, Ending, EpisodeKind, EpisodeSpec, Observation, run_episode, run_episode_in,
 };
 use lelan_sim::geometry::{Pose2, V2};
-use lelan_sim::prompt::{Prompt, PromptKind};
+use lelan_sim::prompt::PromptKind;
 use lelan_sim::render::{CameraRig, Renderer};
 use lelan_sim::robot::{Command, Contact, RobotConfig};
 use lelan_sim::walk::{Carrier, film};
@@ -17,18 +16,7 @@ fn room() -> World {
 }
 
 fn cube(world: &mut World, at: V2, side_m: f32) -> u16 {
-    // Box variant 0 is 0.5 × 0.5 × 0.4 m (plus a 2 mm tape strip); scale it to `side_m` wide.
-    let mut o = Object::new(
-        0,
-        Category::Box,
-        0,
-        Colour::Red,
-        Colour::Red,
-        Finish::Plastic,
-        side_m / 0.5,
-    );
-    o.position_m = at;
-    world.add_object(o)
+    world.add_object(Object::red_box(at, side_m))
 }
 
 #[test]
@@ -220,21 +208,7 @@ impl Controller for Seeking {
 }
 
 fn spec(target: u16, start: Pose2, limit_s: f32) -> EpisodeSpec {
-    EpisodeSpec {
-        scene_seed: 0,
-        split: Split::Eval,
-        scene: SceneKind::Home,
-        kind: EpisodeKind::LastMile,
-        prompt: Prompt {
-            text: "go to the red box".into(),
-            kind: PromptKind::Simple,
-            target,
-        },
-        start,
-        time_limit_s: limit_s,
-        motion: None,
-        obstacle: None,
-    }
+    EpisodeSpec::red_box(target, start, limit_s)
 }
 
 #[test]
