@@ -4,9 +4,13 @@
 # (10, then 20), add walks among obstacles, drive the J_col-20 policy through training worlds
 # and label the frames it visits (on-policy walks), fine-tune on all; drive that policy
 # through other training worlds, label, and fine-tune once more with the swerving teachers
-# drawn a quarter of the time; evaluate on held-out worlds. About 2.5 hours on a 2-core CPU
-# (2026-12-20/21: 3 + 12 + 11 min filming and driving, 9 + 7 + 6 + 6 min labeling,
-# 33 + 3 + 4 × 19 min training). Usage: weights/reproduce.sh [WORK]
+# drawn a quarter of the time; drive that one through a third set of worlds, label, and
+# fine-tune with J_clear (the predicted path kept clear of the labeled obstacle points);
+# evaluate on held-out worlds. About 3 hours on a 2-core CPU (2026-12-20/22: 3 + 12 + 11 + 6
+# min filming and driving, 9 + 7 + 6 + 6 + 7 min labeling, 33 + 3 + 4 × 19 + 14 min
+# training). The datasets with something in the way keep their labels' obstacle points
+# (weights/label/keep_obstacles.toml); steps before the last do not use them.
+# Usage: weights/reproduce.sh [WORK]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK=${1:-runs/default}
@@ -39,9 +43,10 @@ for s in $(seq 912 1007); do
 done
 walks() { for s in $(seq "$1" "$2"); do if [ -d "$WORK/walks/w$s" ]; then echo "$WORK/walks/w$s"; fi; done | paste -sd,; }
 $L label --walk "$(walks 0 287)" --out "$WORK/labeled" --quality
-$L label --walk "$(walks 288 431)" --out "$WORK/labeled_clutter" --quality
+K=(--config weights/label/keep_obstacles.toml)
+$L label --walk "$(walks 288 431)" --out "$WORK/labeled_clutter" --quality "${K[@]}"
 $L label --walk "$(walks 432 719)" --out "$WORK/labeled_more" --quality
-$L label --walk "$(walks 720 1007)" --out "$WORK/labeled_clutter2" --quality
+$L label --walk "$(walks 720 1007)" --out "$WORK/labeled_clutter2" --quality "${K[@]}"
 $L data stats "$WORK/labeled" --out "$WORK/nouns.png"
 $L train --config weights/pretrain.toml --root "$WORK"
 $L train --config weights/finetune.toml --root "$WORK"
@@ -52,13 +57,17 @@ $L train --config weights/finetune_obstacles.toml --root "$WORK"
 # frames it visits (every 0.3 s) are labeled like any walk.
 $L sim drive --weights "$WORK/finetune_col/policy.safetensors" --first-seed 2000 --seeds 400 \
   --out "$WORK/walks_policy"
-$L label --walk "$(ls -d "$WORK"/walks_policy/p* | paste -sd,)" --out "$WORK/labeled_policy" --quality
+$L label --walk "$(ls -d "$WORK"/walks_policy/p* | paste -sd,)" --out "$WORK/labeled_policy" --quality "${K[@]}"
 $L train --config weights/finetune_on_policy.toml --root "$WORK"
 $L sim drive --weights "$WORK/finetune_on_policy/policy.safetensors" --first-seed 2400 --seeds 400 \
   --out "$WORK/walks_policy2"
-$L label --walk "$(ls -d "$WORK"/walks_policy2/p* | paste -sd,)" --out "$WORK/labeled_policy2" --quality
+$L label --walk "$(ls -d "$WORK"/walks_policy2/p* | paste -sd,)" --out "$WORK/labeled_policy2" --quality "${K[@]}"
 $L train --config weights/finetune_swerve.toml --root "$WORK"
-cp "$WORK/finetune_swerve/policy.safetensors" weights/tiny.safetensors
+$L sim drive --weights "$WORK/finetune_swerve/policy.safetensors" --first-seed 2800 --seeds 400 \
+  --out "$WORK/walks_policy3"
+$L label --walk "$(ls -d "$WORK"/walks_policy3/p* | paste -sd,)" --out "$WORK/labeled_policy3" --quality "${K[@]}"
+$L train --config weights/finetune_clearance.toml --root "$WORK"
+cp "$WORK/finetune_clearance/policy.safetensors" weights/tiny.safetensors
 for first in 0 100 200 300; do
   $L eval --weights weights/tiny.safetensors --seeds 4 --first-seed $first --start wide,narrow \
     --out "$WORK/eval/s$first"

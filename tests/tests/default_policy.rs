@@ -11,11 +11,11 @@ use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::{HELD_OUT_VARIANT, Object, SceneKind, Split, World};
 
-/// Measured when the weights were committed (2026-12-21, the second on-policy round with
-/// swerves drawn a quarter of the time): 8 of these 12 wide-start episodes (0.67; the two
-/// weights before them: 8 and 6; driving blind straight ahead: 3). The floor leaves two episodes of margin, for other CPUs whose SIMD rounding
-/// steers a closed loop elsewhere.
-const FLOOR: f64 = 6.0 / 12.0;
+/// Measured when the weights were committed (2026-12-22, the third on-policy round with
+/// J_clear): 10 of these 12 wide-start episodes (0.83; the two weights before them: 8 and 8;
+/// driving blind straight ahead: 3). The floor leaves two episodes of margin, for other CPUs
+/// whose SIMD rounding steers a closed loop elsewhere.
+const FLOOR: f64 = 8.0 / 12.0;
 
 /// The shipped weights, the default robot and the evaluation camera.
 fn shipped_policy() -> (PolicyDriver, RobotConfig, CameraRig) {
@@ -145,7 +145,7 @@ fn the_default_policy_steers_to_an_object_off_its_heading() {
         "default policy: reached {n}/{} off-heading objects",
         reached.len()
     );
-    // Measured: 12/12, as for the four weights before them (those shipped before the augment
+    // Measured: 12/12, as for the five weights before them (those shipped before the augment
     // fix, which drove straight on whatever they saw: 2/12). The floor leaves three episodes for
     // other CPUs' rounding.
     assert!(n >= 9, "reached {n}/{} off-heading objects", reached.len());
@@ -154,10 +154,11 @@ fn the_default_policy_steers_to_an_object_off_its_heading() {
 /// Measured with the planner front end as it is now (its goal the median end point of 3 s,
 /// turning when blocked): of the 23 obstacle episodes of held-out seeds 0–1 (narrow start),
 /// the shipped policy alone reaches 1 and its goals driven by the classical planner
-/// (`lelan eval --planner`) 10 (2026-12-21; the two weights before: 1 and 11, 0 and 10). Seed 0 alone (11 episodes) swung from 8 to 5 with that change
+/// (`lelan eval --planner`) 11 (2026-12-22; the three weights before: 1 and 10, 1 and 11, 0
+/// and 10). Seed 0 alone (11 episodes) swung from 8 to 5 with that change
 /// while the 44 of seeds 0–3 stayed at 22, so the test takes two seeds; the floor leaves three
 /// episodes for other CPUs' rounding, as above.
-const PLANNED_FLOOR: usize = 7;
+const PLANNED_FLOOR: usize = 8;
 
 #[test]
 fn the_planner_takes_the_default_policy_around_obstacles() {
