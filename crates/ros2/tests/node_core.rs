@@ -152,10 +152,11 @@ fn with_range_points_and_odometry_the_guard_replaces_a_command_into_a_wall() {
     let free = core.tick(1.0);
     assert_eq!(free.status, Status::Moving, "no range data: no guard");
     assert!(free.twist.linear.x > 0.0);
-    // A wall 0.25 m ahead (body radius 0.18 m, margin 0.03 m, 0.4 s rolled out): driving on
-    // would come within the margin.
+    // A wall 0.22 m ahead (body radius 0.18 m, margin 0.03 m, 0.4 s rolled out): the body is
+    // 0.04 m from it, so any forward command above 0.025 m/s comes within the margin (the
+    // shipped policy's is 0.10 m/s on this picture).
     core.on_odometry(lelan_infer::Odometry::default());
-    let wall: Vec<[f64; 2]> = (-30..=30).map(|k| [0.25, k as f64 * 0.01]).collect();
+    let wall: Vec<[f64; 2]> = (-30..=30).map(|k| [0.22, k as f64 * 0.01]).collect();
     core.on_ranges(1.0, &wall).expect("observed");
     core.on_image(1.1, img);
     let guarded = core.tick(1.1);
