@@ -96,7 +96,7 @@ pub const NAMED_ENTITIES: &[(&str, char)] = &[
     ("AElig", 'Æ'),
 ];
 
-/// Python's `html.unescape` for numeric entities and [`NAMED_ENTITIES`] (with `;`).
+/// Python's `html.unescape` for numeric entities and `NAMED_ENTITIES` (with `;`).
 pub fn html_unescape(text: &str) -> String {
     let mut out = String::with_capacity(text.len());
     let mut rest = text;
