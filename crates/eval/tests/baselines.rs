@@ -23,15 +23,6 @@ fn spec(target: u16, start: Pose2, limit_s: f32) -> EpisodeSpec {
     EpisodeSpec::red_box(target, start, limit_s)
 }
 
-/// The episode ran for `t_s` seconds (to the tick).
-fn assert_ended_at(r: &lelan_sim::episode::EpisodeResult, t_s: f32) {
-    assert!(
-        (r.duration_s - t_s).abs() < 1e-4,
-        "ended at {} s, not {t_s} s",
-        r.duration_s
-    );
-}
-
 #[test]
 fn straight_ahead_wins_only_the_target_in_its_lane() {
     let robot = RobotConfig::default();
@@ -62,7 +53,11 @@ fn straight_ahead_wins_only_the_target_in_its_lane() {
     let r = drive_to_cube_at(V2::new(2.0, 0.8));
     assert!(!r.success);
     assert_eq!(r.collision, Some(Contact::Structure));
-    assert_ended_at(&r, 16.1);
+    assert!(
+        (r.duration_s - 16.1).abs() < 1e-4,
+        "ended at {} s",
+        r.duration_s
+    );
 }
 
 #[test]
