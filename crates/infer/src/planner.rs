@@ -188,7 +188,12 @@ impl LatticePlanner {
     /// Whether the body at `pose` is within [`ARRIVAL_MARGIN_M`] of `goal_odom_m` (where
     /// [`LatticePlanner::plan`] stops).
     pub fn arrived(&self, pose: &Pose, goal_odom_m: [f32; 2]) -> bool {
-        distance(pose.to_local(goal_odom_m), [0.0, 0.0]).sqrt() < self.radius_m + ARRIVAL_MARGIN_M
+        self.reached(pose.to_local(goal_odom_m))
+    }
+
+    /// Whether a goal at `goal` (robot frame) is within reach of arrival.
+    fn reached(&self, goal: [f32; 2]) -> bool {
+        distance(goal, [0.0, 0.0]).sqrt() < self.radius_m + ARRIVAL_MARGIN_M
     }
 
     /// The command toward `goal_odom_m` (odometry frame) from `pose`: stop within
@@ -205,7 +210,7 @@ impl LatticePlanner {
             return turn(TURN_RADPS);
         };
         let goal = pose.to_local(goal_odom_m);
-        if !(goal[0].is_finite() && goal[1].is_finite()) || self.arrived(pose, goal_odom_m) {
+        if !(goal[0].is_finite() && goal[1].is_finite()) || self.reached(goal) {
             return turn(0.0);
         }
         let obstacles: Vec<[f32; 2]> = self
