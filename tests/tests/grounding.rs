@@ -22,6 +22,7 @@ fn object(x: f64, z: f64, prompt: &str) -> OfficialObject {
         prompt: vec![Some(prompt.into())],
         teacher: None,
         obstacles_m: Vec::new(),
+        description: None,
     }
 }
 

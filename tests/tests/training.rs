@@ -124,6 +124,7 @@ mod mixing_and_teachers {
                 prompt: vec![Some("go to the box".into())],
                 teacher,
                 obstacles_m: Vec::new(),
+                description: None,
             }],
         }
     }

@@ -77,7 +77,7 @@ fn evaluate(
     device: burn::tensor::Device,
 ) -> anyhow::Result<()> {
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display()
@@ -94,9 +94,18 @@ fn evaluate(
         let grounding = trainer
             .grounding(val, &config)
             .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
+        let relational = trainer
+            .grounding(
+                val,
+                &GroundingConfig {
+                    relational: true,
+                    ..config
+                },
+            )
+            .map_err(|e| anyhow::anyhow!("relational grounding {}: {e}", file.display()))?;
         let g = &v.geometry;
         md += &format!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) |\n",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) |\n",
             file.display(),
             v.pose,
             v.collision,
@@ -116,7 +125,10 @@ fn evaluate(
             g.with_points,
             grounding.rate(),
             grounding.prompts,
-            grounding.chance()
+            grounding.chance(),
+            relational.rate(),
+            relational.prompts,
+            relational.chance()
         );
         let name = file
             .file_stem()
@@ -145,6 +157,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let sampler_config = SamplerConfig {
         output_px: Some(policy_config.image_size_px),
         max_distance_m: run.max_target_distance_m,
+        relation_probability: run.relational_prompts,
         ..SamplerConfig::default()
     };
     let text_config = if policy_config.text_dim == 512 {

@@ -44,6 +44,11 @@ pub struct SamplerConfig {
     pub crop_fraction: (f64, f64),
     /// Probability of a horizontal flip (0.5).
     pub flip_probability: f64,
+    /// Probability that an object some relation singles out among its peers (same noun in
+    /// the frame) is asked for by a relational prompt instead of a stored one
+    /// ([`crate::relation`]: "go to the chair on the left", mirrored with the image); 0, the
+    /// default, draws stored prompts only and leaves the draws of earlier runs unchanged.
+    pub relation_probability: f64,
     /// Rejections of one object's prompt/distance before another frame is drawn (5).
     pub rejections_per_frame: usize,
     /// Frames tried before giving up on a dataset with nothing valid (10 000).
@@ -58,6 +63,7 @@ impl Default for SamplerConfig {
             max_distance_m: 10.0,
             crop_fraction: (0.2, 0.1),
             flip_probability: 0.5,
+            relation_probability: 0.0,
             rejections_per_frame: 5,
             max_frames_tried: 10_000,
         }
@@ -238,6 +244,12 @@ impl<'a> Sampler<'a> {
                     (side * c.crop_fraction.1 * rng.uniform()) as usize,
                 );
                 let flip = rng.uniform() < c.flip_probability;
+                let prompt =
+                    if c.relation_probability > 0.0 && rng.uniform() < c.relation_probability {
+                        relational_prompt(&frame.objects, oi, side, flip, rng).unwrap_or(prompt)
+                    } else {
+                        prompt
+                    };
                 return Ok(Draw {
                     frame: fi,
                     previous: self.previous[fi],
@@ -273,6 +285,24 @@ impl<'a> Sampler<'a> {
             flip: false,
         })
     }
+}
+
+/// A relational prompt for object `object` ([`crate::relation::relations`], one drawn
+/// uniformly, in one of the offline instructor's templates), `None` when none holds.
+fn relational_prompt(
+    objects: &[crate::format::official::OfficialObject],
+    object: usize,
+    front_px: f64,
+    mirrored: bool,
+    rng: &mut SampleRng,
+) -> Option<String> {
+    let relations = crate::relation::relations(objects, object, front_px, mirrored);
+    if relations.is_empty() {
+        return None;
+    }
+    let description = &relations[rng.below(relations.len())];
+    let templates = crate::label::instruct::TEMPLATES;
+    Some(templates[rng.below(templates.len())].replacen("{}", description, 1))
 }
 
 /// The augmentation of one image: take the front view (the first `front_px` columns of the
@@ -336,6 +366,7 @@ mod tests {
             prompt: vec![prompt.map(str::to_owned)],
             teacher: None,
             obstacles_m: Vec::new(),
+            description: None,
         }
     }
 
@@ -386,6 +417,51 @@ mod tests {
         // Same seed, same draws.
         let (mut a, mut b) = (SampleRng(3), SampleRng(3));
         assert_eq!(sampler.draw(&mut a), sampler.draw(&mut b));
+    }
+
+    #[test]
+    fn relational_prompts_name_the_side_the_mirrored_image_shows() {
+        let chair = |x: f64, colour: &str| OfficialObject {
+            description: Some(format!("{colour} chair")),
+            ..object(
+                x,
+                2.0,
+                true,
+                100.0,
+                Some(&format!("go to the {colour} chair")),
+            )
+        };
+        let frames = [frame("a", 0, vec![chair(-0.5, "red"), chair(0.5, "blue")])];
+        let config = SamplerConfig {
+            relation_probability: 1.0,
+            ..SamplerConfig::default()
+        };
+        let sampler = Sampler::new(frames.iter().collect(), config);
+        let mut rng = SampleRng(11);
+        let mut flips = 0;
+        for _ in 0..200 {
+            let d = sampler.draw(&mut rng).expect("a draw");
+            // Object 0 stands left of the camera; a mirrored image shows it on the right.
+            let shown_left = (d.object == 0) != d.flip;
+            let side = if shown_left { "left" } else { "right" };
+            let description = format!("chair on the {side}");
+            assert!(
+                crate::label::instruct::TEMPLATES
+                    .iter()
+                    .any(|t| d.prompt == t.replacen("{}", &description, 1)),
+                "object {} flip {}: {:?}",
+                d.object,
+                d.flip,
+                d.prompt
+            );
+            assert_eq!(d.target_m.0 < 0.0, shown_left);
+            flips += usize::from(d.flip);
+        }
+        assert!((60..140).contains(&flips), "flip rate {flips}/200");
+        // Without relational prompts the stored ones are drawn.
+        let plain = Sampler::new(frames.iter().collect(), SamplerConfig::default());
+        let d = plain.draw(&mut rng).expect("a draw");
+        assert!(d.prompt == "go to the red chair" || d.prompt == "go to the blue chair");
     }
 
     #[test]

@@ -10,3 +10,4 @@ pub mod batch;
 pub mod camera;
 pub mod format;
 pub mod label;
+pub mod relation;

@@ -31,6 +31,11 @@ pub struct GroundingConfig {
     /// Smallest bearing difference between two candidates of one frame, radians (0.15,
     /// about 9°); a frame with a closer pair is left out.
     pub min_bearing_gap_rad: f64,
+    /// Ask relational prompts instead (false): on frames with two or more objects of one
+    /// noun, each of which a relation singles out (`lelan_data::relation`), each of them is
+    /// asked for by its first relation in the first go-to template ("go to the chair on the
+    /// left"), and followed means nearest among that noun's objects.
+    pub relational: bool,
 }
 
 impl Default for GroundingConfig {
@@ -39,6 +44,7 @@ impl Default for GroundingConfig {
             max_frames: 64,
             max_distance_m: 5.0,
             min_bearing_gap_rad: 0.15,
+            relational: false,
         }
     }
 }
@@ -110,16 +116,46 @@ fn qualify(
         prompts: Vec::new(),
         targets_m: Vec::new(),
     };
-    for (oi, o) in f.objects.iter().enumerate() {
+    let usable = |o: &lelan_data::format::official::OfficialObject| {
         let [x, _, z] = o.pose_median;
-        let prompt = o.prompt.iter().flatten().next();
-        let Some(prompt) = prompt else { continue };
-        if !o.obj_detect || o.bbox[3] > image_px as f64 || x.hypot(z) >= config.max_distance_m {
-            continue;
+        o.obj_detect && o.bbox[3] <= image_px as f64 && x.hypot(z) < config.max_distance_m
+    };
+    if config.relational {
+        // The first noun with two or more usable objects, each singled out by a relation.
+        fn noun(o: &lelan_data::format::official::OfficialObject) -> Option<&str> {
+            o.description.as_deref().map(lelan_data::relation::noun_of)
         }
-        g.objects.push(oi);
-        g.prompts.push(prompt.clone());
-        g.targets_m.push((x, z));
+        let group = f.objects.iter().filter_map(noun).find(|n| {
+            let members: Vec<usize> = (0..f.objects.len())
+                .filter(|&i| noun(&f.objects[i]) == Some(n) && usable(&f.objects[i]))
+                .collect();
+            members.len() >= 2
+                && f.objects.iter().filter(|o| noun(o) == Some(n)).count() == members.len()
+        })?;
+        for (oi, o) in f.objects.iter().enumerate() {
+            if noun(o) != Some(group) {
+                continue;
+            }
+            let relations = lelan_data::relation::relations(&f.objects, oi, image_px as f64, false);
+            let first = relations.first()?;
+            let [x, _, z] = o.pose_median;
+            g.objects.push(oi);
+            g.prompts
+                .push(lelan_data::label::instruct::TEMPLATES[0].replacen("{}", first, 1));
+            g.targets_m.push((x, z));
+        }
+    } else {
+        for (oi, o) in f.objects.iter().enumerate() {
+            let [x, _, z] = o.pose_median;
+            let prompt = o.prompt.iter().flatten().next();
+            let Some(prompt) = prompt else { continue };
+            if !usable(o) {
+                continue;
+            }
+            g.objects.push(oi);
+            g.prompts.push(prompt.clone());
+            g.targets_m.push((x, z));
+        }
     }
     let n = g.objects.len();
     if n < 2 {
@@ -222,6 +258,7 @@ mod tests {
             prompt: vec![None, Some(prompt.into())],
             teacher: None,
             obstacles_m: Vec::new(),
+            description: None,
         }
     }
 
@@ -273,6 +310,45 @@ mod tests {
             .map(|g| g.frame)
             .collect();
         assert_eq!(kept, vec![0, 2, 5, 7]);
+    }
+
+    #[test]
+    fn relational_frames_ask_each_object_of_a_noun_by_its_relation() {
+        let c = GroundingConfig {
+            relational: true,
+            ..GroundingConfig::default()
+        };
+        let described = |x: f64, z: f64, d: &str| OfficialObject {
+            description: Some(d.into()),
+            ..object(x, z, &format!("go to the {d}"))
+        };
+        // Two chairs 3 m ahead, 2 m apart, and a lamp: left and right tell the chairs apart.
+        let chairs = frame(vec![
+            described(1.0, 3.0, "red chair"),
+            described(3.0, 9.0, "white lamp"),
+            described(-1.0, 3.0, "blue chair"),
+        ]);
+        // One chair: no relation is needed; two chairs side by side in range: none holds.
+        let lone = frame(vec![
+            described(1.0, 3.0, "red chair"),
+            described(-1.0, 3.0, "lamp"),
+        ]);
+        let level = frame(vec![
+            described(0.05, 3.0, "red chair"),
+            described(-0.05, 3.0, "blue chair"),
+        ]);
+        let got = grounding_frames(&[&lone, &level, &chairs], 224, &c);
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].frame, 2);
+        assert_eq!(got[0].objects, vec![0, 2]);
+        assert_eq!(
+            got[0].prompts,
+            vec![
+                "go to the chair on the right",
+                "go to the chair on the left"
+            ]
+        );
+        assert_eq!(got[0].targets_m, vec![(1.0, 3.0), (-1.0, 3.0)]);
     }
 
     #[test]

@@ -155,6 +155,11 @@ pub struct RunFile {
     /// loader's limit; the 24 commands reach about 4 m).
     #[serde(default = "default_max_target_distance_m")]
     pub max_target_distance_m: f64,
+    /// Share of the draws whose object, when a relation singles it out among objects of its
+    /// kind in the frame, gets a relational prompt ("go to the chair on the left") instead of
+    /// a stored one (`lelan_data::relation`; default 0: stored prompts only).
+    #[serde(default)]
+    pub relational_prompts: f64,
 }
 
 /// Frames of one split of every dataset of a run, with their sampling weights.
@@ -197,6 +202,12 @@ impl RunFile {
             return Err(invalid(format!(
                 "max_target_distance_m = {} must be a positive number of metres",
                 run.max_target_distance_m
+            )));
+        }
+        if !(0.0..=1.0).contains(&run.relational_prompts) {
+            return Err(invalid(format!(
+                "relational_prompts = {} must be a share between 0 and 1",
+                run.relational_prompts
             )));
         }
         for d in &run.dataset {

@@ -33,6 +33,10 @@ pub struct OfficialObject {
     /// keep_obstacles` (empty otherwise).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub obstacles_m: Vec<[f64; 2]>,
+    /// The labeling pipeline's description of the object ("white and grey chair"), from which
+    /// the sampler can make relational prompts ([`crate::relation`]): our format only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
 }
 
 impl OfficialObject {
@@ -258,6 +262,7 @@ pub fn decode_frame(bytes: &[u8], path: &Path) -> Result<Option<Vec<OfficialObje
             prompt,
             teacher: None,
             obstacles_m: Vec::new(),
+            description: None,
         });
     }
     Ok(Some(out))
@@ -398,6 +403,7 @@ mod tests {
             prompt: vec![],
             teacher: Some(vec![[0.0, 0.0], [end_m[0] / 0.12, end_m[1] / 0.12]]),
             obstacles_m: Vec::new(),
+            description: None,
         };
         // An object 45° to the left, 2√2 m away: the line is forward = left. The end 1 m
         // forward, 0 m left lies 1/√2 m off it; an end on the line, 0 m.

@@ -371,6 +371,7 @@ pub fn read_dataset(
                         prompt: o.prompts.iter().cloned().map(Some).collect(),
                         teacher: o.teacher.clone(),
                         obstacles_m: o.obstacles_m.clone(),
+                        description: Some(o.description.clone()),
                     })
                     .collect(),
             });
