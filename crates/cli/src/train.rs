@@ -201,7 +201,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         } else {
             val_frames.iter().collect()
         },
-        sampler_config,
+        // Validation draws stored prompts only, so that its figures compare across runs with
+        // and without relational prompts (the relational ones have their own measure).
+        SamplerConfig {
+            relation_probability: 0.0,
+            ..sampler_config
+        },
     );
     if !args.evaluate.is_empty() {
         return evaluate(&args.evaluate, &run, &val, device);
