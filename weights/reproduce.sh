@@ -6,9 +6,11 @@
 # through other training worlds, label, and fine-tune once more with the swerving teachers
 # drawn a quarter of the time; drive that one through a third set of worlds, label, and
 # fine-tune with J_clear (the predicted path kept clear of the labeled obstacle points);
-# evaluate on held-out worlds. About 3 hours on a 2-core CPU (2026-12-20/22: 3 + 12 + 11 + 6
-# min filming and driving, 9 + 7 + 6 + 6 + 7 min labeling, 33 + 3 + 4 × 19 + 14 min
-# training). The datasets with something in the way keep their labels' obstacle points
+# drive that one through a fourth set, label, fine-tune; fine-tune once more with relational
+# prompts made from each frame's labels; evaluate on held-out worlds. About 4 hours on a
+# 2-core CPU (2026-12-20/22: 3 + 12 + 11 + 6 + 7.5 min filming and driving, 9 + 7 + 6 + 6 +
+# 7 + 5.5 min labeling, 33 + 3 + 4 × 19 + 14 + 22 + 24 min training, the last two beside
+# another training run). The datasets with something in the way keep their labels' obstacle points
 # (weights/label/keep_obstacles.toml); steps before the last do not use them.
 # Usage: weights/reproduce.sh [WORK]
 set -euo pipefail
@@ -67,7 +69,12 @@ $L sim drive --weights "$WORK/finetune_swerve/policy.safetensors" --first-seed 2
   --out "$WORK/walks_policy3"
 $L label --walk "$(ls -d "$WORK"/walks_policy3/p* | paste -sd,)" --out "$WORK/labeled_policy3" --quality "${K[@]}"
 $L train --config weights/finetune_clearance.toml --root "$WORK"
-cp "$WORK/finetune_clearance/policy.safetensors" weights/tiny.safetensors
+$L sim drive --weights "$WORK/finetune_clearance/policy.safetensors" --first-seed 3200 --seeds 400 \
+  --out "$WORK/walks_policy4"
+$L label --walk "$(ls -d "$WORK"/walks_policy4/p* | paste -sd,)" --out "$WORK/labeled_policy4" --quality "${K[@]}"
+$L train --config weights/finetune_policy4.toml --root "$WORK"
+$L train --config weights/finetune_relational.toml --root "$WORK"
+cp "$WORK/finetune_relational/policy.safetensors" weights/tiny.safetensors
 for first in 0 100 200 300; do
   $L eval --weights weights/tiny.safetensors --seeds 4 --first-seed $first --start wide,narrow \
     --out "$WORK/eval/s$first"

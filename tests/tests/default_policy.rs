@@ -11,10 +11,10 @@ use lelan_sim::render::CameraRig;
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::world::{HELD_OUT_VARIANT, Object, SceneKind, Split, World};
 
-/// Measured when the weights were committed (2026-12-22, the third on-policy round with
-/// J_clear): 10 of these 12 wide-start episodes (0.83; the two weights before them: 8 and 8;
-/// driving blind straight ahead: 3). The floor leaves two episodes of margin, for other CPUs
-/// whose SIMD rounding steers a closed loop elsewhere.
+/// Measured when the weights were committed (2026-12-22, relational prompts after a fourth
+/// on-policy round): 10 of these 12 wide-start episodes (0.83; the three weights before them:
+/// 10, 8 and 8; driving blind straight ahead: 3). The floor leaves two episodes of margin, for
+/// other CPUs whose SIMD rounding steers a closed loop elsewhere.
 const FLOOR: f64 = 8.0 / 12.0;
 
 /// The shipped weights, the default robot and the evaluation camera.
@@ -153,12 +153,12 @@ fn the_default_policy_steers_to_an_object_off_its_heading() {
 
 /// Measured with the planner front end as it is now (its goal the median end point of 3 s,
 /// turning when blocked): of the 23 obstacle episodes of held-out seeds 0–1 (narrow start),
-/// the shipped policy alone reaches 1 and its goals driven by the classical planner
-/// (`lelan eval --planner`) 11 (2026-12-22; the three weights before: 1 and 10, 1 and 11, 0
-/// and 10). Seed 0 alone (11 episodes) swung from 8 to 5 with that change
-/// while the 44 of seeds 0–3 stayed at 22, so the test takes two seeds; the floor leaves three
-/// episodes for other CPUs' rounding, as above.
-const PLANNED_FLOOR: usize = 8;
+/// the shipped policy alone reaches 10 and its goals driven by the classical planner
+/// (`lelan eval --planner`) 14 (2026-12-22; the weights before: 1 and 11, and before them 1
+/// and 10, 1 and 11, 0 and 10). Seed 0 alone (11 episodes) swung from 8 to 5 with a change of
+/// the front end while the 44 of seeds 0–3 stayed at 22, so the test takes two seeds; the
+/// floor leaves three episodes for other CPUs' rounding, as above.
+const PLANNED_FLOOR: usize = 11;
 
 #[test]
 fn the_planner_takes_the_default_policy_around_obstacles() {
