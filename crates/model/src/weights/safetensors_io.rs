@@ -219,8 +219,16 @@ pub fn to_bytes_with_blobs(
             view(k, Dtype::U8, vec![bytes.len()], bytes),
         )
     }));
-    let meta: std::collections::HashMap<String, String> = metadata.clone().into_iter().collect();
-    let bytes = safetensors::serialize(views, Some(meta))
+    // safetensors 0.8 sizes the header map by tensors plus metadata entries, so no tensors and
+    // an empty metadata map come out as `{},"__metadata__":{}}`, not JSON: leave the empty map
+    // out then (every other file keeps its bytes).
+    let meta = (!(views.is_empty() && metadata.is_empty())).then(|| {
+        metadata
+            .clone()
+            .into_iter()
+            .collect::<std::collections::HashMap<String, String>>()
+    });
+    let bytes = safetensors::serialize(views, meta)
         .unwrap_or_else(|e| panic!("safetensors serialisation failed: {e}"));
     canonical_header(bytes)
 }
@@ -282,6 +290,23 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WeightError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn no_tensors_and_no_metadata_write_a_file_that_reads_back_empty() {
+        // The fuzzer's input `\x02\0\0\0\0\0\0\0{}` read as an empty file, and writing that
+        // again panicked: safetensors 0.8 wrote a header that is not JSON.
+        let bytes = to_bytes(&BTreeMap::new(), &BTreeMap::new());
+        assert_eq!(&bytes[8..], b"{}      ");
+        let back = read_bytes(&bytes, Path::new("empty.safetensors")).expect("reads");
+        assert!(back.tensors.is_empty() && back.metadata.is_empty());
+        // Metadata without tensors, and tensors without metadata, still round-trip.
+        let meta = BTreeMap::from([("k".to_string(), "v".to_string())]);
+        let back = read_bytes(&to_bytes(&BTreeMap::new(), &meta), Path::new("m")).expect("reads");
+        assert_eq!(back.metadata, meta);
+        let one = BTreeMap::from([("t".to_string(), HostTensor::new(vec![1], vec![2.0]))]);
+        let back = read_bytes(&to_bytes(&one, &BTreeMap::new()), Path::new("t")).expect("reads");
+        assert_eq!(back.tensors["t"].data, vec![2.0]);
+    }
 
     #[test]
     fn the_same_tensors_and_metadata_give_the_same_bytes() {
