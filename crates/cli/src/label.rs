@@ -14,7 +14,7 @@ use lelan_data::format::walk::Walk;
 use lelan_data::label::LabelConfig;
 use lelan_data::label::degrade::Degradation;
 use lelan_data::label::depth::DepthFormat;
-use lelan_data::label::instruct::COLOUR_WORDS;
+use lelan_data::label::instruct::noun_of;
 use lelan_data::label::job::{
     DescribeChoice, InstructChoice, LabelInput, LabelJob, StageChoice, build_stages, folder_items,
     label_walks_quality, walk_items,
@@ -329,17 +329,6 @@ pub struct StatsArgs {
     pub top: usize,
 }
 
-/// The noun of a description: the words after its colours ("white and grey office chair" →
-/// "office chair").
-pub fn noun_of(description: &str) -> String {
-    let words: Vec<&str> = description.split_whitespace().collect();
-    let start = words
-        .iter()
-        .rposition(|w| COLOUR_WORDS.contains(w) || *w == "and")
-        .map_or(0, |i| i + 1);
-    words[start.min(words.len())..].join(" ")
-}
-
 /// Runs `lelan data stats`.
 pub fn stats(a: StatsArgs) -> anyhow::Result<()> {
     let report = read_dataset(&a.dir, a.verify, false)?;
@@ -358,7 +347,9 @@ pub fn stats(a: StatsArgs) -> anyhow::Result<()> {
         .count();
     let mut nouns = BTreeMap::<String, usize>::new();
     for o in report.records.iter().flat_map(|r| &r.objects) {
-        *nouns.entry(noun_of(&o.description)).or_default() += 1;
+        *nouns
+            .entry(noun_of(&o.description).to_string())
+            .or_default() += 1;
     }
     let mut top: Vec<(String, f64)> = nouns.iter().map(|(n, c)| (n.clone(), *c as f64)).collect();
     top.sort_by(|x, y| y.1.total_cmp(&x.1).then(x.0.cmp(&y.0)));

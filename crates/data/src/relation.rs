@@ -17,7 +17,7 @@
 //!   every peer at least [`BEARING_MARGIN_RAD`] to its right (left).
 
 use crate::format::official::OfficialObject;
-use crate::label::instruct::COLOUR_WORDS;
+use crate::label::instruct::noun_of;
 
 /// An anchor this near the target can name it, metres.
 pub const ANCHOR_RANGE_M: f64 = 1.5;
@@ -27,27 +27,6 @@ pub const RELATION_MARGIN_M: f64 = 0.75;
 pub const SIDE_BEARING_RAD: f64 = 0.6;
 /// How far every peer must lie to the other side, radians.
 pub const BEARING_MARGIN_RAD: f64 = 0.2;
-
-/// The noun of a description: the words after its colour words ("white and grey office
-/// chair" → "office chair"); the whole description when it has none, or nothing after them.
-pub fn noun_of(description: &str) -> &str {
-    let d = description.trim();
-    let mut rest = d;
-    let mut cut = 0;
-    for (i, w) in d.split_whitespace().enumerate() {
-        if COLOUR_WORDS.contains(&w) || w == "and" {
-            cut = i + 1;
-        }
-    }
-    for _ in 0..cut {
-        rest = rest
-            .trim_start()
-            .split_once(char::is_whitespace)
-            .map_or("", |(_, r)| r);
-    }
-    let rest = rest.trim();
-    if rest.is_empty() { d } else { rest }
-}
 
 /// The relational descriptions of object `target` of `objects` ("chair next to the black
 /// suitcase", "nearest chair", "chair on the left"); empty when it has no peer (no other
@@ -138,14 +117,6 @@ mod tests {
             obstacles_m: Vec::new(),
             description: Some(description.into()),
         }
-    }
-
-    #[test]
-    fn nouns_drop_colour_words() {
-        assert_eq!(noun_of("white and grey office chair"), "office chair");
-        assert_eq!(noun_of("red chair"), "chair");
-        assert_eq!(noun_of("chair"), "chair");
-        assert_eq!(noun_of("grey"), "grey");
     }
 
     #[test]

@@ -123,7 +123,9 @@ fn qualify(
     if config.relational {
         // The first noun with two or more usable objects, each singled out by a relation.
         fn noun(o: &lelan_data::format::official::OfficialObject) -> Option<&str> {
-            o.description.as_deref().map(lelan_data::relation::noun_of)
+            o.description
+                .as_deref()
+                .map(lelan_data::label::instruct::noun_of)
         }
         let group = f.objects.iter().filter_map(noun).find(|n| {
             let members: Vec<usize> = (0..f.objects.len())

@@ -87,13 +87,10 @@ impl Instructor for TemplateInstructor {
         }
         let mut out: Vec<String> = TEMPLATES.iter().map(|t| t.replacen("{}", d, 1)).collect();
         // The noun alone: after the colour words ("white and grey chair" → "chair").
-        let words: Vec<&str> = d.split_whitespace().collect();
-        let start = words
-            .iter()
-            .rposition(|w| COLOUR_WORDS.contains(w) || *w == "and")
-            .map_or(0, |i| i + 1);
-        if start > 0 && start < words.len() {
-            out.push(TEMPLATES[0].replacen("{}", &words[start..].join(" "), 1));
+        let noun = noun_of(d);
+        if noun != d {
+            let noun = noun.split_whitespace().collect::<Vec<_>>().join(" ");
+            out.push(TEMPLATES[0].replacen("{}", &noun, 1));
         }
         Ok(out)
     }
@@ -101,6 +98,21 @@ impl Instructor for TemplateInstructor {
     fn source(&self) -> String {
         "templates".into()
     }
+}
+
+/// The noun of a description: what follows its last colour word or "and" ("white and grey
+/// office chair" → "office chair"); the whole description when it has none, or nothing
+/// after it.
+pub fn noun_of(description: &str) -> &str {
+    let d = description.trim();
+    let (mut rest, mut noun) = (d, d);
+    while let Some(word) = rest.split_whitespace().next() {
+        rest = rest.trim_start()[word.len()..].trim_start();
+        if COLOUR_WORDS.contains(&word) || word == "and" {
+            noun = rest;
+        }
+    }
+    if noun.is_empty() { d } else { noun }
 }
 
 /// Colour words the template instructor knows to drop.
@@ -126,6 +138,14 @@ mod tests {
             TEMPLATES.len()
         );
         assert!(TemplateInstructor.instruct("  ").is_err());
+    }
+
+    #[test]
+    fn nouns_drop_colour_words() {
+        assert_eq!(noun_of("white and grey office chair"), "office chair");
+        assert_eq!(noun_of(" red  chair "), "chair");
+        assert_eq!(noun_of("chair"), "chair");
+        assert_eq!(noun_of("grey"), "grey");
     }
 
     #[test]
