@@ -1,5 +1,6 @@
 //! Training resumes exactly: a run stopped after 2 steps and resumed from its checkpoint ends
-//! with the same weights, bit for bit, as a run of 4 uninterrupted steps.
+//! with the same weights, bit for bit, as a run of 4 uninterrupted steps; so does a run whose
+//! batches are drawn ahead on another thread.
 
 use std::path::Path;
 
@@ -60,6 +61,30 @@ fn resumed_run_equals_uninterrupted_run() {
     assert!(
         (losses[1].learning_rate - 1e-4).abs() < 1e-15,
         "warm-up reaches the peak at step 1"
+    );
+
+    // The same steps on batches drawn ahead on another thread (as `lelan train` draws them).
+    let mut ahead = Trainer::new(
+        config(),
+        policy_config(),
+        ClipTextConfig::tiny(),
+        device.clone(),
+    );
+    let (plan, rng) = (ahead.plan(), ahead.rng.clone());
+    let ahead_losses = plan.prefetch(&sampler, rng, |next| {
+        (0..4)
+            .map(|_| {
+                let (batch, rng_after) = next().expect("batch");
+                ahead.step_on(batch, rng_after).expect("step")
+            })
+            .collect::<Vec<_>>()
+    });
+    assert_eq!(ahead_losses, losses, "batches drawn ahead, same losses");
+    assert_eq!(ahead.rng, straight.rng);
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&straight.model),
+        &native_tensors(&ahead.model),
+        "batches drawn ahead",
     );
 
     let dir = scratch_dir("resume");

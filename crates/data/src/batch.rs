@@ -571,20 +571,74 @@ fn load(path: &std::path::Path) -> Result<RgbImage, BatchError> {
         })
 }
 
-fn to_tensor(
-    images: &[RgbImage],
-    side: usize,
-    device: &burn::tensor::Device,
-) -> burn::tensor::Tensor<4> {
-    let channels = 3 * images.len();
-    let data: Vec<f32> = images
-        .iter()
-        .flat_map(|img| lelan_model::preprocess::normalise_rgb8_chw(img.as_raw(), side, side))
-        .collect();
-    burn::tensor::Tensor::from_data(
-        burn::tensor::TensorData::new(data, [1, channels, side, side]),
-        device,
-    )
+/// `images` ImageNet-normalised, channel-major, one after another.
+fn normalised(images: &[RgbImage], side: usize, out: &mut Vec<f32>) {
+    for img in images {
+        out.extend(lelan_model::preprocess::normalise_rgb8_chw(
+            img.as_raw(),
+            side,
+            side,
+        ));
+    }
+}
+
+/// A batch decoded and augmented in host memory, not yet on a device: what
+/// [`Sampler::assemble_host`] makes (on any thread; it is `Send`) and
+/// [`HostBatch::to_device`] turns into a [`Batch`]. Its fields are [`Batch`]'s, flattened.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostBatch {
+    /// Samples.
+    pub samples: usize,
+    /// Side of the current images.
+    pub side: usize,
+    /// `[samples, 3, side, side]`.
+    pub image: Vec<f32>,
+    /// `[samples, 6, h, h]` and `h`, when asked for.
+    pub history: Option<(Vec<f32>, usize)>,
+    /// `[samples, 2]`.
+    pub target_m: Vec<f32>,
+    /// One per sample.
+    pub prompts: Vec<String>,
+    /// `[samples, TEACHER_STEPS, 2]`.
+    pub teacher: Vec<f32>,
+    /// `[samples]`.
+    pub teacher_valid: Vec<f32>,
+    /// Points per sample (at least 1).
+    pub points: usize,
+    /// `[samples, points, 2]`.
+    pub obstacles_m: Vec<f32>,
+    /// `[samples, points]`.
+    pub obstacles_valid: Vec<f32>,
+}
+
+impl HostBatch {
+    /// The batch on `device`.
+    pub fn to_device(self, device: &burn::tensor::Device) -> Batch {
+        use burn::tensor::{Tensor, TensorData};
+        let (n, side, points) = (self.samples, self.side, self.points);
+        Batch {
+            image: Tensor::from_data(TensorData::new(self.image, [n, 3, side, side]), device),
+            history: self.history.map(|(h, px)| {
+                let channels = h.len() / (n * px * px);
+                Tensor::from_data(TensorData::new(h, [n, channels, px, px]), device)
+            }),
+            target_m: Tensor::from_data(TensorData::new(self.target_m, [n, 2]), device),
+            prompts: self.prompts,
+            teacher: Tensor::from_data(
+                TensorData::new(self.teacher, [n, TEACHER_STEPS, 2]),
+                device,
+            ),
+            teacher_valid: Tensor::from_data(TensorData::new(self.teacher_valid, [n]), device),
+            obstacles_m: Tensor::from_data(
+                TensorData::new(self.obstacles_m, [n, points, 2]),
+                device,
+            ),
+            obstacles_valid: Tensor::from_data(
+                TensorData::new(self.obstacles_valid, [n, points]),
+                device,
+            ),
+        }
+    }
 }
 
 impl Sampler<'_> {
@@ -596,6 +650,16 @@ impl Sampler<'_> {
         history_px: Option<usize>,
         device: &burn::tensor::Device,
     ) -> Result<Batch, BatchError> {
+        Ok(self.assemble_host(draws, history_px)?.to_device(device))
+    }
+
+    /// [`Sampler::assemble`] up to the device: the decoding and augmentation, which need no
+    /// device and can run on another thread while the device works on the previous batch.
+    pub fn assemble_host(
+        &self,
+        draws: &[Draw],
+        history_px: Option<usize>,
+    ) -> Result<HostBatch, BatchError> {
         if draws.is_empty() {
             return Err(BatchError::Empty);
         }
@@ -607,7 +671,7 @@ impl Sampler<'_> {
         for d in draws {
             let current = load(&self.frames[d.frame].image)?;
             let augmented = augment(&current, d.crop_px, d.flip, front, side);
-            images.push(to_tensor(std::slice::from_ref(&augmented), side, device));
+            normalised(std::slice::from_ref(&augmented), side, &mut images);
             if let Some(h) = history_px {
                 let previous = if d.previous == d.frame {
                     current.clone()
@@ -625,7 +689,7 @@ impl Sampler<'_> {
                         )
                     })
                     .collect();
-                histories.push(to_tensor(&frames, h, device));
+                normalised(&frames, h, &mut histories);
             }
             targets.extend([d.target_m.0 as f32, d.target_m.1 as f32]);
             prompts.push(d.prompt.clone());
@@ -659,30 +723,18 @@ impl Sampler<'_> {
             obstacles.extend(std::iter::repeat_n(0.0f32, 2 * (most - p.len())));
             present.extend((0..most).map(|k| if k < p.len() { 1.0f32 } else { 0.0 }));
         }
-        Ok(Batch {
-            image: burn::tensor::Tensor::cat(images, 0),
-            history: (!histories.is_empty()).then(|| burn::tensor::Tensor::cat(histories, 0)),
-            target_m: burn::tensor::Tensor::from_data(
-                burn::tensor::TensorData::new(targets, [n, 2]),
-                device,
-            ),
+        Ok(HostBatch {
+            samples: n,
+            side,
+            image: images,
+            history: history_px.map(|h| (histories, h)),
+            target_m: targets,
             prompts,
-            teacher: burn::tensor::Tensor::from_data(
-                burn::tensor::TensorData::new(teacher, [n, TEACHER_STEPS, 2]),
-                device,
-            ),
-            teacher_valid: burn::tensor::Tensor::from_data(
-                burn::tensor::TensorData::new(valid, [n]),
-                device,
-            ),
-            obstacles_m: burn::tensor::Tensor::from_data(
-                burn::tensor::TensorData::new(obstacles, [n, most, 2]),
-                device,
-            ),
-            obstacles_valid: burn::tensor::Tensor::from_data(
-                burn::tensor::TensorData::new(present, [n, most]),
-                device,
-            ),
+            teacher,
+            teacher_valid: valid,
+            points: most,
+            obstacles_m: obstacles,
+            obstacles_valid: present,
         })
     }
 }

@@ -7,11 +7,12 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use lelan_data::batch::Sampler;
+use lelan_data::batch::{HostBatch, SampleRng, Sampler};
 
 use crate::geometry::GeometryBin;
 use crate::{
-    CheckpointError, GroundingConfig, GroundingStats, RunFile, StepStats, Trainer, ValidationStats,
+    CheckpointError, DrawError, GroundingConfig, GroundingStats, RunFile, StepStats, Trainer,
+    ValidationStats,
 };
 
 /// Why a run stopped.
@@ -193,7 +194,9 @@ pub struct Validation<'a> {
 /// Trains `trainer` to its `total_steps` on `train`, validating on `val` every `run.every`
 /// steps and at the end. At each validation it appends the bins, calls `report` (which may
 /// draw charts), writes the metrics row, then the checkpoint and `policy.safetensors`, in
-/// that order, into `run.out_dir`.
+/// that order, into `run.out_dir`. The batches are drawn and decoded one ahead on a thread of
+/// their own ([`crate::BatchPlan::prefetch`]), in the order [`Trainer::step`] draws them: the
+/// weights are those of steps taken one by one.
 pub fn train(
     trainer: &mut Trainer,
     run: &RunFile,
@@ -201,15 +204,33 @@ pub fn train(
     val: &Sampler<'_>,
     mut report: impl FnMut(&Validation<'_>) -> Result<(), String>,
 ) -> Result<(), SessionError> {
-    let checkpoint = run.out_dir.join("checkpoint.safetensors");
     let mut log = MetricsLog::open(&run.out_dir, trainer.step)?;
+    if trainer.step >= trainer.config.total_steps {
+        return Ok(());
+    }
+    let (plan, rng) = (trainer.plan(), trainer.rng.clone());
+    plan.prefetch(train, rng, |next| {
+        steps(trainer, run, next, val, &mut log, &mut report)
+    })
+}
+
+/// [`train`]'s loop, on the batches `next` draws.
+fn steps(
+    trainer: &mut Trainer,
+    run: &RunFile,
+    next: &mut dyn FnMut() -> Result<(HostBatch, SampleRng), DrawError>,
+    val: &Sampler<'_>,
+    log: &mut MetricsLog,
+    report: &mut impl FnMut(&Validation<'_>) -> Result<(), String>,
+) -> Result<(), SessionError> {
+    let checkpoint = run.out_dir.join("checkpoint.safetensors");
     let start = Instant::now();
     let first = trainer.step;
     while trainer.step < trainer.config.total_steps {
-        let s = trainer.step(train).map_err(|source| SessionError::Step {
-            what: format!("step {}", trainer.step),
-            source,
-        })?;
+        let what = format!("step {}", trainer.step);
+        let s = next()
+            .and_then(|(host, rng_after)| trainer.step_on(host, rng_after))
+            .map_err(|source| SessionError::Step { what, source })?;
         log.train_curve.push((s.step, s.pose));
         let done = trainer.step;
         let mut row = format!(
@@ -276,7 +297,7 @@ pub fn train(
             validation: &v,
             grounding: grounding.as_ref(),
             steps_per_s: (done - first) as f64 / start.elapsed().as_secs_f64().max(1e-9),
-            log: &log,
+            log: &*log,
         })
         .map_err(SessionError::Report)?;
         log.row(&row)?;

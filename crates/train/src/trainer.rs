@@ -4,7 +4,7 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use lelan_cpu::{CpuPolicy, TapedGradients};
-use lelan_data::batch::{SampleRng, Sampler};
+use lelan_data::batch::{HostBatch, SampleRng, Sampler};
 use lelan_model::text::{
     ClipTextConfig, ClipTextTower, ClipTokenizer, Padding, PromptEncoder, load_clip,
 };
@@ -269,6 +269,60 @@ pub fn forward_backward<M: Module>(
     }
 }
 
+/// Why a batch could not be drawn (a sampling or decoding error).
+pub type DrawError = Box<dyn std::error::Error + Send + Sync>;
+
+/// What decides a trainer's batches besides the sampler and the generator
+/// ([`Trainer::plan`]); it borrows nothing, so another thread can draw with it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchPlan {
+    /// Samples per batch.
+    pub batch_size: usize,
+    /// Side of the history frames, for a policy with a history encoder.
+    pub history_px: Option<usize>,
+}
+
+impl BatchPlan {
+    /// Draws `batch_size` samples with `rng` and decodes them in host memory.
+    pub fn draw(&self, sampler: &Sampler<'_>, rng: &mut SampleRng) -> Result<HostBatch, DrawError> {
+        let draws = (0..self.batch_size)
+            .map(|_| sampler.draw(rng))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(sampler.assemble_host(&draws, self.history_px)?)
+    }
+
+    /// Runs `work` with `next`, which returns the batches this plan draws from `sampler`
+    /// starting with `rng`, in order, each with the generator after it: the batches and
+    /// generators [`Trainer::step`] would draw. They are drawn and decoded on a thread of
+    /// their own, one batch ahead, so that the decoding overlaps the step that runs meanwhile.
+    pub fn prefetch<R>(
+        self,
+        sampler: &Sampler<'_>,
+        rng: SampleRng,
+        work: impl FnOnce(&mut dyn FnMut() -> Result<(HostBatch, SampleRng), DrawError>) -> R,
+    ) -> R {
+        std::thread::scope(|scope| {
+            let (tx, rx) = std::sync::mpsc::sync_channel(1);
+            scope.spawn(move || {
+                let mut rng = rng;
+                loop {
+                    let drawn = self.draw(sampler, &mut rng).map(|h| (h, rng.clone()));
+                    let failed = drawn.is_err();
+                    // The receiver is gone once `work` returns: nothing more is wanted.
+                    if tx.send(drawn).is_err() || failed {
+                        break;
+                    }
+                }
+            });
+            let mut next = move || {
+                rx.recv()
+                    .map_err(|_| DrawError::from("the batch thread stopped"))?
+            };
+            work(&mut next)
+        })
+    }
+}
+
 impl Trainer {
     /// A fresh run; `device` must be an autodiff device. It seeds the device's generator with
     /// `config.seed`, which the weights and every step's dropout then draw from: a second
@@ -358,6 +412,18 @@ impl Trainer {
         }
     }
 
+    /// What decides this trainer's batches besides the sampler and the generator.
+    pub fn plan(&self) -> BatchPlan {
+        BatchPlan {
+            batch_size: self.config.batch_size,
+            history_px: self
+                .policy_config
+                .history
+                .as_ref()
+                .map(|h| self.config.history_px.unwrap_or(h.image_size_px)),
+        }
+    }
+
     /// Draws a batch of `batch_size` samples with `rng` and runs the text tower on it: the
     /// policy's input and the targets.
     fn draw_batch(
@@ -366,10 +432,8 @@ impl Trainer {
         rng: &mut SampleRng,
     ) -> Result<(PolicyInput, lelan_data::batch::Batch), Box<dyn std::error::Error + Send + Sync>>
     {
-        let draws = (0..self.config.batch_size)
-            .map(|_| sampler.draw(rng))
-            .collect::<Result<Vec<_>, _>>()?;
-        self.input_of(sampler, &draws)
+        let host = self.plan().draw(sampler, rng)?;
+        self.input_from(host.to_device(&self.device))
     }
 
     /// Decodes `draws` (history frames at the run's side, when the policy has a history
@@ -380,12 +444,16 @@ impl Trainer {
         draws: &[lelan_data::batch::Draw],
     ) -> Result<(PolicyInput, lelan_data::batch::Batch), Box<dyn std::error::Error + Send + Sync>>
     {
-        let history_px = self
-            .policy_config
-            .history
-            .as_ref()
-            .map(|h| self.config.history_px.unwrap_or(h.image_size_px));
-        let batch = sampler.assemble(draws, history_px, &self.device)?;
+        let batch = sampler.assemble(draws, self.plan().history_px, &self.device)?;
+        self.input_from(batch)
+    }
+
+    /// The text tower on `batch`'s prompts: the policy's input, and the batch.
+    fn input_from(
+        &self,
+        batch: lelan_data::batch::Batch,
+    ) -> Result<(PolicyInput, lelan_data::batch::Batch), Box<dyn std::error::Error + Send + Sync>>
+    {
         let text = self.text_features(&batch.prompts)?;
         let input = PolicyInput {
             image: batch.image.clone(),
@@ -468,7 +536,20 @@ impl Trainer {
         sampler: &Sampler<'_>,
     ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
         let mut rng = self.rng.clone();
-        let (input, batch) = self.draw_batch(sampler, &mut rng)?;
+        let host = self.plan().draw(sampler, &mut rng)?;
+        self.step_on(host, rng)
+    }
+
+    /// One optimiser step on `host`, the batch [`Trainer::plan`] draws from the sampler with
+    /// `rng`; `rng_after` is that generator after the draw. The same step
+    /// as [`Trainer::step`], with the drawing done elsewhere (another thread, ahead of time).
+    pub fn step_on(
+        &mut self,
+        host: HostBatch,
+        rng_after: SampleRng,
+    ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
+        let rng = rng_after;
+        let (input, batch) = self.input_from(host.to_device(&self.device))?;
         let mut parts = None;
         let collision_weight = self.config.collision_weight;
         let (clearance_weight, clearance_m) =
