@@ -38,6 +38,11 @@ pub struct TrainArgs {
     /// (the same samples for each), print the table and write `<out_dir>/evaluate.md`.
     #[arg(long, value_delimiter = ',')]
     pub evaluate: Vec<PathBuf>,
+    /// Train nothing that is kept: time rounds of this many steps on the run file's data,
+    /// alternating batches drawn on the step's own thread with batches drawn ahead on another
+    /// (as a run draws them), and print steps/s of each, their ratio and the drawing alone.
+    #[arg(long)]
+    pub bench_steps: Option<usize>,
 }
 
 /// The frames of `split`, printing what was skipped.
@@ -237,6 +242,9 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         run.trainer.preset,
         input_px
     );
+    if let Some(steps) = args.bench_steps {
+        return bench_steps(&mut trainer, &train, steps);
+    }
     lelan_train::session::train(&mut trainer, &run, &train, &val, |r| {
         report(r, &run.out_dir).map_err(|e| format!("{e:#}"))
     })?;
@@ -244,6 +252,54 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         "done: {} steps; checkpoint.safetensors, policy.safetensors, metrics.csv and loss.png in {}",
         trainer.step,
         run.out_dir.display()
+    );
+    Ok(())
+}
+
+/// `--bench-steps N`: three rounds each of `steps` steps with the batch drawn in the step
+/// and drawn ahead, interleaved, then the drawing alone; medians over the rounds.
+fn bench_steps(trainer: &mut Trainer, train: &Sampler<'_>, steps: usize) -> anyhow::Result<()> {
+    use std::time::Instant;
+    anyhow::ensure!(steps > 0, "--bench-steps must be at least 1");
+    let error = |e: lelan_train::DrawError| anyhow::anyhow!("benchmark step: {e}");
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mut inline, mut ahead, mut drawing) = (Vec::new(), Vec::new(), Vec::new());
+    // One untimed step first (allocations, caches).
+    trainer.step(train).map_err(error)?;
+    for _ in 0..3 {
+        let t = Instant::now();
+        for _ in 0..steps {
+            trainer.step(train).map_err(error)?;
+        }
+        inline.push(steps as f64 / t.elapsed().as_secs_f64());
+        let (plan, rng) = (trainer.plan(), trainer.rng.clone());
+        let t = Instant::now();
+        plan.prefetch(train, rng, |next| {
+            for _ in 0..steps {
+                let (batch, rng_after) = next()?;
+                trainer.step_on(batch, rng_after)?;
+            }
+            Ok::<_, lelan_train::DrawError>(())
+        })
+        .map_err(error)?;
+        ahead.push(steps as f64 / t.elapsed().as_secs_f64());
+        let mut rng = trainer.rng.clone();
+        let t = Instant::now();
+        for _ in 0..steps {
+            plan.draw(train, &mut rng).map_err(error)?;
+        }
+        drawing.push(t.elapsed().as_secs_f64() * 1e3 / steps as f64);
+    }
+    let (inline, ahead, drawing) = (median(inline), median(ahead), median(drawing));
+    println!(
+        "batch {}: drawn in the step {inline:.2} steps/s ({:.0} ms), drawn ahead {ahead:.2} steps/s ({:.0} ms): {:.2}×; drawing and decoding a batch alone {drawing:.0} ms (median of 3 rounds of {steps} steps)",
+        trainer.config.batch_size,
+        1e3 / inline,
+        1e3 / ahead,
+        ahead / inline
     );
     Ok(())
 }
