@@ -82,7 +82,7 @@ fn evaluate(
     device: burn::tensor::Device,
 ) -> anyhow::Result<()> {
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: next to · nearest · left / right (the noun alone) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display()
@@ -99,18 +99,24 @@ fn evaluate(
         let grounding = trainer
             .grounding(val, &config)
             .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
-        let relational = trainer
-            .grounding(
-                val,
-                &GroundingConfig {
-                    relational: true,
-                    ..config
-                },
-            )
+        let (relational, kinds) = trainer
+            .relational_grounding(val, &config)
             .map_err(|e| anyhow::anyhow!("relational grounding {}: {e}", file.display()))?;
+        let kinds = kinds
+            .iter()
+            .map(|t| match t.prompts {
+                0 => "– of 0".to_string(),
+                n => format!(
+                    "{:.2} ({:.2}) of {n}",
+                    t.followed as f64 / n as f64,
+                    t.blind_followed as f64 / n as f64,
+                ),
+            })
+            .collect::<Vec<_>>()
+            .join(" · ");
         let g = &v.geometry;
         md += &format!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) |\n",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {kinds} |\n",
             file.display(),
             v.pose,
             v.collision,

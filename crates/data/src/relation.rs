@@ -28,6 +28,53 @@ pub const SIDE_BEARING_RAD: f64 = 0.6;
 /// How far every peer must lie to the other side, radians.
 pub const BEARING_MARGIN_RAD: f64 = 0.2;
 
+/// Which relation a description of [`relations`] names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RelationKind {
+    /// "… next to / beside / near the black suitcase".
+    NextTo,
+    /// "nearest / closest …".
+    Nearest,
+    /// "… on the left / right".
+    Side,
+}
+
+impl RelationKind {
+    /// Every kind, in the order [`relations`] lists them.
+    pub const ALL: [RelationKind; 3] = [Self::NextTo, Self::Nearest, Self::Side];
+
+    /// The kind of relation `text` (a description of [`relations`], or a prompt made from
+    /// one) names; `None` when it names none of them.
+    pub fn of(text: &str) -> Option<Self> {
+        let t = text.trim();
+        if t.ends_with(" on the left") || t.ends_with(" on the right") {
+            Some(Self::Side)
+        } else if [" next to the ", " beside the ", " near the "]
+            .iter()
+            .any(|w| t.contains(w))
+        {
+            Some(Self::NextTo)
+        } else if t.starts_with("nearest ")
+            || t.starts_with("closest ")
+            || t.contains(" nearest ")
+            || t.contains(" closest ")
+        {
+            Some(Self::Nearest)
+        } else {
+            None
+        }
+    }
+
+    /// Its words, for tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::NextTo => "next to",
+            Self::Nearest => "nearest",
+            Self::Side => "left / right",
+        }
+    }
+}
+
 /// The relational descriptions of object `target` of `objects` ("chair next to the black
 /// suitcase", "nearest chair", "chair on the left"); empty when it has no peer (no other
 /// object with its noun), has no description, or no relation holds by a clear margin.
@@ -117,6 +164,34 @@ mod tests {
             obstacles_m: Vec::new(),
             description: Some(description.into()),
         }
+    }
+
+    #[test]
+    fn each_description_and_prompt_names_its_kind() {
+        let objects = vec![
+            object("red chair", -0.5, 2.0),
+            object("blue chair", 0.5, 4.0),
+            object("black suitcase", -1.2, 2.3),
+        ];
+        let all = relations(&objects, 0, 224.0, false);
+        let kinds: Vec<_> = all.iter().map(|d| RelationKind::of(d)).collect();
+        assert_eq!(
+            all,
+            [
+                "chair next to the black suitcase",
+                "chair beside the black suitcase",
+                "chair near the black suitcase",
+                "nearest chair",
+                "closest chair",
+                "chair on the left",
+            ]
+        );
+        use RelationKind::*;
+        let want = [NextTo, NextTo, NextTo, Nearest, Nearest, Side].map(Some);
+        assert_eq!(kinds, want);
+        let prompt = crate::label::instruct::TEMPLATES[5].replacen("{}", "closest chair", 1);
+        assert_eq!(RelationKind::of(&prompt), Some(Nearest));
+        assert_eq!(RelationKind::of("go to the white and grey chair"), None);
     }
 
     #[test]

@@ -85,6 +85,65 @@ impl GroundingStats {
     }
 }
 
+/// Relational prompts of one kind ([`lelan_data::relation::RelationKind`]) followed, beside
+/// a prompt-blind reference on the same frames: the same policy asked for the noun alone
+/// ("go to the chair"), one end point per frame, scored against each relational prompt's
+/// object as if it had followed it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RelationTally {
+    /// Prompts of this kind asked.
+    pub prompts: usize,
+    /// Of them, followed.
+    pub followed: usize,
+    /// Of them, whose object the noun-alone end point lies strictly nearest.
+    pub blind_followed: usize,
+}
+
+/// Whether `end` lies strictly nearer `targets[k]` than every other target.
+fn strictly_nearest(targets: &[(f64, f64)], k: usize, end: (f64, f64)) -> bool {
+    let d = |t: (f64, f64)| (t.0 - end.0).hypot(t.1 - end.1);
+    let named = d(targets[k]);
+    targets
+        .iter()
+        .enumerate()
+        .all(|(j, &t)| j == k || d(t) > named)
+}
+
+/// Relational prompts followed per kind, in [`lelan_data::relation::RelationKind::ALL`]'s
+/// order: `end_points_m` as for [`grounding_score`], `blind_m[f]` frame `f`'s noun-alone end
+/// point. Prompts that name no relation are not counted.
+pub fn relation_tallies(
+    frames: &[GroundingFrame],
+    end_points_m: &[Vec<(f64, f64)>],
+    blind_m: &[(f64, f64)],
+) -> Result<[RelationTally; 3], String> {
+    use lelan_data::relation::RelationKind;
+    grounding_score(frames, end_points_m)?;
+    if blind_m.len() != frames.len() {
+        return Err(format!(
+            "{} frames but {} noun-alone end points",
+            frames.len(),
+            blind_m.len()
+        ));
+    }
+    let mut tallies = [RelationTally::default(); 3];
+    for ((f, ends), &blind) in frames.iter().zip(end_points_m).zip(blind_m) {
+        for (k, (prompt, &end)) in f.prompts.iter().zip(ends).enumerate() {
+            let Some(kind) = RelationKind::of(prompt) else {
+                continue;
+            };
+            let i = RelationKind::ALL
+                .iter()
+                .position(|&r| r == kind)
+                .unwrap_or_default();
+            tallies[i].prompts += 1;
+            tallies[i].followed += strictly_nearest(&f.targets_m, k, end) as usize;
+            tallies[i].blind_followed += strictly_nearest(&f.targets_m, k, blind) as usize;
+        }
+    }
+    Ok(tallies)
+}
+
 /// The frames of `frames` that qualify (module docs), at most `config.max_frames` of them spread
 /// evenly, in order. `image_px` is the stored side whose columns are the front view.
 pub fn grounding_frames(
@@ -200,15 +259,8 @@ pub fn grounding_score(
         }
         stats.frames += 1;
         stats.prompts += ends.len();
-        for (k, e) in ends.iter().enumerate() {
-            let d = |t: (f64, f64)| (t.0 - e.0).hypot(t.1 - e.1);
-            let named = d(f.targets_m[k]);
-            let strictly_nearest = f
-                .targets_m
-                .iter()
-                .enumerate()
-                .all(|(j, &t)| j == k || d(t) > named);
-            stats.followed += strictly_nearest as usize;
+        for (k, &e) in ends.iter().enumerate() {
+            stats.followed += strictly_nearest(&f.targets_m, k, e) as usize;
         }
     }
     Ok(stats)
@@ -224,8 +276,60 @@ impl Trainer {
         config: &GroundingConfig,
     ) -> Result<GroundingStats, Box<dyn std::error::Error + Send + Sync>> {
         let frames = grounding_frames(sampler.frames(), sampler.config.image_px, config);
+        let per_frame = self.grounding_end_points(sampler, &frames)?;
+        Ok(grounding_score(&frames, &per_frame)?)
+    }
+
+    /// The relational grounding metric (`config.relational` is taken as set), and its tally
+    /// per kind of relation against the noun-alone reference ([`relation_tallies`]).
+    pub fn relational_grounding(
+        &self,
+        sampler: &Sampler<'_>,
+        config: &GroundingConfig,
+    ) -> Result<(GroundingStats, [RelationTally; 3]), Box<dyn std::error::Error + Send + Sync>>
+    {
+        let config = GroundingConfig {
+            relational: true,
+            ..config.clone()
+        };
+        let frames = grounding_frames(sampler.frames(), sampler.config.image_px, &config);
+        let per_frame = self.grounding_end_points(sampler, &frames)?;
+        // The noun alone, on the frame's first candidate (the noun its candidates share).
+        let blind: Vec<GroundingFrame> = frames
+            .iter()
+            .map(|f| {
+                let noun = sampler.frames()[f.frame].objects[f.objects[0]]
+                    .description
+                    .as_deref()
+                    .map(lelan_data::label::instruct::noun_of)
+                    .ok_or("a relational candidate without a description")?;
+                Ok(GroundingFrame {
+                    frame: f.frame,
+                    objects: vec![f.objects[0]],
+                    prompts: vec![
+                        lelan_data::label::instruct::TEMPLATES[0].replacen("{}", noun, 1),
+                    ],
+                    targets_m: vec![f.targets_m[0]],
+                })
+            })
+            .collect::<Result<_, &str>>()?;
+        let blind: Vec<(f64, f64)> = self
+            .grounding_end_points(sampler, &blind)?
+            .into_iter()
+            .map(|e| e[0])
+            .collect();
+        let stats = grounding_score(&frames, &per_frame)?;
+        Ok((stats, relation_tallies(&frames, &per_frame, &blind)?))
+    }
+
+    /// The predicted end point of each candidate's prompt of each frame, the image as stored.
+    fn grounding_end_points(
+        &self,
+        sampler: &Sampler<'_>,
+        frames: &[GroundingFrame],
+    ) -> Result<Vec<Vec<(f64, f64)>>, Box<dyn std::error::Error + Send + Sync>> {
         let mut draws = Vec::new();
-        for f in &frames {
+        for f in frames {
             for (&o, p) in f.objects.iter().zip(&f.prompts) {
                 draws.push(sampler.fixed_draw(f.frame, o, p).ok_or("frame index")?);
             }
@@ -239,11 +343,10 @@ impl Trainer {
             ends.extend(end.chunks_exact(2).map(|p| (p[0], p[1])));
         }
         let mut it = ends.into_iter();
-        let per_frame: Vec<Vec<(f64, f64)>> = frames
+        Ok(frames
             .iter()
             .map(|f| it.by_ref().take(f.objects.len()).collect())
-            .collect();
-        Ok(grounding_score(&frames, &per_frame)?)
+            .collect())
     }
 }
 
@@ -391,6 +494,29 @@ mod tests {
             grounding_score(&frames, &swapped).expect("fits").followed,
             0
         );
+        // Per kind of relation: frame 0 asks by side, frame 1 by an anchor, by nearness and
+        // by something that is no relation. The oracle follows the three relational prompts;
+        // the noun-alone end points are frame 0's (−0.5, 3), nearest its first candidate, and
+        // frame 1's (0, 3.9), nearest its middle one.
+        let mut asked = frames.clone();
+        asked[0].prompts = vec![
+            "go to the chair on the left".into(),
+            "go to the chair on the right".into(),
+        ];
+        asked[1].prompts = vec![
+            "go to the cup next to the red kettle".into(),
+            "approach the nearest cup".into(),
+            "go to the cup".into(),
+        ];
+        let t = relation_tallies(&asked, &oracle, &[(-0.5, 3.0), (0.0, 3.9)]).expect("fits");
+        let tally = |prompts, followed, blind_followed| RelationTally {
+            prompts,
+            followed,
+            blind_followed,
+        };
+        assert_eq!(t, [tally(1, 1, 0), tally(1, 1, 1), tally(2, 2, 1)]);
+        let err = relation_tallies(&asked, &oracle, &[(0.0, 0.0)]).expect_err("count");
+        assert!(err.contains("2 frames but 1 noun-alone"), "{err}");
         let err = grounding_score(&frames, &oracle[..1]).expect_err("count");
         assert!(err.contains("2 frames but end points for 1"), "{err}");
         let err =
