@@ -47,7 +47,9 @@ impl RelationKind {
     /// one) names; `None` when it names none of them.
     pub fn of(text: &str) -> Option<Self> {
         let t = text.trim();
-        if t.ends_with(" on the left") || t.ends_with(" on the right") {
+        // " on the left" ends a description, not every template ("… that is in this room").
+        let side = |w: &str| t.ends_with(w) || t.contains(&format!("{w} "));
+        if side(" on the left") || side(" on the right") {
             Some(Self::Side)
         } else if [" next to the ", " beside the ", " near the "]
             .iter()
@@ -191,6 +193,11 @@ mod tests {
         assert_eq!(kinds, want);
         let prompt = crate::label::instruct::TEMPLATES[5].replacen("{}", "closest chair", 1);
         assert_eq!(RelationKind::of(&prompt), Some(Nearest));
+        for t in crate::label::instruct::TEMPLATES {
+            for (d, kind) in all.iter().zip(want) {
+                assert_eq!(RelationKind::of(&t.replacen("{}", d, 1)), kind, "{t} {d}");
+            }
+        }
         assert_eq!(RelationKind::of("go to the white and grey chair"), None);
     }
 
