@@ -56,14 +56,18 @@ enum Command {
     /// path and a status out (pure-Rust DDS; no ROS installation needed). `--help` lists the
     /// topics, types and QoS.
     Ros2(Box<ros2::Ros2Args>),
-    /// Encode a prompt with a CLIP text tower from a weight file (OpenAI, LeLaN or Hugging
-    /// Face names; safetensors or .pth) and print its feature.
+    /// Encode prompts with a text tower from a weight file (CLIP with OpenAI, LeLaN or Hugging
+    /// Face names, safetensors or .pth; or a native policy bundle's own tower) and print each
+    /// feature; with several prompts, also their cosine similarities, to see which words the
+    /// tower tells apart.
     Encode {
-        /// CLIP weights, or a LeLaN checkpoint that holds them under `text_encoder.`.
+        /// CLIP weights, a LeLaN checkpoint that holds them under `text_encoder.`, or a native
+        /// policy bundle with a text tower (`lelan train`'s `policy.safetensors`).
         #[arg(long)]
         clip: PathBuf,
-        /// The prompt, e.g. "go to the white and grey chair".
-        prompt: String,
+        /// The prompts, e.g. "go to the white and grey chair".
+        #[arg(required = true)]
+        prompt: Vec<String>,
         /// Backend to run on.
         #[arg(long, default_value = "flex")]
         backend: String,
@@ -102,37 +106,85 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-fn encode(clip: &std::path::Path, prompt: &str, backend: &str) -> anyhow::Result<()> {
+fn encode(clip: &std::path::Path, prompts: &[String], backend: &str) -> anyhow::Result<()> {
     use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder, load_clip};
+    use lelan_model::weights::{is_pth, native_text, read_file};
     let device = backend::device(backend)?;
-    let (tower, report) = load_clip(&ClipTextConfig::vit_b32(), clip, &device)?;
-    eprintln!(
-        "loaded {} CLIP parameters ({} other tensors ignored)",
-        report.loaded,
-        report.ignored.len()
-    );
+    let native = if is_pth(clip) {
+        None
+    } else {
+        native_text(&read_file(clip)?, clip, &device)?
+    };
+    let tower = match native {
+        Some((config, tower)) => {
+            eprintln!(
+                "the bundle's own text tower: width {}, {} layers, {}-wide features",
+                config.width, config.num_layers, config.embed_dim
+            );
+            tower
+        }
+        None => {
+            let (tower, report) = load_clip(&ClipTextConfig::vit_b32(), clip, &device)?;
+            eprintln!(
+                "loaded {} CLIP parameters ({} other tensors ignored)",
+                report.loaded,
+                report.ignored.len()
+            );
+            tower
+        }
+    };
     let encoder = PromptEncoder::new(ClipTokenizer::openai(), tower, device);
-    let tokens = encoder.tokenizer().tokenize(prompt);
-    let out = encoder.encode(prompt)?;
-    if out.dropped_tokens > 0 {
-        eprintln!(
-            "warning: the prompt is {} BPE tokens over CLIP's 77-token context; they were dropped",
-            out.dropped_tokens
+    let mut features = Vec::with_capacity(prompts.len());
+    for prompt in prompts {
+        let tokens = encoder.tokenizer().tokenize(prompt);
+        let out = encoder.encode(prompt)?;
+        if out.dropped_tokens > 0 {
+            eprintln!(
+                "warning: {prompt:?} is {} BPE tokens over CLIP's 77-token context; they were dropped",
+                out.dropped_tokens
+            );
+        }
+        let values = out
+            .feature
+            .into_data()
+            .try_into_vec_as::<f32>()
+            .map_err(|e| anyhow::anyhow!("read-back: {e:?}"))?;
+        let norm = values.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if prompts.len() > 1 {
+            println!("{prompt:?}");
+        }
+        println!("tokens {:?}", tokens.ids);
+        println!(
+            "feature [{}], L2 norm {norm:.4}, first 8: {:?}",
+            values.len(),
+            &values[..8.min(values.len())]
         );
+        features.push(values);
     }
-    let values = out
-        .feature
-        .into_data()
-        .try_into_vec_as::<f32>()
-        .map_err(|e| anyhow::anyhow!("read-back: {e:?}"))?;
-    let norm = values.iter().map(|v| v * v).sum::<f32>().sqrt();
-    println!("tokens {:?}", tokens.ids);
-    println!(
-        "feature [{}], L2 norm {norm:.4}, first 8: {:?}",
-        values.len(),
-        &values[..8.min(values.len())]
-    );
+    if prompts.len() > 1 {
+        println!("\ncosine similarity (rows and columns in the order given)");
+        for (i, a) in features.iter().enumerate() {
+            let row = features
+                .iter()
+                .map(|b| format!("{:6.3}", cosine(a, b)))
+                .collect::<Vec<_>>()
+                .join(" ");
+            println!("{row}   {}", prompts[i]);
+        }
+    }
     Ok(())
+}
+
+/// Cosine similarity of two features (0 where one is all zeros).
+fn cosine(a: &[f32], b: &[f32]) -> f64 {
+    let dot = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .map(|(p, q)| *p as f64 * *q as f64)
+            .sum::<f64>()
+    };
+    let norms = (dot(a, a) * dot(b, b)).sqrt();
+    if norms > 0.0 { dot(a, b) / norms } else { 0.0 }
 }
 
 /// The mimalloc setting that keeps freed memory instead of returning it to the kernel.
