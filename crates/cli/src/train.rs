@@ -169,6 +169,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         output_px: Some(policy_config.image_size_px),
         max_distance_m: run.max_target_distance_m,
         relation_probability: run.relational_prompts,
+        relation_by_kind: run.relational_by_kind,
         ..SamplerConfig::default()
     };
     let text_config = if policy_config.text_dim == 512 {

@@ -49,6 +49,12 @@ pub struct SamplerConfig {
     /// ([`crate::relation`]: "go to the chair on the left", mirrored with the image); 0, the
     /// default, draws stored prompts only and leaves the draws of earlier runs unchanged.
     pub relation_probability: f64,
+    /// How a relational prompt's description is drawn among those that hold: `false` (the
+    /// default, and the draws of earlier runs) uniformly over the descriptions, so "next to"
+    /// with its three phrasings comes three times as often as "on the left"; `true` a kind
+    /// first ([`crate::relation::RelationKind`], uniformly over the kinds that hold), then one
+    /// of its phrasings.
+    pub relation_by_kind: bool,
     /// Rejections of one object's prompt/distance before another frame is drawn (5).
     pub rejections_per_frame: usize,
     /// Frames tried before giving up on a dataset with nothing valid (10 000).
@@ -64,6 +70,7 @@ impl Default for SamplerConfig {
             crop_fraction: (0.2, 0.1),
             flip_probability: 0.5,
             relation_probability: 0.0,
+            relation_by_kind: false,
             rejections_per_frame: 5,
             max_frames_tried: 10_000,
         }
@@ -246,7 +253,8 @@ impl<'a> Sampler<'a> {
                 let flip = rng.uniform() < c.flip_probability;
                 let prompt =
                     if c.relation_probability > 0.0 && rng.uniform() < c.relation_probability {
-                        relational_prompt(&frame.objects, oi, side, flip, rng).unwrap_or(prompt)
+                        relational_prompt(&frame.objects, oi, side, flip, c.relation_by_kind, rng)
+                            .unwrap_or(prompt)
                     } else {
                         prompt
                     };
@@ -288,17 +296,28 @@ impl<'a> Sampler<'a> {
 }
 
 /// A relational prompt for object `object` ([`crate::relation::relations`], one drawn
-/// uniformly, in one of the offline instructor's templates), `None` when none holds.
+/// uniformly, or a kind first when `by_kind`, in one of the offline instructor's templates),
+/// `None` when none holds.
 fn relational_prompt(
     objects: &[crate::format::official::OfficialObject],
     object: usize,
     front_px: f64,
     mirrored: bool,
+    by_kind: bool,
     rng: &mut SampleRng,
 ) -> Option<String> {
-    let relations = crate::relation::relations(objects, object, front_px, mirrored);
+    use crate::relation::RelationKind;
+    let mut relations = crate::relation::relations(objects, object, front_px, mirrored);
     if relations.is_empty() {
         return None;
+    }
+    if by_kind {
+        let kinds: Vec<RelationKind> = RelationKind::ALL
+            .into_iter()
+            .filter(|&k| relations.iter().any(|d| RelationKind::of(d) == Some(k)))
+            .collect();
+        let kind = kinds[rng.below(kinds.len())];
+        relations.retain(|d| RelationKind::of(d) == Some(kind));
     }
     let description = &relations[rng.below(relations.len())];
     let templates = crate::label::instruct::TEMPLATES;
@@ -462,6 +481,54 @@ mod tests {
         let plain = Sampler::new(frames.iter().collect(), SamplerConfig::default());
         let d = plain.draw(&mut rng).expect("a draw");
         assert!(d.prompt == "go to the red chair" || d.prompt == "go to the blue chair");
+    }
+
+    #[test]
+    fn relational_kinds_are_drawn_as_configured() {
+        // The left chair has all three kinds: next to the suitcase (three phrasings), nearest
+        // (two), on the left (one). Over descriptions they come 3 : 2 : 1, over kinds 1 : 1 : 1.
+        let described = |x: f64, z: f64, what: &str| OfficialObject {
+            description: Some(what.into()),
+            ..object(x, z, true, 100.0, Some(&format!("go to the {what}")))
+        };
+        let objects = vec![
+            described(-0.5, 2.0, "red chair"),
+            described(0.5, 4.0, "blue chair"),
+            described(-1.2, 2.3, "black suitcase"),
+        ];
+        let frames = [frame("a", 0, objects)];
+        let shares = |by_kind: bool| {
+            let config = SamplerConfig {
+                relation_probability: 1.0,
+                relation_by_kind: by_kind,
+                flip_probability: 0.0,
+                ..SamplerConfig::default()
+            };
+            let sampler = Sampler::new(frames.iter().collect(), config);
+            let mut rng = SampleRng(5);
+            let mut counts = [0usize; 3];
+            let mut red = 0;
+            for _ in 0..20_000 {
+                let d = sampler.draw(&mut rng).expect("a draw");
+                if d.object != 0 {
+                    continue;
+                }
+                red += 1;
+                let kind = crate::relation::RelationKind::of(&d.prompt)
+                    .unwrap_or_else(|| panic!("{:?}", d.prompt));
+                let i = crate::relation::RelationKind::ALL
+                    .iter()
+                    .position(|&k| k == kind);
+                counts[i.expect("a kind")] += 1;
+            }
+            counts.map(|c| c as f64 / red as f64)
+        };
+        // Thousands of draws of the red chair: a share's standard error is under 0.01.
+        let near =
+            |got: [f64; 3], want: [f64; 3]| got.iter().zip(want).all(|(g, w)| (g - w).abs() < 0.03);
+        let (old, new) = (shares(false), shares(true));
+        assert!(near(old, [3.0 / 6.0, 2.0 / 6.0, 1.0 / 6.0]), "{old:?}");
+        assert!(near(new, [1.0 / 3.0; 3]), "{new:?}");
     }
 
     #[test]

@@ -160,6 +160,11 @@ pub struct RunFile {
     /// a stored one (`lelan_data::relation`; default 0: stored prompts only).
     #[serde(default)]
     pub relational_prompts: f64,
+    /// Draw a relational prompt's kind first ("next to", "nearest", "on the left/right",
+    /// uniformly over those that hold), then its phrasing; default false: uniformly over the
+    /// phrasings, which asks "next to" (three phrasings) three times as often as a side.
+    #[serde(default)]
+    pub relational_by_kind: bool,
 }
 
 /// Frames of one split of every dataset of a run, with their sampling weights.
