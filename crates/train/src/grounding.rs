@@ -22,6 +22,9 @@ use lelan_model::PolicyInput;
 
 use crate::Trainer;
 
+/// Per frame, the predicted end point of each of its prompts, metres.
+type EndPoints = Vec<Vec<(f64, f64)>>;
+
 /// Which frames the metric uses; defaults are ours.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GroundingConfig {
@@ -329,7 +332,7 @@ impl Trainer {
         &self,
         sampler: &Sampler<'_>,
         frames: &[GroundingFrame],
-    ) -> Result<Vec<Vec<(f64, f64)>>, Box<dyn std::error::Error + Send + Sync>> {
+    ) -> Result<EndPoints, Box<dyn std::error::Error + Send + Sync>> {
         let mut draws = Vec::new();
         for f in frames {
             for (&o, p) in f.objects.iter().zip(&f.prompts) {
