@@ -18,7 +18,6 @@
 use burn::module::Module;
 use lelan_data::batch::Sampler;
 use lelan_data::format::official::Frame;
-use lelan_model::PolicyInput;
 
 use crate::Trainer;
 
@@ -340,17 +339,12 @@ impl Trainer {
             }
         }
         let mut ends = Vec::with_capacity(draws.len());
-        // On the autodiff device's inner backend (the same values): a forward on the autodiff
-        // device keeps every chunk's activations for a backward that never comes, until the
-        // next optimiser step (megabytes a sample: tens of gigabytes for a thousand frames).
+        // Without autodiff: kept for a backward, the activations of a thousand frames' prompts
+        // came to tens of gigabytes.
         let policy = self.model.policy.valid();
         for chunk in draws.chunks(self.config.batch_size.max(1)) {
             let (input, _) = self.input_of(sampler, chunk)?;
-            let out = policy.forward(PolicyInput {
-                image: input.image.without_autodiff(),
-                text: input.text.without_autodiff(),
-                history: input.history.map(|h| h.without_autodiff()),
-            });
+            let out = self.forward_inference(&policy, input);
             let end = out.trajectory.final_position().into_data().convert::<f64>();
             let end = end.as_slice::<f64>().map_err(|e| format!("{e:?}"))?;
             ends.extend(end.chunks_exact(2).map(|p| (p[0], p[1])));

@@ -473,7 +473,26 @@ impl Trainer {
         Box<dyn std::error::Error + Send + Sync>,
     > {
         let (input, batch) = self.draw_batch(sampler, rng)?;
-        Ok((self.model.policy.forward(input), batch))
+        Ok((
+            self.forward_inference(&self.model.policy.valid(), input),
+            batch,
+        ))
+    }
+
+    /// `policy` (this trainer's, [`Module::valid`]: on the autodiff device's inner backend) on
+    /// `input`, moved there too: the same values as the autodiff forward, without keeping
+    /// the activations for a backward (until the next optimiser step, they would add up over
+    /// an evaluation's batches).
+    pub(crate) fn forward_inference(
+        &self,
+        policy: &LelanPolicy,
+        input: PolicyInput,
+    ) -> lelan_model::PolicyOutput {
+        policy.forward(PolicyInput {
+            image: input.image.without_autodiff(),
+            text: input.text.without_autodiff(),
+            history: input.history.map(|h| h.without_autodiff()),
+        })
     }
 
     /// Evaluates `batches` batches drawn from `sampler` with a generator seeded by `seed`
