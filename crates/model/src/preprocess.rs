@@ -1,5 +1,19 @@
 //! Image normalisation shared by training and the runtime: `ToTensor` + ImageNet `Normalize`,
-//! as the official code applies to every image it feeds the networks.
+//! as the official code applies to every image it feeds the networks; and the most a
+//! compressed image from elsewhere may make its reader allocate.
+
+/// The most a compressed image (PNG or JPEG) of `file_bytes` bytes may allocate while it is
+/// decoded: deflate expands at most 1032 to 1 (and a JPEG block costs at least two bits, 512 to
+/// 1 as RGB), so real pixels fit in 1032 times the file; plus 16 MiB for the decoders' own
+/// buffers, and never more than the image crate's default 512 MiB. A header that claims more
+/// (79 bytes claiming 67 108 931 × 2 pixels) is refused before anything that size is
+/// allocated.
+pub fn decode_alloc_limit(file_bytes: usize) -> u64 {
+    (file_bytes as u64)
+        .saturating_mul(1032)
+        .saturating_add(16 << 20)
+        .min(512 << 20)
+}
 
 /// ImageNet channel means (RGB).
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];

@@ -97,7 +97,14 @@ pub fn compressed_to_rgb(image: &CompressedImage) -> Result<RgbImage, Ros2Error>
             supported: "jpeg, png".into(),
         });
     }
-    let decoded = image::load_from_memory_with_format(&image.data, format).map_err(|e| {
+    // A header may not claim more pixels than the message's bytes can hold.
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&image.data), format);
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(lelan_model::preprocess::decode_alloc_limit(
+        image.data.len(),
+    ));
+    reader.limits(limits);
+    let decoded = reader.decode().map_err(|e| {
         Ros2Error::BadImage(format!(
             "{} bytes of {:?} ({}): {e}",
             image.data.len(),
@@ -302,6 +309,27 @@ mod tests {
         })
         .expect_err("not a jpeg");
         assert!(e.to_string().contains("jpeg"), "{e}");
+    }
+
+    #[test]
+    fn a_compressed_image_cannot_claim_more_than_its_bytes_hold() {
+        // The fuzzer's 79-byte PNG: a header of 67 108 931 × 2 16-bit pixels (268 MB), its
+        // CRC made right (fuzzing builds of the png crate skip the check).
+        let mut data = std::fs::read(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../fuzz/regressions/png16/header_claims_268mb.png"
+        ))
+        .expect("kept fuzz input");
+        let crc = crc32fast::hash(&data[12..29]);
+        data[29..33].copy_from_slice(&crc.to_be_bytes());
+        let msg = CompressedImage {
+            format: "png".into(),
+            data,
+            ..CompressedImage::default()
+        };
+        let e = compressed_to_rgb(&msg).expect_err("refused");
+        assert!(e.to_string().contains("79 bytes"), "{e}");
+        assert!(e.to_string().contains("limit"), "{e}");
     }
 
     #[test]

@@ -243,12 +243,12 @@ pub fn read_png16(path: &Path) -> Result<(usize, usize, Vec<u16>), LabelError> {
 
 /// [`read_png16`] of bytes already read; `path` is only used in messages. A header that
 /// claims more pixels than the file's compressed data can hold is refused before anything that
-/// size is allocated ([`png_alloc_limit`]).
+/// size is allocated ([`lelan_model::preprocess::decode_alloc_limit`]).
 pub fn decode_png16(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<u16>), LabelError> {
     let mut reader =
         image::ImageReader::with_format(std::io::Cursor::new(bytes), image::ImageFormat::Png);
     let mut limits = image::Limits::default();
-    limits.max_alloc = Some(png_alloc_limit(bytes.len()));
+    limits.max_alloc = Some(lelan_model::preprocess::decode_alloc_limit(bytes.len()));
     reader.limits(limits);
     let img = reader
         .decode()
@@ -263,17 +263,6 @@ pub fn decode_png16(bytes: &[u8], path: &Path) -> Result<(usize, usize, Vec<u16>
         }
     };
     Ok((img.width() as usize, img.height() as usize, img.into_raw()))
-}
-
-/// The most a PNG of `file_bytes` bytes may allocate while decoding: deflate expands at most
-/// 1032 to 1, so its pixels (with one filter byte a row) fit in 1032 times the file, plus
-/// 16 MiB for the decoder's own buffers; never more than the image crate's default 512 MiB.
-/// Without it, a 79-byte file claiming 67 108 931 × 2 pixels had 268 MB allocated and zeroed.
-pub fn png_alloc_limit(file_bytes: usize) -> u64 {
-    (file_bytes as u64)
-        .saturating_mul(1032)
-        .saturating_add(16 << 20)
-        .min(512 << 20)
 }
 
 /// Segments from a simulator walk's instance masks (`truth/instance/<stem>.png`): every
@@ -348,30 +337,15 @@ mod tests {
         // The fuzzer's 79 bytes: a 16-bit grey header of 67 108 931 × 2 pixels (268 MB).
         let mut claim = bytes[..33].to_vec();
         claim[16..24].copy_from_slice(&[0x04, 0x00, 0x00, 0x43, 0, 0, 0, 2]);
-        let crc = crc32(&claim[12..29]);
+        let crc = crc32fast::hash(&claim[12..29]);
         claim[29..33].copy_from_slice(&crc.to_be_bytes());
         claim.extend_from_slice(&bytes[33..]);
         let err = decode_png16(&claim, Path::new("claim.png")).expect_err("refused");
         assert!(err.to_string().contains("claim.png"), "{err}");
         assert!(err.to_string().contains("limit"), "{err}");
-        assert_eq!(png_alloc_limit(79), 79 * 1032 + (16 << 20));
-        assert_eq!(png_alloc_limit(usize::MAX), 512 << 20);
-    }
-
-    /// PNG's chunk CRC (CRC-32, polynomial 0xEDB88320).
-    fn crc32(data: &[u8]) -> u32 {
-        let mut c = !0u32;
-        for &b in data {
-            c ^= b as u32;
-            for _ in 0..8 {
-                c = if c & 1 == 1 {
-                    0xEDB8_8320 ^ (c >> 1)
-                } else {
-                    c >> 1
-                };
-            }
-        }
-        !c
+        use lelan_model::preprocess::decode_alloc_limit;
+        assert_eq!(decode_alloc_limit(79), 79 * 1032 + (16 << 20));
+        assert_eq!(decode_alloc_limit(usize::MAX), 512 << 20);
     }
 
     #[test]
