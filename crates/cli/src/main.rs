@@ -256,3 +256,18 @@ fn main() -> ExitCode {
 /// at batch 1 went from 78–82 to 57–67 ms per frame).
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[cfg(test)]
+mod tests {
+    use super::cosine;
+
+    #[test]
+    fn cosine_is_the_angle_between_features() {
+        assert_eq!(cosine(&[1.0, 0.0], &[0.0, 2.0]), 0.0);
+        assert_eq!(cosine(&[3.0, 4.0], &[6.0, 8.0]), 1.0);
+        assert_eq!(cosine(&[3.0, 4.0], &[-3.0, -4.0]), -1.0);
+        // 60°: (1, 0) against (1, √3).
+        assert!((cosine(&[1.0, 0.0], &[1.0, 3f32.sqrt()]) - 0.5).abs() < 1e-7);
+        assert_eq!(cosine(&[0.0, 0.0], &[1.0, 2.0]), 0.0);
+    }
+}

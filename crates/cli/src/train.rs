@@ -82,10 +82,13 @@ fn evaluate(
     device: burn::tensor::Device,
 ) -> anyhow::Result<()> {
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: next to · nearest · left / right (the noun alone) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
-        run.out_dir.display()
+        run.out_dir.display(),
+        lelan_data::relation::RelationKind::ALL
+            .map(|k| k.name())
+            .join(" · ")
     );
     for file in files {
         let trainer = Trainer::fine_tune(file, run.trainer.clone(), device.clone())?;

@@ -516,10 +516,7 @@ mod tests {
                 red += 1;
                 let kind = crate::relation::RelationKind::of(&d.prompt)
                     .unwrap_or_else(|| panic!("{:?}", d.prompt));
-                let i = crate::relation::RelationKind::ALL
-                    .iter()
-                    .position(|&k| k == kind);
-                counts[i.expect("a kind")] += 1;
+                counts[kind.index()] += 1;
             }
             counts.map(|c| c as f64 / red as f64)
         };
@@ -660,7 +657,7 @@ pub struct HostBatch {
     pub side: usize,
     /// `[samples, 3, side, side]`.
     pub image: Vec<f32>,
-    /// `[samples, 6, h, h]` and `h`, when asked for.
+    /// `[samples, 3 · frames, h, h]` and `h`, when asked for.
     pub history: Option<(Vec<f32>, usize)>,
     /// `[samples, 2]`.
     pub target_m: Vec<f32>,

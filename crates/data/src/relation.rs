@@ -47,8 +47,12 @@ impl RelationKind {
     /// one) names; `None` when it names none of them.
     pub fn of(text: &str) -> Option<Self> {
         let t = text.trim();
-        // " on the left" ends a description, not every template ("… that is in this room").
-        let side = |w: &str| t.ends_with(w) || t.contains(&format!("{w} "));
+        // " on the left" ends a description, not every template ("… that is in this room"):
+        // the words, then the end or a space.
+        let side = |w: &str| {
+            t.match_indices(w)
+                .any(|(i, _)| matches!(t[i + w.len()..].chars().next(), None | Some(' ')))
+        };
         if side(" on the left") || side(" on the right") {
             Some(Self::Side)
         } else if [" next to the ", " beside the ", " near the "]
@@ -65,6 +69,11 @@ impl RelationKind {
         } else {
             None
         }
+    }
+
+    /// Its place in [`RelationKind::ALL`].
+    pub fn index(self) -> usize {
+        self as usize
     }
 
     /// Its words, for tables.
@@ -199,6 +208,14 @@ mod tests {
             }
         }
         assert_eq!(RelationKind::of("go to the white and grey chair"), None);
+        // A side only as whole words.
+        assert_eq!(
+            RelationKind::of("go to the chair on the leftmost shelf"),
+            None
+        );
+        for (i, k) in RelationKind::ALL.into_iter().enumerate() {
+            assert_eq!(k.index(), i);
+        }
     }
 
     #[test]

@@ -136,10 +136,7 @@ pub fn relation_tallies(
             let Some(kind) = RelationKind::of(prompt) else {
                 continue;
             };
-            let i = RelationKind::ALL
-                .iter()
-                .position(|&r| r == kind)
-                .unwrap_or_default();
+            let i = kind.index();
             tallies[i].prompts += 1;
             tallies[i].followed += strictly_nearest(&f.targets_m, k, end) as usize;
             tallies[i].blind_followed += strictly_nearest(&f.targets_m, k, blind) as usize;
@@ -344,7 +341,7 @@ impl Trainer {
         let policy = self.model.policy.valid();
         for chunk in draws.chunks(self.config.batch_size.max(1)) {
             let (input, _) = self.input_of(sampler, chunk)?;
-            let out = self.forward_inference(&policy, input);
+            let out = crate::trainer::forward_without_autodiff(&policy, input);
             let end = out.trajectory.final_position().into_data().convert::<f64>();
             let end = end.as_slice::<f64>().map_err(|e| format!("{e:?}"))?;
             ends.extend(end.chunks_exact(2).map(|p| (p[0], p[1])));

@@ -269,6 +269,21 @@ pub fn forward_backward<M: Module>(
     }
 }
 
+/// `policy` ([`Module::valid`]: on the autodiff device's inner backend) on `input`, moved
+/// there too: the same values as the autodiff forward, without keeping the activations for a
+/// backward that never comes (until the next optimiser step, they add up over an
+/// evaluation's batches).
+pub(crate) fn forward_without_autodiff(
+    policy: &LelanPolicy,
+    input: PolicyInput,
+) -> lelan_model::PolicyOutput {
+    policy.forward(PolicyInput {
+        image: input.image.without_autodiff(),
+        text: input.text.without_autodiff(),
+        history: input.history.map(|h| h.without_autodiff()),
+    })
+}
+
 /// Why a batch could not be drawn (a sampling or decoding error).
 pub type DrawError = Box<dyn std::error::Error + Send + Sync>;
 
@@ -463,38 +478,6 @@ impl Trainer {
         Ok((input, batch))
     }
 
-    /// [`Trainer::draw_batch`], then the policy on it: the outputs and the targets.
-    fn forward_batch(
-        &self,
-        sampler: &Sampler<'_>,
-        rng: &mut SampleRng,
-    ) -> Result<
-        (lelan_model::PolicyOutput, lelan_data::batch::Batch),
-        Box<dyn std::error::Error + Send + Sync>,
-    > {
-        let (input, batch) = self.draw_batch(sampler, rng)?;
-        Ok((
-            self.forward_inference(&self.model.policy.valid(), input),
-            batch,
-        ))
-    }
-
-    /// `policy` (this trainer's, [`Module::valid`]: on the autodiff device's inner backend) on
-    /// `input`, moved there too: the same values as the autodiff forward, without keeping
-    /// the activations for a backward (until the next optimiser step, they would add up over
-    /// an evaluation's batches).
-    pub(crate) fn forward_inference(
-        &self,
-        policy: &LelanPolicy,
-        input: PolicyInput,
-    ) -> lelan_model::PolicyOutput {
-        policy.forward(PolicyInput {
-            image: input.image.without_autodiff(),
-            text: input.text.without_autodiff(),
-            history: input.history.map(|h| h.without_autodiff()),
-        })
-    }
-
     /// Evaluates `batches` batches drawn from `sampler` with a generator seeded by `seed`
     /// (the same held-out samples every time), without touching the weights.
     pub fn validate(
@@ -504,6 +487,7 @@ impl Trainer {
         seed: u64,
     ) -> Result<ValidationStats, Box<dyn std::error::Error + Send + Sync>> {
         let mut rng = SampleRng(seed);
+        let policy = self.model.policy.valid();
         let (mut pose, mut smooth, mut samples) = (0.0, 0.0, 0usize);
         let (mut collision, mut straight) = (0.0, 0.0);
         let mut per_sample = Vec::new();
@@ -511,7 +495,8 @@ impl Trainer {
             * self.policy_config.dt_s
             * self.policy_config.v_max_mps;
         for _ in 0..batches {
-            let (out, batch) = self.forward_batch(sampler, &mut rng)?;
+            let (input, batch) = self.draw_batch(sampler, &mut rng)?;
+            let out = forward_without_autodiff(&policy, input);
             let targets = host_values(batch.target_m.clone().into_data())?;
             straight += targets
                 .chunks_exact(2)
