@@ -151,3 +151,88 @@ fn host_film_gradients_equal_autodiff_through_the_modules() {
         ))
     );
 }
+
+/// With a fused grounding head and J_ground in the loss, the map's gradient (from the head's
+/// logits and from the token it adds) joins the deep layers' on the host path
+/// (`FilmTape::backward_with_map`): every gradient, the head's included, equals the modules'
+/// within 1e-4 relative, and the logits and commands are the same.
+#[test]
+fn host_film_gradients_with_a_grounding_head_equal_autodiff_through_the_modules() {
+    let device = Device::flex().autodiff();
+    device.seed(11);
+    let config = LelanConfig {
+        grounding: Some(lelan_model::GroundingHeadConfig::new(32, vec![8], true, 64)),
+        ..LelanConfig::tiny()
+    };
+    let mut policy = config.init(&device);
+    // The fused projection starts at zero; random weights let the map's gradient flow
+    // through it too.
+    policy.grounding.as_mut().expect("built with a head").fusion =
+        Some(burn::nn::LinearConfig::new(32 + 2, 64).init(&device));
+    assert!(policy.is_fused());
+    let model = TrainModel {
+        policy,
+        text: Some(ClipTextConfig::tiny().init(&device)),
+    };
+    let tokenizer = ClipTokenizer::openai();
+    let tokens: Vec<_> = ["go to the red chair", "the chair on the left"]
+        .iter()
+        .map(|p| tokenizer.tokenize(p))
+        .collect();
+    let s = config.image_size_px;
+    let image = Tensor::<4>::random([2, 3, s, s], Distribution::Normal(0.0, 1.0), &device);
+    let target = Tensor::<2>::from_floats([[2.0, 0.5], [1.0, -1.0]], &device);
+    let boxes = Tensor::<2>::from_floats([[0.2, 0.6, 0.1, 0.3], [0.5, 0.9, 0.6, 0.95]], &device);
+    let loss_of = |out: &PolicyOutput| {
+        let logits = out
+            .grounding
+            .clone()
+            .expect("a policy with a head gives logits");
+        let [_, positions] = logits.dims();
+        let side = (positions as f64).sqrt() as usize;
+        assert_eq!(side * side, positions);
+        pose_objective(&out.trajectory, target.clone())
+            + lelan_model::grounding_objective(logits, lelan_model::box_target(boxes.clone(), side))
+                * 3.0
+    };
+    let input = || PolicyInput {
+        image: image.clone(),
+        text: model.text.as_ref().expect("trained tower").forward(
+            &tokens,
+            Padding::RealLength,
+            &device,
+        ),
+        history: None,
+    };
+    let out = model.policy.forward(input());
+    let modules_logits = out.grounding.clone().expect("logits");
+    let modules_v = out.v_mps.clone();
+    let modules_loss = loss_of(&out);
+    let modules = GradientsParams::from_grads(modules_loss.clone().backward(), &model);
+    let rows = std::sync::Arc::new(lelan_cpu::Scratch::default());
+    let taped = model
+        .policy
+        .forward_taped(input(), &rows)
+        .expect("host forward");
+    let logits_gap = (taped.output.grounding.clone().expect("logits") - modules_logits)
+        .abs()
+        .max()
+        .into_scalar::<f32>();
+    assert!(logits_gap < 1e-4, "logits differ by {logits_gap}");
+    let v_gap = (taped.output.v_mps.clone() - modules_v)
+        .abs()
+        .max()
+        .into_scalar::<f32>();
+    assert!(v_gap < 1e-5, "commands differ by {v_gap}");
+    let host_loss = loss_of(&taped.output);
+    let host = gradients_params(
+        taped
+            .backward(&model.policy, host_loss)
+            .expect("host backward"),
+        &model,
+    );
+    let (worst, name, both) = compare(&model, &host, &modules);
+    println!("{both} gradients; worst relative difference {worst:.2e} ({name})");
+    assert_eq!(both, list_param_ids(&model).len());
+    assert!(worst < 1e-4, "gradient of {name} off by {worst:e}");
+}

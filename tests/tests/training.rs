@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use burn::module::Module;
 use burn::tensor::Device;
 use lelan_data::batch::{Sampler, SamplerConfig};
 use lelan_data::format::official::scan;
@@ -129,6 +130,126 @@ fn resumed_run_equals_uninterrupted_run() {
             .expect("still there")
             .step,
         2
+    );
+}
+
+/// A fused grounding head given to a policy starts at zero: the commands are those of the
+/// same policy without it, bit for bit. Trained with J_ground, its run resumes exactly too,
+/// and the policy bundle it saves loads back with the head and gives the same commands.
+#[test]
+fn a_fused_grounding_head_starts_as_the_policy_without_it_and_resumes_exactly() {
+    let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
+    let report = scan(&root, true).expect("scan");
+    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let device = Device::flex().autodiff();
+    let fused_config = || TrainerConfig {
+        grounding_weight: 1.0,
+        grounding_fused: true,
+        ..config()
+    };
+    let new =
+        |c: TrainerConfig| Trainer::new(c, policy_config(), ClipTextConfig::tiny(), device.clone());
+    // Parameters take their random values when first read: read each trainer's before the
+    // next one seeds the generator again.
+    let plain = new(config());
+    let plain_weights = native_tensors(&plain.model);
+    let mut fused = new(fused_config());
+    let fused_weights = native_tensors(&fused.model);
+    for (k, t) in &plain_weights {
+        assert_eq!(
+            t.data, fused_weights[k].data,
+            "{k}: the weights besides the head"
+        );
+    }
+    assert!(plain.model.policy.grounding.is_none());
+    assert!(fused.model.policy.is_fused());
+    assert!(
+        fused
+            .policy_config
+            .grounding
+            .as_ref()
+            .is_some_and(|g| g.fused)
+    );
+    // Without dropout (inference): the same image and prompts through both.
+    let s = policy_config().image_size_px;
+    let image = burn::tensor::Tensor::<4>::random(
+        [2, 3, s, s],
+        burn::tensor::Distribution::Normal(0.0, 1.0),
+        &Device::flex(),
+    );
+    let prompts = ["go to the chair".to_string(), "the red table".to_string()];
+    let run = |t: &Trainer| {
+        t.model.policy.valid().forward(lelan_model::PolicyInput {
+            image: image.clone(),
+            text: t.text_features(&prompts).expect("text").without_autodiff(),
+            history: None,
+        })
+    };
+    let (a, b) = (run(&plain), run(&fused));
+    assert!(b.grounding.is_some() && a.grounding.is_none());
+    let bits = |t: burn::tensor::Tensor<2>| -> Vec<u32> {
+        let v = t.into_data().try_to_vec::<f32>().expect("f32");
+        v.iter().map(|x| x.to_bits()).collect()
+    };
+    assert_eq!(bits(a.v_mps), bits(b.v_mps), "v with a fused head at zero");
+    assert_eq!(
+        bits(a.w_radps),
+        bits(b.w_radps),
+        "ω with a fused head at zero"
+    );
+
+    let mut losses = Vec::new();
+    for _ in 0..4 {
+        losses.push(fused.step(&sampler).expect("step"));
+    }
+    assert!(
+        losses
+            .iter()
+            .all(|l| l.grounding.is_finite() && l.grounding > 0.0)
+    );
+    let dir = scratch_dir("resume_fused");
+    let checkpoint = dir.join("checkpoint.safetensors");
+    let mut first = new(fused_config());
+    for _ in 0..2 {
+        first.step(&sampler).expect("step");
+    }
+    first.save(&checkpoint).expect("save");
+    drop(first);
+    let mut resumed = Trainer::resume(&checkpoint, device.clone()).expect("resume");
+    assert!(resumed.model.policy.is_fused());
+    let resumed_losses: Vec<_> = (0..2)
+        .map(|_| resumed.step(&sampler).expect("step"))
+        .collect();
+    assert_eq!(
+        resumed_losses,
+        losses[2..].to_vec(),
+        "same batches, same losses"
+    );
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&fused.model),
+        &native_tensors(&resumed.model),
+        "a fused head, after resume",
+    );
+
+    // The policy bundle: its config has the head, its commands are the trained ones.
+    let bundle = dir.join("policy.safetensors");
+    lelan_model::weights::save_native_bundle(
+        &fused.model.policy,
+        &fused.policy_config,
+        fused.model.text.as_ref().expect("tower"),
+        &fused.text_config,
+        &bundle,
+    )
+    .expect("save bundle");
+    let (config, loaded) =
+        lelan_model::weights::load_native(&bundle, &Device::flex()).expect("load bundle");
+    assert_eq!(config.grounding, fused.policy_config.grounding);
+    assert!(loaded.is_fused());
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&fused.model.policy),
+        &native_tensors(&loaded),
+        "the bundle's weights",
     );
 }
 

@@ -82,16 +82,25 @@ fn evaluate(
     device: burn::tensor::Device,
 ) -> anyhow::Result<()> {
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) | grounding head points at the object: validation (chance) · 2+ objects, simple · {} |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display(),
         lelan_data::relation::RelationKind::ALL
             .map(|k| k.name())
+            .join(" · "),
+        lelan_data::relation::RelationKind::ALL
+            .map(|k| k.name())
             .join(" · ")
     );
+    // A file's own grounding head, if it has one; none is added for the evaluation.
+    let settings = lelan_train::TrainerConfig {
+        grounding_weight: 0.0,
+        grounding_fused: false,
+        ..run.trainer.clone()
+    };
     for file in files {
-        let trainer = Trainer::fine_tune(file, run.trainer.clone(), device.clone())?;
+        let trainer = Trainer::fine_tune(file, settings.clone(), device.clone())?;
         let v = trainer
             .validate(val, run.validation_batches, 0xda7a)
             .map_err(|e| anyhow::anyhow!("validating {}: {e}", file.display()))?;
@@ -105,7 +114,8 @@ fn evaluate(
         let (relational, kinds) = trainer
             .relational_grounding(val, &config)
             .map_err(|e| anyhow::anyhow!("relational grounding {}: {e}", file.display()))?;
-        let kinds = kinds
+        let tallies = kinds;
+        let kinds = tallies
             .iter()
             .map(|t| match t.prompts {
                 0 => "– of 0".to_string(),
@@ -117,9 +127,23 @@ fn evaluate(
             })
             .collect::<Vec<_>>()
             .join(" · ");
+        let share = |hits: Option<usize>, n: usize| match (hits, n) {
+            (Some(h), n) if n > 0 => format!("{:.2} of {n}", h as f64 / n as f64),
+            _ => "–".into(),
+        };
+        let pointing = match &v.pointing {
+            Some(p) => format!(
+                "{:.2} ({:.2}) · {} · {}",
+                p.rate(),
+                p.chance,
+                share(grounding.pointed, grounding.prompts),
+                kinds_pointed(&tallies, share)
+            ),
+            None => "–".into(),
+        };
         let g = &v.geometry;
         md += &format!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {kinds} |\n",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {kinds} | {pointing} |\n",
             file.display(),
             v.pose,
             v.collision,
@@ -156,6 +180,32 @@ fn evaluate(
     std::fs::write(run.out_dir.join("evaluate.md"), &md).context("writing evaluate.md")?;
     println!("{md}");
     Ok(())
+}
+
+/// The grounding head's pointing per relational kind, ` · `-joined.
+fn kinds_pointed(
+    tallies: &[lelan_train::RelationTally],
+    share: impl Fn(Option<usize>, usize) -> String,
+) -> String {
+    tallies
+        .iter()
+        .map(|t| share(t.pointed, t.prompts))
+        .collect::<Vec<_>>()
+        .join(" · ")
+}
+
+/// `0.61 of 200 · 0.40 of 30 · … (0.05)`: the grounding head's pointing on simple prompts and
+/// by relational kind, and what a uniformly drawn cell scores.
+fn pointing_cell(p: &lelan_train::PointingStats) -> String {
+    let parts: Vec<String> = p
+        .hits
+        .iter()
+        .map(|&(h, n)| match n {
+            0 => "– of 0".into(),
+            n => format!("{:.2} of {n}", h as f64 / n as f64),
+        })
+        .collect();
+    format!("{} ({:.2})", parts.join(" · "), p.chance)
 }
 
 /// Runs the command.
@@ -410,7 +460,7 @@ fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()>
     )?;
     let eta = (r.total_steps - r.step) as f64 / r.steps_per_s.max(1e-9);
     println!(
-        "step {}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} J_clear {:.4} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m), path into an obstacle {:.2}{} | {:.2} steps/s, ETA {:.0} s",
+        "step {}/{} lr {:.2e} J_pose {:.4} J_smooth {:.4} J_col {:.4} J_clear {:.4}{} | val J_pose {:.4} J_col {:.4} end error {:.3} m (straight ahead {:.3} m), path into an obstacle {:.2}{}{} | {:.2} steps/s, ETA {:.0} s",
         r.step,
         r.total_steps,
         s.learning_rate,
@@ -418,6 +468,11 @@ fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()>
         s.smooth,
         s.collision,
         s.clearance,
+        if r.validation.pointing.is_some() {
+            format!(" J_ground {:.4}", s.grounding)
+        } else {
+            String::new()
+        },
         v.pose,
         v.collision,
         v.final_error_m,
@@ -428,6 +483,10 @@ fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()>
             g.rate(),
             g.prompts,
             g.chance()
+        )),
+        v.pointing.as_ref().map_or(String::new(), |p| format!(
+            ", grounding head points at the object {}",
+            pointing_cell(p)
         )),
         r.steps_per_s,
         eta

@@ -111,6 +111,11 @@ impl CpuPolicy for LelanPolicy {
         if let Err(e) = self.check_input(&input) {
             panic!("{e}");
         }
+        if self.is_fused() {
+            // The prepared FiLM network gives its features, not the modulated map the fused
+            // head reads: the modules' forward, the same outputs.
+            return self.forward(input);
+        }
         let prepared = Some(prepared);
         let (film_features, tokens) = match (&self.history, input.history) {
             (Some(encoder), Some(frames)) => {
@@ -170,15 +175,23 @@ impl CpuPolicy for LelanPolicy {
     ) -> Result<TapedForward, CpuError> {
         self.check_input(&input)?;
         let film = self.film.film_parameters(input.text);
-        let (features, tape) = self.film.forward_taped(input.image, film.clone(), cache)?;
+        let (features, mut tape) = self.film.forward_taped(input.image, film.clone(), cache)?;
         let features = Tensor::from_inner(features).require_grad();
+        let map = match &self.grounding {
+            Some(_) => tape
+                .take_map()
+                .map(|m| Tensor::from_inner(m).require_grad()),
+            None => None,
+        };
         let tokens = match (&self.history, input.history) {
             (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
             _ => None,
         };
+        let output = self.forward_from_parts(features.clone(), map.clone(), tokens);
         Ok(TapedForward {
-            output: self.forward_from_tokens(features.clone(), tokens),
+            output,
             features,
+            map,
             film,
             tape,
         })
@@ -191,6 +204,8 @@ pub struct TapedForward {
     /// The policy's outputs; `film_features` is a leaf of the autodiff graph.
     pub output: PolicyOutput,
     features: Tensor<2>,
+    /// The last modulated map, a leaf, for a policy with a grounding head.
+    map: Option<Tensor<3>>,
     film: Tensor<4>,
     tape: FilmTape,
 }
@@ -221,7 +236,10 @@ impl TapedForward {
             .features
             .grad_remove(&mut after_film)
             .ok_or(CpuError::Detached)?;
-        let film = self.tape.backward(&policy.film, d_features)?;
+        let d_map = self.map.and_then(|m| m.grad_remove(&mut after_film));
+        let film = self
+            .tape
+            .backward_with_map(&policy.film, d_features, d_map)?;
         let before_film = self.film.is_tracked().then(|| {
             (self.film * Tensor::from_inner(film.film.clone()))
                 .sum()

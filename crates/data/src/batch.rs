@@ -398,6 +398,65 @@ mod tests {
         }
     }
 
+    /// The box of a white rectangle on black, found again in the augmented view: where
+    /// [`augment`] puts its pixels is where [`view_box`] says the box is, within a pixel of the
+    /// 96-pixel view, with and without the flip.
+    #[test]
+    fn the_view_box_is_where_augment_puts_the_object() {
+        let (front, height) = (224usize, 224usize);
+        // A stored image wider than its front view: columns past 224 are not the front.
+        let mut img = RgbImage::new(300, height as u32);
+        let bbox_px = [56usize, 112, 100, 150];
+        for y in bbox_px[0]..bbox_px[1] {
+            for x in bbox_px[2]..bbox_px[3] {
+                img.put_pixel(x as u32, y as u32, image::Rgb([255, 255, 255]));
+            }
+        }
+        for flip in [false, true] {
+            let draw = Draw {
+                frame: 0,
+                previous: 0,
+                object: 0,
+                prompt: String::new(),
+                bbox_px,
+                target_m: (0.0, 1.0),
+                crop_px: (20, 10),
+                flip,
+            };
+            let out = 96usize;
+            let view = augment(&img, draw.crop_px, flip, front, out);
+            let bright = |x: usize, y: usize| view.get_pixel(x as u32, y as u32).0[0] > 127;
+            let rows: Vec<usize> = (0..out)
+                .filter(|&y| (0..out).any(|x| bright(x, y)))
+                .collect();
+            let cols: Vec<usize> = (0..out)
+                .filter(|&x| (0..out).any(|y| bright(x, y)))
+                .collect();
+            let found = [
+                rows[0] as f32 / out as f32,
+                (rows[rows.len() - 1] + 1) as f32 / out as f32,
+                cols[0] as f32 / out as f32,
+                (cols[cols.len() - 1] + 1) as f32 / out as f32,
+            ];
+            let said = view_box(&draw, front, height);
+            // Closed form without the flip: (56 − 20) / 184, (112 − 20) / 184, (100 − 10) / 204,
+            // (150 − 10) / 204.
+            let closed = [36.0 / 184.0, 92.0 / 184.0, 90.0 / 204.0, 140.0 / 204.0];
+            let closed = if flip {
+                [closed[0], closed[1], 1.0 - closed[3], 1.0 - closed[2]]
+            } else {
+                closed
+            };
+            for k in 0..4 {
+                assert!((said[k] - closed[k]).abs() < 1e-6, "flip {flip}: {said:?}");
+                assert!(
+                    (said[k] - found[k]).abs() <= 1.0 / out as f32,
+                    "flip {flip}: view_box {said:?}, pixels {found:?}"
+                );
+            }
+        }
+    }
+
     #[test]
     fn only_valid_objects_are_drawn_and_the_flip_negates_x() {
         let frames = [
@@ -605,6 +664,9 @@ pub struct Batch {
     pub obstacles_m: burn::tensor::Tensor<3>,
     /// `[batch, points]`: 1 for a real point of [`Batch::obstacles_m`], 0 for padding.
     pub obstacles_valid: burn::tensor::Tensor<2>,
+    /// `[batch, 4]`: each sample's object box `(top, bottom, left, right)` in the augmented
+    /// image, as fractions of its side (after the crop and the flip), clamped to [0, 1].
+    pub target_box: burn::tensor::Tensor<2>,
 }
 
 /// Waypoints per teacher trajectory.
@@ -673,6 +735,8 @@ pub struct HostBatch {
     pub obstacles_m: Vec<f32>,
     /// `[samples, points]`.
     pub obstacles_valid: Vec<f32>,
+    /// `[samples, 4]`.
+    pub target_box: Vec<f32>,
 }
 
 impl HostBatch {
@@ -701,6 +765,7 @@ impl HostBatch {
                 TensorData::new(self.obstacles_valid, [n, points]),
                 device,
             ),
+            target_box: Tensor::from_data(TensorData::new(self.target_box, [n, 4]), device),
         }
     }
 }
@@ -731,9 +796,11 @@ impl Sampler<'_> {
         let side = self.config.output_px.unwrap_or(front);
         let (mut images, mut histories, mut targets, mut prompts) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let (mut teacher, mut valid) = (Vec::new(), Vec::new());
+        let (mut teacher, mut valid, mut boxes) = (Vec::new(), Vec::new(), Vec::new());
         for d in draws {
             let current = load(&self.frames[d.frame].image)?;
+            let width = (current.width() as usize).min(front);
+            boxes.extend(view_box(d, width, current.height() as usize));
             let augmented = augment(&current, d.crop_px, d.flip, front, side);
             normalised(std::slice::from_ref(&augmented), side, &mut images);
             if let Some(h) = history_px {
@@ -799,6 +866,25 @@ impl Sampler<'_> {
             points: most,
             obstacles_m: obstacles,
             obstacles_valid: present,
+            target_box: boxes,
         })
     }
+}
+
+/// `draw`'s object box `(top, bottom, left, right)` in the view [`augment`] makes of a stored
+/// image whose front view is `width` × `height` pixels: fractions of the view's side after
+/// the crop, mirrored with a flip, clamped to [0, 1].
+pub fn view_box(draw: &Draw, width: usize, height: usize) -> [f32; 4] {
+    let [top, bottom, left, right] = draw.bbox_px.map(|v| v as f64);
+    let (v, h) = (draw.crop_px.0 as f64, draw.crop_px.1 as f64);
+    let rows = (height as f64 - 2.0 * v).max(1.0);
+    let columns = (width as f64 - 2.0 * h).max(1.0);
+    let fraction = |p: f64, start: f64, span: f64| ((p - start) / span).clamp(0.0, 1.0) as f32;
+    let (l, r) = (fraction(left, h, columns), fraction(right, h, columns));
+    let (l, r) = if draw.flip {
+        (1.0 - r, 1.0 - l)
+    } else {
+        (l, r)
+    };
+    [fraction(top, v, rows), fraction(bottom, v, rows), l, r]
 }

@@ -2,6 +2,7 @@
 
 use burn::config::Config;
 
+use crate::grounding::GroundingHeadConfig;
 use crate::vision::{EfficientNetConfig, FilmNetworkConfig};
 
 /// Width of the `lelan` token sequence and of everything after it.
@@ -37,6 +38,10 @@ pub struct LelanConfig {
     pub v_max_mps: f64,
     /// Largest angular velocity magnitude the head can output, rad/s (official 1.0).
     pub w_max_radps: f64,
+    /// The grounding head ([`crate::grounding`]; ours, trained by `grounding_weight` in a run
+    /// file); `None`, every preset and every file written before the head existed, builds
+    /// none. Its `channels` must be the FiLM network's.
+    pub grounding: Option<GroundingHeadConfig>,
 }
 
 /// The EfficientNet history branch of `lelan_col` (reference §5).
@@ -69,6 +74,7 @@ impl LelanConfig {
             dt_s: 0.333,
             v_max_mps: 0.5,
             w_max_radps: 1.0,
+            grounding: None,
         }
     }
 
@@ -105,6 +111,7 @@ impl LelanConfig {
             dt_s: 0.333,
             v_max_mps: 0.5,
             w_max_radps: 1.0,
+            grounding: None,
         }
     }
 
@@ -167,6 +174,19 @@ impl LelanConfig {
             ));
         }
         self.film.output_side(self.image_size_px)?;
+        if let Some(g) = &self.grounding {
+            if g.channels != self.film.channels {
+                return Err(format!(
+                    "grounding.channels {} differs from film.channels {}",
+                    g.channels, self.film.channels
+                ));
+            }
+            if g.fused && self.history.is_some() {
+                return Err(
+                    "a fused grounding head is not built for presets with a history encoder".into(),
+                );
+            }
+        }
         Ok(())
     }
 }

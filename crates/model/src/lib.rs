@@ -22,6 +22,7 @@
 
 pub mod config;
 pub mod flops;
+pub mod grounding;
 pub mod head;
 pub mod kinematics;
 pub mod objective;
@@ -33,6 +34,9 @@ pub mod vision;
 pub mod weights;
 
 pub use config::{HistoryConfig, LelanConfig};
+pub use grounding::{
+    GroundingHead, GroundingHeadConfig, box_target, grounding_objective, pointing,
+};
 pub use kinematics::{CameraTrajectory, integrate};
 pub use objective::{
     Objectives, clearance_objective, collision_objective, collision_objective_masked,

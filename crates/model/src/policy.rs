@@ -6,6 +6,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
 use crate::config::LelanConfig;
+use crate::grounding::{GroundingHead, channels_last};
 use crate::head::{VelocityHead, VelocityHeadConfig};
 use crate::kinematics::{CameraTrajectory, integrate};
 use crate::transformer::{EncoderLayer, EncoderLayerConfig, sinusoidal_positions};
@@ -36,6 +37,10 @@ pub struct PolicyOutput {
     pub w_radps: Tensor<2>,
     /// Poses reached by integrating the commands.
     pub trajectory: CameraTrajectory,
+    /// The grounding head's logits `[batch, h·w]` over the last modulated map's positions
+    /// ([`crate::grounding`]), for a policy with the head on the paths that train it
+    /// ([`LelanPolicy::forward`] and the host FiLM path's taped forward); `None` otherwise.
+    pub grounding: Option<Tensor<2>>,
 }
 
 /// The EfficientNet branch of `lelan_col`: frames → `[batch, frames, d_model]` tokens.
@@ -62,6 +67,8 @@ pub struct LelanPolicy {
     pub layers: Vec<EncoderLayer>,
     /// Velocity head (official `dist_pred_net`).
     pub head: VelocityHead,
+    /// Grounding head (ours, [`crate::grounding`]), when the config asks for one.
+    pub grounding: Option<GroundingHead>,
     /// Image side the FiLM branch expects, pixels.
     pub image_size_px: usize,
     /// Seconds per command, for the integrator.
@@ -97,6 +104,7 @@ impl LelanConfig {
                 self.w_max_radps,
             )
             .init(device),
+            grounding: self.grounding.as_ref().map(|g| g.init(device)),
             image_size_px: self.image_size_px,
             dt_s: self.dt_s,
         }
@@ -156,12 +164,23 @@ impl LelanPolicy {
         if let Err(e) = self.check_input(&input) {
             panic!("{e}");
         }
-        let film_features = self.film_features(input.image, input.text);
+        let (film_features, map) = match &self.grounding {
+            Some(_) => {
+                let (features, map) = self.film.forward_with_map(input.image, input.text);
+                (features, Some(channels_last(map)))
+            }
+            None => (self.film_features(input.image, input.text), None),
+        };
         let tokens = match (&self.history, input.history) {
             (Some(encoder), Some(frames)) => Some(encoder.forward(frames)),
             _ => None,
         };
-        self.forward_from_tokens(film_features, tokens)
+        self.forward_from_parts(film_features, map, tokens)
+    }
+
+    /// Whether the commands read the grounding head ([`crate::grounding::GroundingHeadConfig::fused`]).
+    pub fn is_fused(&self) -> bool {
+        self.grounding.as_ref().is_some_and(|g| g.fusion.is_some())
     }
 
     /// What is wrong with `input` for this policy: the image size, or missing history frames.
@@ -202,16 +221,44 @@ impl LelanPolicy {
     /// [`LelanPolicy::forward`] after both encoders: `film_features` `[batch, feature_dim]`
     /// and, for `lelan_col`, the history tokens `[batch, frames, d_model]` (from
     /// [`HistoryEncoder::forward`] or [`HistoryEncoder::forward_with`]).
+    ///
+    /// Panics for a policy whose commands read its grounding head ([`LelanPolicy::is_fused`]),
+    /// which needs the modulated map: [`LelanPolicy::forward_from_parts`].
     pub fn forward_from_tokens(
         &self,
         film_features: Tensor<2>,
         history_tokens: Option<Tensor<3>>,
     ) -> PolicyOutput {
+        assert!(
+            !self.is_fused(),
+            "this policy's commands read its grounding head: give it the modulated map (forward_from_parts)"
+        );
+        self.forward_from_parts(film_features, None, history_tokens)
+    }
+
+    /// [`LelanPolicy::forward_from_tokens`] with the last modulated map `[batch, h·w, C]`
+    /// (channels last) for a policy with a grounding head: its logits in the output and, for a
+    /// fused head, its token added to the FiLM token. Without a map or a head the same as
+    /// [`LelanPolicy::forward_from_tokens`].
+    pub fn forward_from_parts(
+        &self,
+        film_features: Tensor<2>,
+        map: Option<Tensor<3>>,
+        history_tokens: Option<Tensor<3>>,
+    ) -> PolicyOutput {
         let [batch, _] = film_features.dims();
-        let film_token = self
-            .film_projection
-            .forward(film_features.clone())
-            .unsqueeze_dim(1);
+        let mut film_token = self.film_projection.forward(film_features.clone());
+        let mut grounding = None;
+        if let (Some(head), Some(map)) = (&self.grounding, map) {
+            let logits = head.forward(map.clone());
+            let [_, positions] = logits.dims();
+            let side = (positions as f64).sqrt().round() as usize;
+            if let Some(token) = head.fused_token(map, logits.clone(), side) {
+                film_token = film_token + token;
+            }
+            grounding = Some(logits);
+        }
+        let film_token = film_token.unsqueeze_dim(1);
         let tokens = match history_tokens {
             Some(history) => Tensor::cat(vec![history, film_token], 1),
             None => film_token,
@@ -231,6 +278,7 @@ impl LelanPolicy {
             v_mps,
             w_radps,
             trajectory,
+            grounding,
         }
     }
 }

@@ -80,7 +80,7 @@ impl Trainer {
         t.rng = SampleRng(config.seed ^ 0x5eed);
         t.config = config;
         t.step = 0;
-        Ok(t)
+        Ok(t.with_grounding_head())
     }
 
     /// A fresh run whose policy and text tower are those of the native bundle `file`.
@@ -112,13 +112,20 @@ impl Trainer {
             .and_then(|j| {
                 serde_json::from_str(j).map_err(|e| bad(format!("`{TEXT_CONFIG_KEY}`: {e}")))
             })?;
-        let mut trainer = Trainer::new(config, policy_config, text_config, device);
+        // The head the run may add comes after the bundle's own weights are in.
+        let without_head = TrainerConfig {
+            grounding_weight: 0.0,
+            grounding_fused: false,
+            ..config.clone()
+        };
+        let mut trainer = Trainer::new(without_head, policy_config, text_config, device);
+        trainer.config = config;
         // The trainer names the policy's tensors `policy.…`; a bundle names them bare.
         let values = stored_values(&trainer.model, file, path, |k| {
             k.strip_prefix("policy.").unwrap_or(k)
         })?;
         trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
-        Ok(trainer)
+        Ok(trainer.with_grounding_head())
     }
 
     /// Resumes a run from a checkpoint on `device` (an autodiff device).

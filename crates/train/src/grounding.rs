@@ -24,6 +24,9 @@ use crate::Trainer;
 /// Per frame, the predicted end point of each of its prompts, metres.
 type EndPoints = Vec<Vec<(f64, f64)>>;
 
+/// Per frame, per candidate: whether the grounding head points at it (`None` without a head).
+type Pointed = Vec<Vec<Option<bool>>>;
+
 /// Which frames the metric uses; defaults are ours.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GroundingConfig {
@@ -75,6 +78,9 @@ pub struct GroundingStats {
     pub prompts: usize,
     /// Prompts whose predicted end point was strictly nearest the named object.
     pub followed: usize,
+    /// For a policy with a grounding head, prompts whose largest grounding logit lies on the
+    /// named object's box (of `prompts`).
+    pub pointed: Option<usize>,
 }
 
 impl GroundingStats {
@@ -101,6 +107,31 @@ pub struct RelationTally {
     pub followed: usize,
     /// Of them, whose object the noun-alone end point lies strictly nearest.
     pub blind_followed: usize,
+    /// For a policy with a grounding head, of them, those whose largest grounding logit lies
+    /// on the object's box.
+    pub pointed: Option<usize>,
+}
+
+/// How many of `pointed` (a grounding head's hit per candidate, `None` without a head) are
+/// hits, over the candidates `keep` accepts; `None` when the policy has no head.
+fn count_pointed(
+    frames: &[GroundingFrame],
+    pointed: &Pointed,
+    keep: impl Fn(&str) -> bool,
+) -> Option<usize> {
+    let mut any = false;
+    let mut hits = 0;
+    for (f, p) in frames.iter().zip(pointed) {
+        for (prompt, hit) in f.prompts.iter().zip(p) {
+            if let Some(hit) = hit
+                && keep(prompt)
+            {
+                any = true;
+                hits += usize::from(*hit);
+            }
+        }
+    }
+    any.then_some(hits)
 }
 
 /// Whether `end` lies strictly nearer `targets[k]` than every other target.
@@ -277,8 +308,10 @@ impl Trainer {
         config: &GroundingConfig,
     ) -> Result<GroundingStats, Box<dyn std::error::Error + Send + Sync>> {
         let frames = grounding_frames(sampler.frames(), sampler.config.image_px, config);
-        let per_frame = self.grounding_end_points(sampler, &frames)?;
-        Ok(grounding_score(&frames, &per_frame)?)
+        let (per_frame, pointed) = self.grounding_end_points(sampler, &frames)?;
+        let mut stats = grounding_score(&frames, &per_frame)?;
+        stats.pointed = count_pointed(&frames, &pointed, |_| true);
+        Ok(stats)
     }
 
     /// The relational grounding metric (`config.relational` is taken as set), and its tally
@@ -294,7 +327,7 @@ impl Trainer {
             ..config.clone()
         };
         let frames = grounding_frames(sampler.frames(), sampler.config.image_px, &config);
-        let per_frame = self.grounding_end_points(sampler, &frames)?;
+        let (per_frame, pointed) = self.grounding_end_points(sampler, &frames)?;
         // The noun alone, on the frame's first candidate (the noun its candidates share).
         let blind: Vec<GroundingFrame> = frames
             .iter()
@@ -316,19 +349,28 @@ impl Trainer {
             .collect::<Result<_, &str>>()?;
         let blind: Vec<(f64, f64)> = self
             .grounding_end_points(sampler, &blind)?
+            .0
             .into_iter()
             .map(|e| e[0])
             .collect();
-        let stats = grounding_score(&frames, &per_frame)?;
-        Ok((stats, relation_tallies(&frames, &per_frame, &blind)?))
+        let mut stats = grounding_score(&frames, &per_frame)?;
+        stats.pointed = count_pointed(&frames, &pointed, |_| true);
+        let mut tallies = relation_tallies(&frames, &per_frame, &blind)?;
+        for kind in lelan_data::relation::RelationKind::ALL {
+            tallies[kind.index()].pointed = count_pointed(&frames, &pointed, |p| {
+                lelan_data::relation::RelationKind::of(p) == Some(kind)
+            });
+        }
+        Ok((stats, tallies))
     }
 
-    /// The predicted end point of each candidate's prompt of each frame, the image as stored.
+    /// The predicted end point of each candidate's prompt of each frame, the image as stored,
+    /// and whether the grounding head points at the candidate (`None` without a head).
     fn grounding_end_points(
         &self,
         sampler: &Sampler<'_>,
         frames: &[GroundingFrame],
-    ) -> Result<EndPoints, Box<dyn std::error::Error + Send + Sync>> {
+    ) -> Result<(EndPoints, Pointed), Box<dyn std::error::Error + Send + Sync>> {
         let mut draws = Vec::new();
         for f in frames {
             for (&o, p) in f.objects.iter().zip(&f.prompts) {
@@ -336,21 +378,35 @@ impl Trainer {
             }
         }
         let mut ends = Vec::with_capacity(draws.len());
+        let mut pointed = Vec::with_capacity(draws.len());
         // Without autodiff: kept for a backward, the activations of a thousand frames' prompts
         // came to tens of gigabytes.
         let policy = self.model.policy.valid();
         for chunk in draws.chunks(self.config.batch_size.max(1)) {
-            let (input, _) = self.input_of(sampler, chunk)?;
+            let (input, batch) = self.input_of(sampler, chunk)?;
             let out = crate::trainer::forward_without_autodiff(&policy, input);
+            match crate::trainer::grounding_of(&out, batch.target_box) {
+                Some((_, target)) => pointed.extend(lelan_model::pointing(
+                    out.grounding.clone().ok_or("grounding logits")?,
+                    target,
+                )),
+                None => pointed.extend(std::iter::repeat_n(None, chunk.len())),
+            }
             let end = out.trajectory.final_position().into_data().convert::<f64>();
             let end = end.as_slice::<f64>().map_err(|e| format!("{e:?}"))?;
             ends.extend(end.chunks_exact(2).map(|p| (p[0], p[1])));
         }
-        let mut it = ends.into_iter();
+        let (mut it, mut hits) = (ends.into_iter(), pointed.into_iter());
         Ok(frames
             .iter()
-            .map(|f| it.by_ref().take(f.objects.len()).collect())
-            .collect())
+            .map(|f| {
+                let n = f.objects.len();
+                (
+                    it.by_ref().take(n).collect(),
+                    hits.by_ref().take(n).collect(),
+                )
+            })
+            .unzip())
     }
 }
 
@@ -517,6 +573,7 @@ mod tests {
             prompts,
             followed,
             blind_followed,
+            pointed: None,
         };
         assert_eq!(t, [tally(1, 1, 0), tally(1, 1, 1), tally(2, 2, 1)]);
         let err = relation_tallies(&asked, &oracle, &[(0.0, 0.0)]).expect_err("count");

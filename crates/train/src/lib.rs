@@ -26,6 +26,6 @@ pub use run_file::{DatasetEntry, RunFile, RunFileError, SplitFrames};
 pub use schedule::learning_rate;
 pub use session::{MetricsLog, SessionError, Validation, write_bins};
 pub use trainer::{
-    BatchPlan, DrawError, StepStats, TrainModel, Trainer, TrainerConfig, ValidationStats,
-    forward_backward, gradients_params, path_optimizer,
+    BatchPlan, DrawError, PointingStats, StepStats, TrainModel, Trainer, TrainerConfig,
+    ValidationStats, forward_backward, gradients_params, path_optimizer,
 };

@@ -54,7 +54,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
 
 /// Columns of `metrics.csv`: the step's losses, then (on validation steps) the held-out
 /// figures.
-pub const METRICS_HEADER: &str = "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain,val_path_hits,j_clear";
+pub const METRICS_HEADER: &str = "step,learning_rate,j_pose,j_smooth,j_col,val_j_pose,val_j_smooth,val_j_col,val_final_error_m,val_straight_final_error_m,val_grounding,val_grounding_chance,val_along_track_m,val_cross_track_m,val_bearing_slope,val_first_turn_correct,val_teacher_followed,val_swerve_side_correct,val_swerve_gain,val_path_hits,j_clear,j_ground,val_j_ground,val_pointing,val_pointing_chance";
 
 /// Columns of `validation_bins.csv` (and `lelan train --evaluate`'s bins).
 pub const BINS_HEADER: &str = "step,distance_from_m,distance_to_m,bearing_from_rad,bearing_to_rad,samples,end_error_m,along_track_m,cross_track_m,bearing_slope,first_turn_correct,teacher_followed";
@@ -239,8 +239,9 @@ fn steps(
         );
         let validating = done.is_multiple_of(run.every) || done == trainer.config.total_steps;
         if !validating {
-            row += &",".repeat(METRICS_HEADER.split(',').count() - 6);
-            row += &format!(",{}", s.clearance);
+            // The 15 held-out columns, then J_clear and J_ground, then 3 held-out ones.
+            row += &",".repeat(15);
+            row += &format!(",{},{},,,", s.clearance, s.grounding);
             log.row(&row)?;
             continue;
         }
@@ -289,6 +290,10 @@ fn steps(
             g.path_hits,
             s.clearance
         );
+        row += &format!(",{}", s.grounding);
+        row += &v.pointing.as_ref().map_or(",,,".into(), |p| {
+            format!(",{},{},{}", p.objective, p.rate(), p.chance)
+        });
         write_bins(&run.out_dir.join("validation_bins.csv"), done, &v.bins)?;
         report(&Validation {
             step: done,

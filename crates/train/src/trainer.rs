@@ -10,9 +10,11 @@ use lelan_model::text::{
 };
 use lelan_model::weights::WeightError;
 use lelan_model::{
-    LelanConfig, LelanPolicy, PolicyInput, clearance_objective, collision_objective_masked,
-    pose_objective, smooth_objective,
+    GroundingHeadConfig, LelanConfig, LelanPolicy, PolicyInput, box_target, clearance_objective,
+    collision_objective_masked, grounding_objective, pointing, pose_objective, smooth_objective,
 };
+
+use lelan_data::relation::RelationKind;
 
 use crate::geometry::{Geometry, GeometryBin, SampleGeometry, geometry, geometry_bins};
 use crate::schedule::learning_rate;
@@ -55,6 +57,14 @@ pub struct TrainerConfig {
     pub clearance_weight: f64,
     /// The clearance J_clear keeps from each obstacle point, metres (the teacher's).
     pub clearance_m: f64,
+    /// Weight of J_ground, the grounding head's cross-entropy against where the prompted
+    /// object's box lies in the image ([`lelan_model::grounding`]); a policy without the head
+    /// gets a linear one (ours; the commands do not read it). 0, the default, trains none.
+    pub grounding_weight: f64,
+    /// Whether the policy's commands read its grounding head (ours,
+    /// [`lelan_model::grounding::GroundingHeadConfig::fused`]): a policy without a fused head
+    /// gets one whose projection starts at zero. Default false.
+    pub grounding_fused: bool,
     /// Side of the network input, pixels (`None`: the preset's `image_size_px`).
     pub image_px: Option<usize>,
     /// CLIP ViT-B/32 weights: train with the frozen CLIP text tower (its features computed
@@ -83,6 +93,8 @@ impl Default for TrainerConfig {
             collision_weight: 0.0,
             clearance_weight: 0.0,
             clearance_m: 0.25,
+            grounding_weight: 0.0,
+            grounding_fused: false,
             image_px: None,
             frozen_clip: None,
             host_film: true,
@@ -105,6 +117,8 @@ pub struct StepStats {
     pub collision: f64,
     /// J_clear of the batch (computed also when its weight is 0; 0 without obstacle points).
     pub clearance: f64,
+    /// J_ground of the batch (0 for a policy without a grounding head).
+    pub grounding: f64,
 }
 
 /// Held-out metrics.
@@ -130,6 +144,46 @@ pub struct ValidationStats {
     pub bins: Vec<GeometryBin>,
     /// `(target bearing, end point bearing)` of every sample, radians, + = right.
     pub bearings: Vec<(f64, f64)>,
+    /// For a policy with a grounding head: mean J_ground, and the share of samples whose
+    /// largest grounding logit lies on a cell the object's box covers (`pointing`).
+    pub pointing: Option<PointingStats>,
+}
+
+/// The grounding head on held-out samples ([`ValidationStats::pointing`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PointingStats {
+    /// Mean J_ground per sample.
+    pub objective: f64,
+    /// Samples whose largest logit lies on the object's box, and samples counted: prompts
+    /// naming no relation, then the relational ones by [`RelationKind::ALL`].
+    pub hits: [(usize, usize); 4],
+    /// What pointing at a cell drawn uniformly would score: the mean share of cells the box
+    /// covers.
+    pub chance: f64,
+}
+
+impl PointingStats {
+    /// Share of all samples pointed at.
+    pub fn rate(&self) -> f64 {
+        let (h, n) = self
+            .hits
+            .iter()
+            .fold((0, 0), |(h, n), &(a, b)| (h + a, n + b));
+        h as f64 / n.max(1) as f64
+    }
+}
+
+/// J_ground of `out` against the boxes of `batch`, when the policy has a grounding head: the
+/// objective, and the target distribution it was computed against.
+pub(crate) fn grounding_of(
+    out: &lelan_model::PolicyOutput,
+    target_box: Tensor<2>,
+) -> Option<(Tensor<1>, Tensor<2>)> {
+    let logits = out.grounding.clone()?;
+    let [_, positions] = logits.dims();
+    let side = (positions as f64).sqrt().round() as usize;
+    let target = box_target(target_box, side);
+    Some((grounding_objective(logits, target.clone()), target))
 }
 
 /// A tensor's values on the host as f64.
@@ -366,6 +420,53 @@ impl Trainer {
             device,
             rows: Default::default(),
         }
+        .with_grounding_head()
+    }
+
+    /// Gives a policy without a grounding head a linear one (random weights from the device's
+    /// generator) when the run trains it (`grounding_weight` > 0) or fuses it
+    /// (`grounding_fused`), and a fused head's projection (zero: the commands unchanged) to a
+    /// head without one when the run fuses it; the other weights are left as they are.
+    pub fn with_grounding_head(mut self) -> Self {
+        let fused = self.config.grounding_fused;
+        let wanted = self.config.grounding_weight > 0.0 || fused;
+        let d_model = self.policy_config.d_model;
+        let channels = self.policy_config.film.channels;
+        let config = match (&self.policy_config.grounding, wanted) {
+            (None, true) => Some(GroundingHeadConfig::new(
+                channels,
+                Vec::new(),
+                fused,
+                d_model,
+            )),
+            (Some(g), _) if fused && !g.fused => Some(GroundingHeadConfig {
+                fused: true,
+                ..g.clone()
+            }),
+            _ => None,
+        };
+        if let Some(config) = config {
+            // Parameters take their random values when first read: read every one now, so
+            // that the head's draws come after them and leave them as without a head.
+            struct Materialise;
+            impl ModuleVisitor for Materialise {
+                fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                    let _ = param.val();
+                }
+            }
+            self.model.visit(&mut Materialise);
+            let fresh = config.init(&self.device);
+            let head = match self.model.policy.grounding.take() {
+                Some(old) => lelan_model::GroundingHead {
+                    fusion: fresh.fusion,
+                    ..old
+                },
+                None => fresh,
+            };
+            self.model.policy.grounding = Some(head);
+            self.policy_config.grounding = Some(config);
+        }
+        self
     }
 
     /// A fresh run of the frozen-CLIP recipe: `config.frozen_clip` names the CLIP ViT-B/32
@@ -491,12 +592,28 @@ impl Trainer {
         let (mut pose, mut smooth, mut samples) = (0.0, 0.0, 0usize);
         let (mut collision, mut straight) = (0.0, 0.0);
         let mut per_sample = Vec::new();
+        // Sums over samples, divided at the end.
+        let mut ground: Option<PointingStats> = None;
         let reach_m = self.policy_config.horizon as f64
             * self.policy_config.dt_s
             * self.policy_config.v_max_mps;
         for _ in 0..batches {
             let (input, batch) = self.draw_batch(sampler, &mut rng)?;
             let out = forward_without_autodiff(&policy, input);
+            if let Some((j, target)) = grounding_of(&out, batch.target_box.clone()) {
+                let logits = out.grounding.clone().ok_or("grounding logits")?;
+                let [rows, cells] = target.dims();
+                let covered = target.clone().greater_elem(0.0).float().sum();
+                let g = ground.get_or_insert_default();
+                g.chance += covered.into_scalar::<f64>() / cells as f64;
+                g.objective += j.into_scalar::<f64>() * rows as f64;
+                for (hit, prompt) in pointing(logits, target).into_iter().zip(&batch.prompts) {
+                    let Some(hit) = hit else { continue };
+                    let k = RelationKind::of(prompt).map_or(0, |k| 1 + k.index());
+                    g.hits[k].0 += usize::from(hit);
+                    g.hits[k].1 += 1;
+                }
+            }
             let targets = host_values(batch.target_m.clone().into_data())?;
             straight += targets
                 .chunks_exact(2)
@@ -531,6 +648,11 @@ impl Trainer {
                 .iter()
                 .map(|s| (s.bearing_rad(), s.end_m[0].atan2(s.end_m[1])))
                 .collect(),
+            pointing: ground.map(|g| PointingStats {
+                objective: g.objective / n,
+                chance: g.chance / n,
+                ..g
+            }),
         })
     }
 
@@ -558,6 +680,7 @@ impl Trainer {
         let collision_weight = self.config.collision_weight;
         let (clearance_weight, clearance_m) =
             (self.config.clearance_weight, self.config.clearance_m);
+        let grounding_weight = self.config.grounding_weight;
         let grads = forward_backward(
             &self.model.policy,
             &self.model,
@@ -588,12 +711,18 @@ impl Trainer {
                 if clearance_weight > 0.0 {
                     loss = loss + clear.clone() * clearance_weight;
                 }
-                parts = Some((pose, smooth, collision, clear));
+                let ground = grounding_of(out, batch.target_box).map(|(j, _)| j);
+                if let Some(j) = &ground
+                    && grounding_weight > 0.0
+                {
+                    loss = loss + j.clone() * grounding_weight;
+                }
+                parts = Some((pose, smooth, collision, clear, ground));
                 loss
             },
         )?;
         self.rng = rng;
-        let (pose, smooth, collision, clear) = parts.ok_or("the loss was not computed")?;
+        let (pose, smooth, collision, clear, ground) = parts.ok_or("the loss was not computed")?;
         let lr = learning_rate(
             self.step,
             self.config.learning_rate,
@@ -609,6 +738,7 @@ impl Trainer {
             smooth: smooth.into_scalar::<f64>(),
             collision: collision.into_scalar::<f64>(),
             clearance: clear.into_scalar::<f64>(),
+            grounding: ground.map_or(0.0, |j| j.into_scalar::<f64>()),
         };
         self.step += 1;
         Ok(stats)
@@ -712,6 +842,7 @@ mod tests {
             v_mps: v,
             w_radps: w,
             trajectory: trajectory.clone(),
+            grounding: None,
         };
         let batch = Batch {
             image: Tensor::zeros([n, 3, 1, 1], &device),
@@ -722,6 +853,7 @@ mod tests {
             teacher_valid: Tensor::ones([n], &device),
             obstacles_m: Tensor::zeros([n, 1, 2], &device),
             obstacles_valid: Tensor::zeros([n, 1], &device),
+            target_box: Tensor::zeros([n, 4], &device),
         };
         let g = sample_geometry(&out, &batch, &[-1.0, 3.0, 1.0, 3.0]).expect("geometry");
         let end = trajectory

@@ -225,6 +225,9 @@ pub struct FilmTape {
     /// `coord_x`, `coord_y` per position of the residual blocks' maps.
     coords: [Vec<f32>; 2],
     deep: Vec<BlockTape>,
+    /// The last residual block's output (the map the deep layers start from), until
+    /// [`FilmTape::take_map`] takes it.
+    map: Option<Maps>,
     /// The last map's `[h, w, c]`.
     out: [usize; 3],
     film_dims: [usize; 4],
@@ -1071,11 +1074,17 @@ impl TapedFilm for FilmNetwork {
                 x = y;
             }
             let mut deep = Vec::with_capacity(self.deep.len());
+            let mut map = None;
             for block in &self.deep {
                 let (y, tape) = block_forward(block, &x, cache, &device)?;
                 deep.push(tape);
-                x = y;
+                let before = std::mem::replace(&mut x, y);
+                map.get_or_insert(before);
             }
+            let map = map.unwrap_or_else(|| Maps {
+                data: x.data.to_vec().into(),
+                ..x
+            });
             let (hw, c_out) = (x.h * x.w, x.c);
             let features: Vec<f32> = x
                 .data
@@ -1092,6 +1101,7 @@ impl TapedFilm for FilmNetwork {
                     residual,
                     coords,
                     deep,
+                    map: Some(map),
                     out: [x.h, x.w, c_out],
                     film_dims,
                     chunk_floats: CHUNK_FLOATS,
@@ -1119,6 +1129,28 @@ impl FilmTape {
         net: &FilmNetwork,
         d_features: Tensor<2>,
     ) -> Result<FilmGradients, CpuError> {
+        self.backward_with_map(net, d_features, None)
+    }
+
+    /// The last residual block's map `[batch, h·w, C]`, channels last (position `y·w + x`,
+    /// as [`lelan_model::grounding::channels_last`]), on the device without autodiff; `None`
+    /// once taken. What a grounding head reads; its gradient goes to
+    /// [`FilmTape::backward_with_map`].
+    pub fn take_map(&mut self) -> Option<Tensor<3>> {
+        let map = self.map.take()?;
+        let (batch, positions, c) = (map.batch, map.h * map.w, map.c);
+        Some(matrix(map.data, batch * positions, c, &self.device).reshape([batch, positions, c]))
+    }
+
+    /// [`FilmTape::backward`] with also the gradient `d_map` `[batch, h·w, C]` of the map
+    /// [`FilmTape::take_map`] gave (a grounding head's), added where the deep layers' input
+    /// gradient arrives.
+    pub fn backward_with_map(
+        self,
+        net: &FilmNetwork,
+        d_features: Tensor<2>,
+        d_map: Option<Tensor<3>>,
+    ) -> Result<FilmGradients, CpuError> {
         (|| -> Result<FilmGradients, String> {
             let [h, w, c] = self.out;
             let dims = d_features.dims();
@@ -1145,6 +1177,19 @@ impl FilmTape {
             for (block, tape) in net.deep.iter().zip(self.deep).rev() {
                 d = block_backward(block, tape, d, Some(chunks), &mut grads, &device)?
                     .expect("input gradient asked for");
+            }
+            if let Some(d_map) = d_map {
+                let d_map = host(d_map.inner())?;
+                if d_map.len() != d.len() {
+                    return Err(format!(
+                        "map gradient has {} values, the map {}",
+                        d_map.len(),
+                        d.len()
+                    ));
+                }
+                for (a, b) in d.iter_mut().zip(&d_map) {
+                    *a += b;
+                }
             }
             let [batch, blocks, _, channels] = self.film_dims;
             let mut d_film = vec![0.0f32; batch * blocks * 2 * channels];

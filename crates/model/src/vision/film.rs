@@ -176,6 +176,12 @@ impl FilmNetwork {
     /// `image`: `[batch, 3, height, width]` (ImageNet-normalised); `text`: `[batch, text_dim]`.
     /// Returns `[batch, C_deep · h' · w']`, flattened channel-major as PyTorch's `flatten(1)`.
     pub fn forward(&self, image: Tensor<4>, text: Tensor<2>) -> Tensor<2> {
+        self.forward_with_map(image, text).0
+    }
+
+    /// [`FilmNetwork::forward`], and the last residual block's modulated map
+    /// `[batch, C, h, w]` the deep layers start from (what a grounding head reads).
+    pub fn forward_with_map(&self, image: Tensor<4>, text: Tensor<2>) -> (Tensor<2>, Tensor<4>) {
         let [batch, channels_in, _, _] = image.dims();
         let [text_batch, _] = text.dims();
         assert_eq!(
@@ -187,7 +193,8 @@ impl FilmNetwork {
             "image batch {batch} != text batch {text_batch}"
         );
         let film = self.film_parameters(text);
-        self.deep_forward(self.residual_forward(self.stem_forward(image), film))
+        let map = self.residual_forward(self.stem_forward(image), film);
+        (self.deep_forward(map.clone()), map)
     }
 
     /// The generator: `[batch, text_dim]` → `[batch, blocks, 2, C]`, where slice 0 multiplies
