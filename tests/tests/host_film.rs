@@ -61,6 +61,62 @@ fn compare(model: &TrainModel, a: &GradientsParams, b: &GradientsParams) -> (f32
     (worst.0, worst.1, v.norms.len())
 }
 
+/// `image` and the trained tower's features of `tokens`, without history frames.
+fn tower_input(
+    model: &TrainModel,
+    image: &Tensor<4>,
+    tokens: &[lelan_model::text::Tokens],
+) -> PolicyInput {
+    PolicyInput {
+        image: image.clone(),
+        text: model.text.as_ref().expect("trained tower").forward(
+            tokens,
+            Padding::RealLength,
+            &image.device(),
+        ),
+        history: None,
+    }
+}
+
+/// `loss_of` on `input()` through the modules and through the host FiLM path: the losses
+/// agree within 1e-5 relative and every parameter's gradient within 1e-4 ([`compare`]).
+/// Returns both outputs (modules, host) for further checks.
+fn both_paths(
+    model: &TrainModel,
+    input: impl Fn() -> PolicyInput,
+    loss_of: impl Fn(&PolicyOutput) -> Tensor<1>,
+) -> (PolicyOutput, PolicyOutput) {
+    let out = model.policy.forward(input());
+    let modules_loss = loss_of(&out);
+    let modules = GradientsParams::from_grads(modules_loss.clone().backward(), model);
+    let rows = std::sync::Arc::new(lelan_cpu::Scratch::default());
+    let taped = model
+        .policy
+        .forward_taped(input(), &rows)
+        .expect("host forward");
+    let host_out = taped.output.clone();
+    let host_loss = loss_of(&taped.output);
+    let e = ((host_loss.clone().into_scalar::<f64>() - modules_loss.into_scalar::<f64>())
+        / host_loss.clone().into_scalar::<f64>())
+    .abs();
+    assert!(e < 1e-5, "loss differs by {e:e} relative");
+    let host = gradients_params(
+        taped
+            .backward(&model.policy, host_loss)
+            .expect("host backward"),
+        model,
+    );
+    let (worst, name, both) = compare(model, &host, &modules);
+    println!("{both} gradients; worst relative difference {worst:.2e} ({name})");
+    assert_eq!(
+        both,
+        list_param_ids(model).len(),
+        "every parameter on both paths"
+    );
+    assert!(worst < 1e-4, "gradient of {name} off by {worst:e}");
+    (out, host_out)
+}
+
 #[test]
 fn host_film_gradients_equal_autodiff_through_the_modules() {
     let device = Device::flex().autodiff();
@@ -95,45 +151,10 @@ fn host_film_gradients_equal_autodiff_through_the_modules() {
                 valid.clone(),
             ) * 10.0
     };
-    let input = || PolicyInput {
-        image: image.clone(),
-        text: model.text.as_ref().expect("trained tower").forward(
-            &tokens,
-            Padding::RealLength,
-            &device,
-        ),
-        history: None,
-    };
+    let input = || tower_input(&model, &image, &tokens);
 
-    let out = model.policy.forward(input());
-    let modules_loss = loss_of(&out);
-    let modules = GradientsParams::from_grads(modules_loss.clone().backward(), &model);
-
+    both_paths(&model, input, loss_of);
     let rows = std::sync::Arc::new(lelan_cpu::Scratch::default());
-    let taped = model
-        .policy
-        .forward_taped(input(), &rows)
-        .expect("host forward");
-    let host_loss = loss_of(&taped.output);
-    let e = ((host_loss.clone().into_scalar::<f64>() - modules_loss.into_scalar::<f64>())
-        / host_loss.clone().into_scalar::<f64>())
-    .abs();
-    assert!(e < 1e-5, "loss differs by {e:e} relative");
-    let host = gradients_params(
-        taped
-            .backward(&model.policy, host_loss)
-            .expect("host backward"),
-        &model,
-    );
-
-    let (worst, name, both) = compare(&model, &host, &modules);
-    println!("{both} gradients; worst relative difference {worst:.2e} ({name})");
-    assert_eq!(
-        both,
-        list_param_ids(&model).len(),
-        "every parameter on both paths"
-    );
-    assert!(worst < 1e-4, "gradient of {name} off by {worst:e}");
 
     // Bad input is an error naming what is wrong, not a panic.
     let wrong = PolicyInput {
@@ -195,44 +216,14 @@ fn host_film_gradients_with_a_grounding_head_equal_autodiff_through_the_modules(
             + lelan_model::grounding_objective(logits, lelan_model::box_target(boxes.clone(), side))
                 * 3.0
     };
-    let input = || PolicyInput {
-        image: image.clone(),
-        text: model.text.as_ref().expect("trained tower").forward(
-            &tokens,
-            Padding::RealLength,
-            &device,
-        ),
-        history: None,
-    };
-    let out = model.policy.forward(input());
-    let modules_logits = out.grounding.clone().expect("logits");
-    let modules_v = out.v_mps.clone();
-    let modules_loss = loss_of(&out);
-    let modules = GradientsParams::from_grads(modules_loss.clone().backward(), &model);
-    let rows = std::sync::Arc::new(lelan_cpu::Scratch::default());
-    let taped = model
-        .policy
-        .forward_taped(input(), &rows)
-        .expect("host forward");
-    let logits_gap = (taped.output.grounding.clone().expect("logits") - modules_logits)
-        .abs()
-        .max()
-        .into_scalar::<f32>();
-    assert!(logits_gap < 1e-4, "logits differ by {logits_gap}");
-    let v_gap = (taped.output.v_mps.clone() - modules_v)
-        .abs()
-        .max()
-        .into_scalar::<f32>();
-    assert!(v_gap < 1e-5, "commands differ by {v_gap}");
-    let host_loss = loss_of(&taped.output);
-    let host = gradients_params(
-        taped
-            .backward(&model.policy, host_loss)
-            .expect("host backward"),
-        &model,
+    let input = || tower_input(&model, &image, &tokens);
+    let (modules, host) = both_paths(&model, input, loss_of);
+    let gap = |a: Tensor<2>, b: Tensor<2>| (a - b).abs().max().into_scalar::<f32>();
+    let logits_gap = gap(
+        host.grounding.expect("logits"),
+        modules.grounding.expect("logits"),
     );
-    let (worst, name, both) = compare(&model, &host, &modules);
-    println!("{both} gradients; worst relative difference {worst:.2e} ({name})");
-    assert_eq!(both, list_param_ids(&model).len());
-    assert!(worst < 1e-4, "gradient of {name} off by {worst:e}");
+    assert!(logits_gap < 1e-4, "logits differ by {logits_gap}");
+    let v_gap = gap(host.v_mps, modules.v_mps);
+    assert!(v_gap < 1e-5, "commands differ by {v_gap}");
 }
