@@ -133,9 +133,8 @@ fn evaluate(
         };
         let pointing = match &v.pointing {
             Some(p) => format!(
-                "{:.2} ({:.2}) · {} · {}",
-                p.rate(),
-                p.chance,
+                "{} · {} · {}",
+                pointing_cell(p),
                 share(grounding.pointed, grounding.prompts),
                 kinds_pointed(&tallies, share)
             ),
@@ -194,18 +193,10 @@ fn kinds_pointed(
         .join(" · ")
 }
 
-/// `0.61 of 200 · 0.40 of 30 · … (0.05)`: the grounding head's pointing on simple prompts and
-/// by relational kind, and what a uniformly drawn cell scores.
+/// `0.77 of 251 (0.16)`: the grounding head's pointing, and what a uniformly drawn cell
+/// scores.
 fn pointing_cell(p: &lelan_train::PointingStats) -> String {
-    let parts: Vec<String> = p
-        .hits
-        .iter()
-        .map(|&(h, n)| match n {
-            0 => "– of 0".into(),
-            n => format!("{:.2} of {n}", h as f64 / n as f64),
-        })
-        .collect();
-    format!("{} ({:.2})", parts.join(" · "), p.chance)
+    format!("{:.2} of {} ({:.2})", p.rate(), p.samples, p.chance)
 }
 
 /// Runs the command.
@@ -383,6 +374,12 @@ fn multi_device(
     anyhow::ensure!(
         run.trainer.frozen_clip.is_none() && run.init_from.is_none(),
         "--devices trains the policy and the small text tower from scratch: drop `frozen_clip` and `init_from`"
+    );
+    anyhow::ensure!(
+        run.trainer.grounding_weight == 0.0
+            && !run.trainer.grounding_fused
+            && run.trainer.clearance_weight == 0.0,
+        "--devices trains J_pose, J_smooth and J_col only: drop `grounding_weight`, `grounding_fused` and `clearance_weight`, or train on one device"
     );
     let devices = crate::backend::devices(&args.backend, args.devices)?;
     let main = devices[0].clone();

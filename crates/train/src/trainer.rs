@@ -14,8 +14,6 @@ use lelan_model::{
     collision_objective_masked, grounding_objective, pointing, pose_objective, smooth_objective,
 };
 
-use lelan_data::relation::RelationKind;
-
 use crate::geometry::{Geometry, GeometryBin, SampleGeometry, geometry, geometry_bins};
 use crate::schedule::learning_rate;
 
@@ -154,22 +152,19 @@ pub struct ValidationStats {
 pub struct PointingStats {
     /// Mean J_ground per sample.
     pub objective: f64,
-    /// Samples whose largest logit lies on the object's box, and samples counted: prompts
-    /// naming no relation, then the relational ones by [`RelationKind::ALL`].
-    pub hits: [(usize, usize); 4],
+    /// Samples whose largest logit lies on the object's box.
+    pub hits: usize,
+    /// Samples counted (those whose box has an area).
+    pub samples: usize,
     /// What pointing at a cell drawn uniformly would score: the mean share of cells the box
     /// covers.
     pub chance: f64,
 }
 
 impl PointingStats {
-    /// Share of all samples pointed at.
+    /// Share of the samples pointed at.
     pub fn rate(&self) -> f64 {
-        let (h, n) = self
-            .hits
-            .iter()
-            .fold((0, 0), |(h, n), &(a, b)| (h + a, n + b));
-        h as f64 / n.max(1) as f64
+        self.hits as f64 / self.samples.max(1) as f64
     }
 }
 
@@ -607,11 +602,9 @@ impl Trainer {
                 let g = ground.get_or_insert_default();
                 g.chance += covered.into_scalar::<f64>() / cells as f64;
                 g.objective += j.into_scalar::<f64>() * rows as f64;
-                for (hit, prompt) in pointing(logits, target).into_iter().zip(&batch.prompts) {
-                    let Some(hit) = hit else { continue };
-                    let k = RelationKind::of(prompt).map_or(0, |k| 1 + k.index());
-                    g.hits[k].0 += usize::from(hit);
-                    g.hits[k].1 += 1;
+                for hit in pointing(logits, target).into_iter().flatten() {
+                    g.hits += usize::from(hit);
+                    g.samples += 1;
                 }
             }
             let targets = host_values(batch.target_m.clone().into_data())?;
