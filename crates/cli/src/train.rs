@@ -131,12 +131,23 @@ fn evaluate(
             (Some(h), n) if n > 0 => format!("{:.2} of {n}", h as f64 / n as f64),
             _ => "–".into(),
         };
+        let blind = |g: &lelan_train::GroundingStats| {
+            g.pointed_blind.map_or(String::new(), |b| {
+                format!(
+                    " (deaf to the prompt ≤ {:.2})",
+                    b as f64 / g.prompts.max(1) as f64
+                )
+            })
+        };
         let pointing = match &v.pointing {
             Some(p) => format!(
-                "{} · {} · {}",
+                "{} · {}{} · {} (all relational ones: {}{})",
                 pointing_cell(p),
                 share(grounding.pointed, grounding.prompts),
-                kinds_pointed(&tallies, share)
+                blind(&grounding),
+                kinds_pointed(&tallies, share),
+                share(relational.pointed, relational.prompts),
+                blind(&relational)
             ),
             None => "–".into(),
         };

@@ -24,8 +24,19 @@ use crate::Trainer;
 /// Per frame, the predicted end point of each of its prompts, metres.
 type EndPoints = Vec<Vec<(f64, f64)>>;
 
-/// Per frame, per candidate: whether the grounding head points at it (`None` without a head).
-type Pointed = Vec<Vec<Option<bool>>>;
+/// What a grounding head did with one candidate: whether it pointed at the candidate's box,
+/// and the cells of its grid the box covers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeadCall {
+    /// The largest logit lies on a cell the box covers.
+    pub hit: bool,
+    /// Per cell (position `y·side + x`), whether the box covers it.
+    pub covered: Vec<bool>,
+}
+
+/// Per frame, per candidate: what the grounding head did (`None` without a head, or for a box
+/// without area).
+pub type Pointed = Vec<Vec<Option<HeadCall>>>;
 
 /// Which frames the metric uses; defaults are ours.
 #[derive(Debug, Clone, PartialEq)]
@@ -81,6 +92,8 @@ pub struct GroundingStats {
     /// For a policy with a grounding head, prompts whose largest grounding logit lies on the
     /// named object's box (of `prompts`).
     pub pointed: Option<usize>,
+    /// The most of them a head deaf to the prompt could point at ([`blind_pointing_bound`]).
+    pub pointed_blind: Option<usize>,
 }
 
 impl GroundingStats {
@@ -112,8 +125,8 @@ pub struct RelationTally {
     pub pointed: Option<usize>,
 }
 
-/// How many of `pointed` (a grounding head's hit per candidate, `None` without a head) are
-/// hits, over the candidates `keep` accepts; `None` when the policy has no head.
+/// How many of `pointed` are hits, over the candidates `keep` accepts; `None` when the policy
+/// has no head.
 fn count_pointed(
     frames: &[GroundingFrame],
     pointed: &Pointed,
@@ -122,16 +135,34 @@ fn count_pointed(
     let mut any = false;
     let mut hits = 0;
     for (f, p) in frames.iter().zip(pointed) {
-        for (prompt, hit) in f.prompts.iter().zip(p) {
-            if let Some(hit) = hit
+        for (prompt, call) in f.prompts.iter().zip(p) {
+            if let Some(call) = call
                 && keep(prompt)
             {
                 any = true;
-                hits += usize::from(*hit);
+                hits += usize::from(call.hit);
             }
         }
     }
     any.then_some(hits)
+}
+
+/// The most candidates a grounding head that ignores the prompt could point at: it points at
+/// the same cell for every candidate of a frame, so per frame at most the largest number of
+/// candidates whose boxes cover one cell, summed over the frames; `None` without a head.
+pub fn blind_pointing_bound(pointed: &Pointed) -> Option<usize> {
+    let mut any = false;
+    let mut total = 0;
+    for frame in pointed {
+        let calls: Vec<&HeadCall> = frame.iter().flatten().collect();
+        any |= !calls.is_empty();
+        let cells = calls.first().map_or(0, |c| c.covered.len());
+        total += (0..cells)
+            .map(|i| calls.iter().filter(|c| c.covered[i]).count())
+            .max()
+            .unwrap_or(0);
+    }
+    any.then_some(total)
 }
 
 /// Whether `end` lies strictly nearer `targets[k]` than every other target.
@@ -311,6 +342,7 @@ impl Trainer {
         let (per_frame, pointed) = self.grounding_end_points(sampler, &frames)?;
         let mut stats = grounding_score(&frames, &per_frame)?;
         stats.pointed = count_pointed(&frames, &pointed, |_| true);
+        stats.pointed_blind = blind_pointing_bound(&pointed);
         Ok(stats)
     }
 
@@ -355,6 +387,7 @@ impl Trainer {
             .collect();
         let mut stats = grounding_score(&frames, &per_frame)?;
         stats.pointed = count_pointed(&frames, &pointed, |_| true);
+        stats.pointed_blind = blind_pointing_bound(&pointed);
         let mut tallies = relation_tallies(&frames, &per_frame, &blind)?;
         for kind in lelan_data::relation::RelationKind::ALL {
             tallies[kind.index()].pointed = count_pointed(&frames, &pointed, |p| {
@@ -386,10 +419,25 @@ impl Trainer {
             let (input, batch) = self.input_of(sampler, chunk)?;
             let out = crate::trainer::forward_without_autodiff(&policy, input);
             match crate::trainer::grounding_of(&out, batch.target_box) {
-                Some((_, target)) => pointed.extend(lelan_model::pointing(
-                    out.grounding.clone().ok_or("grounding logits")?,
-                    target,
-                )),
+                Some((_, target)) => {
+                    let [_, cells] = target.dims();
+                    let covered = target
+                        .clone()
+                        .into_data()
+                        .convert::<f32>()
+                        .try_to_vec::<f32>()
+                        .map_err(|e| format!("{e:?}"))?;
+                    let hits =
+                        lelan_model::pointing(out.grounding.clone().ok_or("logits")?, target);
+                    pointed.extend(hits.into_iter().zip(covered.chunks_exact(cells)).map(
+                        |(hit, row)| {
+                            hit.map(|hit| HeadCall {
+                                hit,
+                                covered: row.iter().map(|&v| v > 0.0).collect(),
+                            })
+                        },
+                    ));
+                }
                 None => pointed.extend(std::iter::repeat_n(None, chunk.len())),
             }
             let end = out.trajectory.final_position().into_data().convert::<f64>();
@@ -569,6 +617,21 @@ mod tests {
             "go to the cup".into(),
         ];
         let t = relation_tallies(&asked, &oracle, &[(-0.5, 3.0), (0.0, 3.9)]).expect("fits");
+        // A head deaf to the prompt: per frame the most boxes sharing a cell.
+        let call = |hit, cells: &[usize]| {
+            Some(HeadCall {
+                hit,
+                covered: (0..4).map(|i| cells.contains(&i)).collect(),
+            })
+        };
+        let pointed: Pointed = vec![
+            // Two boxes sharing cell 1, a third apart: 2.
+            vec![call(true, &[0, 1]), call(false, &[1, 2]), call(true, &[3])],
+            // Disjoint boxes and one without area: 1.
+            vec![call(true, &[0]), None, call(true, &[2])],
+        ];
+        assert_eq!(blind_pointing_bound(&pointed), Some(3));
+        assert_eq!(blind_pointing_bound(&vec![vec![None, None]]), None);
         let tally = |prompts, followed, blind_followed| RelationTally {
             prompts,
             followed,

@@ -18,8 +18,8 @@ mod trainer;
 pub use adamw::FusedAdamW;
 pub use checkpoint::CheckpointError;
 pub use grounding::{
-    GroundingConfig, GroundingFrame, GroundingStats, RelationTally, grounding_frames,
-    grounding_score, relation_tallies,
+    GroundingConfig, GroundingFrame, GroundingStats, HeadCall, Pointed, RelationTally,
+    blind_pointing_bound, grounding_frames, grounding_score, relation_tallies,
 };
 pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device};
 pub use run_file::{DatasetEntry, RunFile, RunFileError, SplitFrames};
