@@ -443,6 +443,29 @@ fn fine_tuning_from_a_policy_bundle_starts_from_its_weights() {
     assert_eq!(tuned.config, other);
     assert_eq!(tuned.policy_config, policy_config());
 
+    // A bundle holding tensors its config builds nothing for (here a grounding head the config
+    // does not name) is refused, naming one, instead of losing them.
+    let mut with_head = trained.model.policy.clone();
+    with_head.grounding =
+        Some(lelan_model::GroundingHeadConfig::new(32, Vec::new(), false, 64).init(&device));
+    let extra = dir.join("extra.safetensors");
+    lelan_model::weights::save_native_bundle(
+        &with_head,
+        &trained.policy_config,
+        trained.model.text.as_ref().expect("text tower"),
+        &trained.text_config,
+        &extra,
+    )
+    .expect("save bundle");
+    let Err(err) = Trainer::fine_tune(&extra, other.clone(), device.clone()) else {
+        panic!("fine-tuned from a bundle with tensors its config does not build");
+    };
+    let err = err.to_string();
+    assert!(
+        err.contains("extra.safetensors") && err.contains("`grounding.layers.0."),
+        "{err}"
+    );
+
     // A policy file without a text tower has nothing to train the prompts with.
     let bare = dir.join("bare.safetensors");
     lelan_model::weights::save_native(&trained.model.policy, &trained.policy_config, &bare)

@@ -121,9 +121,26 @@ impl Trainer {
         let mut trainer = Trainer::new(without_head, policy_config, text_config, device);
         trainer.config = config;
         // The trainer names the policy's tensors `policy.…`; a bundle names them bare.
-        let values = stored_values(&trainer.model, file, path, |k| {
+        fn stored_key(k: &str) -> &str {
             k.strip_prefix("policy.").unwrap_or(k)
-        })?;
+        }
+        let values = stored_values(&trainer.model, file, path, stored_key)?;
+        // Tensors the config builds nothing for (a module of another version, a head its
+        // config does not name) would be dropped without a word: refuse them.
+        let used: std::collections::BTreeSet<&str> = values.keys().map(|k| stored_key(k)).collect();
+        let unused: Vec<&str> = file
+            .tensors
+            .keys()
+            .map(String::as_str)
+            .filter(|k| !used.contains(k))
+            .collect();
+        if let Some(first) = unused.first() {
+            return Err(bad(format!(
+                "{} tensors that its config ({}) builds nothing for, `{first}` the first",
+                unused.len(),
+                trainer.policy_config.name
+            )));
+        }
         trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
         Ok(trainer.with_grounding_head())
     }
