@@ -210,7 +210,7 @@ fn host_film_gradients_with_a_grounding_head_equal_autodiff_through_the_modules(
             .clone()
             .expect("a policy with a head gives logits");
         let [_, positions] = logits.dims();
-        let side = (positions as f64).sqrt() as usize;
+        let side = lelan_model::grounding::grid_side(positions);
         assert_eq!(side * side, positions);
         pose_objective(&out.trajectory, target.clone())
             + lelan_model::grounding_objective(logits, lelan_model::box_target(boxes.clone(), side))

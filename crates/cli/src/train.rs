@@ -81,17 +81,16 @@ fn evaluate(
     val: &Sampler<'_>,
     device: burn::tensor::Device,
 ) -> anyhow::Result<()> {
+    let kind_names = lelan_data::relation::RelationKind::ALL
+        .map(|k| k.name())
+        .join(" · ");
     let mut md = format!(
         "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) | grounding head points at the object: validation (chance) · 2+ objects, simple · {} |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display(),
-        lelan_data::relation::RelationKind::ALL
-            .map(|k| k.name())
-            .join(" · "),
-        lelan_data::relation::RelationKind::ALL
-            .map(|k| k.name())
-            .join(" · ")
+        kind_names,
+        kind_names
     );
     // A file's own grounding head, if it has one; none is added for the evaluation.
     let settings = lelan_train::TrainerConfig {
@@ -111,10 +110,9 @@ fn evaluate(
         let grounding = trainer
             .grounding(val, &config)
             .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
-        let (relational, kinds) = trainer
+        let (relational, tallies) = trainer
             .relational_grounding(val, &config)
             .map_err(|e| anyhow::anyhow!("relational grounding {}: {e}", file.display()))?;
-        let tallies = kinds;
         let kinds = tallies
             .iter()
             .map(|t| match t.prompts {

@@ -78,12 +78,13 @@ impl GroundingHead {
 impl GroundingHead {
     /// For a fused head, what it adds to the FiLM token `[batch, d_model]`: with `p` the
     /// softmax of `logits` `[batch, h·w]` over the positions of `map` `[batch, h·w, C]` (a
-    /// `side` × `side` grid), `fusion([Σ p·map, Σ p·x, Σ p·y])`, x and y each position's
+    /// square grid, [`grid_side`]), `fusion([Σ p·map, Σ p·x, Σ p·y])`, x and y each position's
     /// coordinates in [−1, 1] as the FiLM network's coordinate maps. `None` for a head that is
     /// not fused.
-    pub fn fused_token(&self, map: Tensor<3>, logits: Tensor<2>, side: usize) -> Option<Tensor<2>> {
+    pub fn fused_token(&self, map: Tensor<3>, logits: Tensor<2>) -> Option<Tensor<2>> {
         let fusion = self.fusion.as_ref()?;
         let [batch, positions, channels] = map.dims();
+        let side = grid_side(positions);
         let p = activation::softmax(logits, 1).reshape([batch, 1, positions]);
         let pooled = p.clone().matmul(map).reshape([batch, channels]);
         let device = p.device();
@@ -97,6 +98,12 @@ impl GroundingHead {
         let at = p.matmul(grid).reshape([batch, 2]);
         Some(fusion.forward(Tensor::cat(vec![pooled, at], 1)))
     }
+}
+
+/// The side of the square grid of `positions` cells (the FiLM network's maps are square: its
+/// input images are).
+pub fn grid_side(positions: usize) -> usize {
+    (positions as f64).sqrt().round() as usize
 }
 
 /// `[batch, C, h, w]` → `[batch, h·w, C]`, position `y·w + x`: the layout the head reads.
@@ -225,6 +232,54 @@ mod tests {
             &device,
         );
         assert_eq!(pointing(miss, target.narrow(0, 0, 1)), vec![Some(false)]);
+    }
+
+    /// With the fusion set to the identity, the fused token is its input: the map pooled by
+    /// the softmax and the pointed coordinates, checked for a head that points at one cell and
+    /// for one that points nowhere in particular.
+    #[test]
+    fn fused_token_pools_the_map_where_the_head_points() {
+        let device = Device::flex();
+        let mut head = GroundingHeadConfig::new(2, Vec::new(), true, 4).init(&device);
+        let eye: Vec<f32> = (0..16)
+            .map(|i| if i % 5 == 0 { 1.0 } else { 0.0 })
+            .collect();
+        head.fusion = Some(Linear {
+            weight: burn::module::Param::from_tensor(Tensor::from_data(
+                TensorData::new(eye, [4, 4]),
+                &device,
+            )),
+            bias: Some(burn::module::Param::from_tensor(Tensor::zeros(
+                [4],
+                &device,
+            ))),
+        });
+        // A 2 × 2 grid, channels (10·position, 1).
+        let map = Tensor::<3>::from_data(
+            TensorData::new(
+                vec![0.0f32, 1.0, 10.0, 1.0, 20.0, 1.0, 30.0, 1.0],
+                [1, 4, 2],
+            ),
+            &device,
+        );
+        let token = |logits: Vec<f32>| {
+            let logits = Tensor::<2>::from_data(TensorData::new(logits, [1, 4]), &device);
+            head.fused_token(map.clone(), logits)
+                .expect("fused")
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("f32")
+        };
+        // Pointing at position 2 (y = 1, x = 0): its channels, x = −1, y = +1.
+        let at = token(vec![-50.0, -50.0, 50.0, -50.0]);
+        for (a, b) in at.iter().zip([20.0, 1.0, -1.0, 1.0]) {
+            assert!((a - b).abs() < 1e-4, "{at:?}");
+        }
+        // Uniform: the mean of the map, the grid's centre.
+        let mean = token(vec![0.0; 4]);
+        for (a, b) in mean.iter().zip([15.0, 1.0, 0.0, 0.0]) {
+            assert!((a - b).abs() < 1e-5, "{mean:?}");
+        }
     }
 
     #[test]

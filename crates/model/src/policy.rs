@@ -251,9 +251,7 @@ impl LelanPolicy {
         let mut grounding = None;
         if let (Some(head), Some(map)) = (&self.grounding, map) {
             let logits = head.forward(map.clone());
-            let [_, positions] = logits.dims();
-            let side = (positions as f64).sqrt().round() as usize;
-            if let Some(token) = head.fused_token(map, logits.clone(), side) {
+            if let Some(token) = head.fused_token(map, logits.clone()) {
                 film_token = film_token + token;
             }
             grounding = Some(logits);

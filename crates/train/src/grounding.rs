@@ -462,6 +462,7 @@ impl Trainer {
 mod tests {
     use super::*;
     use lelan_data::format::official::OfficialObject;
+    use lelan_data::relation::RelationKind;
 
     fn object(x: f64, z: f64, prompt: &str) -> OfficialObject {
         OfficialObject {
@@ -632,6 +633,27 @@ mod tests {
         ];
         assert_eq!(blind_pointing_bound(&pointed), Some(3));
         assert_eq!(blind_pointing_bound(&vec![vec![None, None]]), None);
+        // Hits counted over the prompts a filter keeps; a kind with no head call is None.
+        let pointed: Pointed = vec![
+            vec![call(true, &[0]), call(false, &[1])],
+            vec![call(true, &[2]), None, call(true, &[3])],
+        ];
+        let kind = |k| move |p: &str| RelationKind::of(p) == Some(k);
+        assert_eq!(count_pointed(&asked, &pointed, |_| true), Some(3));
+        assert_eq!(
+            count_pointed(&asked, &pointed, kind(RelationKind::Side)),
+            Some(1)
+        );
+        assert_eq!(
+            count_pointed(&asked, &pointed, kind(RelationKind::NextTo)),
+            Some(1)
+        );
+        assert_eq!(
+            count_pointed(&asked, &pointed, kind(RelationKind::Nearest)),
+            None
+        );
+        let headless: Pointed = vec![vec![None, None], vec![None, None, None]];
+        assert_eq!(count_pointed(&asked, &headless, |_| true), None);
         let tally = |prompts, followed, blind_followed| RelationTally {
             prompts,
             followed,

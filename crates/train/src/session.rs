@@ -239,9 +239,17 @@ fn steps(
         );
         let validating = done.is_multiple_of(run.every) || done == trainer.config.total_steps;
         if !validating {
-            // The 15 held-out columns, then J_clear and J_ground, then 3 held-out ones.
-            row += &",".repeat(15);
-            row += &format!(",{},{},,,", s.clearance, s.grounding);
+            // Empty held-out columns between J_col and J_clear, and after J_ground.
+            let column = |name: &str| METRICS_HEADER.split(',').position(|c| c == name);
+            let (col, clear, ground) = (column("j_col"), column("j_clear"), column("j_ground"));
+            let total = METRICS_HEADER.split(',').count();
+            let (before, after) = match (col, clear, ground) {
+                (Some(a), Some(b), Some(c)) => (b - a - 1, total - c - 1),
+                _ => unreachable!("METRICS_HEADER names j_col, j_clear and j_ground"),
+            };
+            row += &",".repeat(before);
+            row += &format!(",{},{}", s.clearance, s.grounding);
+            row += &",".repeat(after);
             log.row(&row)?;
             continue;
         }

@@ -176,8 +176,7 @@ pub(crate) fn grounding_of(
 ) -> Option<(Tensor<1>, Tensor<2>)> {
     let logits = out.grounding.clone()?;
     let [_, positions] = logits.dims();
-    let side = (positions as f64).sqrt().round() as usize;
-    let target = box_target(target_box, side);
+    let target = box_target(target_box, lelan_model::grounding::grid_side(positions));
     Some((grounding_objective(logits, target.clone()), target))
 }
 
