@@ -253,6 +253,118 @@ fn a_fused_grounding_head_starts_as_the_policy_without_it_and_resumes_exactly() 
     );
 }
 
+/// Paths given to a policy with one start as copies of its last layer and a selector at zero:
+/// the commands are those of the policy without them, bit for bit, and the selector's first
+/// cross-entropy is ln 2. Trained winner-takes-all, the run resumes exactly, and its bundle
+/// loads back with the paths and gives the same commands.
+#[test]
+fn paths_given_to_a_policy_start_as_its_one_path_and_resume_exactly() {
+    let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
+    let report = scan(&root, true).expect("scan");
+    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let device = Device::flex().autodiff();
+    let paths_config = || TrainerConfig {
+        path_modes: 2,
+        collision_weight: 20.0,
+        ..config()
+    };
+    let new =
+        |c: TrainerConfig| Trainer::new(c, policy_config(), ClipTextConfig::tiny(), device.clone());
+    let plain = new(config());
+    let plain_weights = native_tensors(&plain.model);
+    let mut paths = new(paths_config());
+    let paths_weights = native_tensors(&paths.model);
+    for (k, t) in &plain_weights {
+        assert_eq!(
+            t.data, paths_weights[k].data,
+            "{k}: the weights besides the paths"
+        );
+    }
+    let last = plain.model.policy.head.layers.len() - 1;
+    for (copy, of) in [("weight", "weight"), ("bias", "bias")] {
+        assert_eq!(
+            paths_weights[&format!("policy.head.modes.0.{copy}")].data,
+            plain_weights[&format!("policy.head.layers.{last}.{of}")].data,
+            "the second path's {copy} copies the first's"
+        );
+    }
+    assert_eq!(paths.policy_config.path_modes, Some(2));
+    let s = policy_config().image_size_px;
+    let image = burn::tensor::Tensor::<4>::random(
+        [2, 3, s, s],
+        burn::tensor::Distribution::Normal(0.0, 1.0),
+        &Device::flex(),
+    );
+    let prompts = ["go to the chair".to_string(), "the red table".to_string()];
+    let run = |t: &Trainer| {
+        t.model.policy.valid().forward(lelan_model::PolicyInput {
+            image: image.clone(),
+            text: t.text_features(&prompts).expect("text").without_autodiff(),
+            history: None,
+        })
+    };
+    let (a, b) = (run(&plain), run(&paths));
+    assert!(b.modes.is_some() && a.modes.is_none());
+    let bits = |t: burn::tensor::Tensor<2>| -> Vec<u32> {
+        let v = t.into_data().try_to_vec::<f32>().expect("f32");
+        v.iter().map(|x| x.to_bits()).collect()
+    };
+    assert_eq!(bits(a.v_mps), bits(b.v_mps), "v with copied paths");
+    assert_eq!(bits(a.w_radps), bits(b.w_radps), "ω with copied paths");
+
+    let mut losses = Vec::new();
+    for _ in 0..4 {
+        losses.push(paths.step(&sampler).expect("step"));
+    }
+    assert!(
+        (losses[0].path_select - std::f64::consts::LN_2).abs() < 1e-6,
+        "a zero selector: {}",
+        losses[0].path_select
+    );
+    let dir = scratch_dir("resume_paths");
+    let checkpoint = dir.join("checkpoint.safetensors");
+    let mut first = new(paths_config());
+    for _ in 0..2 {
+        first.step(&sampler).expect("step");
+    }
+    first.save(&checkpoint).expect("save");
+    drop(first);
+    let mut resumed = Trainer::resume(&checkpoint, device.clone()).expect("resume");
+    assert_eq!(resumed.policy_config.path_modes, Some(2));
+    let resumed_losses: Vec<_> = (0..2)
+        .map(|_| resumed.step(&sampler).expect("step"))
+        .collect();
+    assert_eq!(
+        resumed_losses,
+        losses[2..].to_vec(),
+        "same batches, same losses"
+    );
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&paths.model),
+        &native_tensors(&resumed.model),
+        "paths, after resume",
+    );
+    let bundle = dir.join("policy.safetensors");
+    lelan_model::weights::save_native_bundle(
+        &paths.model.policy,
+        &paths.policy_config,
+        paths.model.text.as_ref().expect("tower"),
+        &paths.text_config,
+        &bundle,
+    )
+    .expect("save bundle");
+    let (config, loaded) =
+        lelan_model::weights::load_native(&bundle, &Device::flex()).expect("load bundle");
+    assert_eq!(config.path_modes, Some(2));
+    assert_eq!(loaded.head.modes.len(), 1);
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&paths.model.policy),
+        &native_tensors(&loaded),
+        "the bundle's weights",
+    );
+}
+
 mod mixing_and_teachers {
     use super::*;
     use lelan_data::batch::SampleRng;

@@ -85,17 +85,18 @@ fn evaluate(
         .map(|k| k.name())
         .join(" · ");
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) | grounding head points at the object: validation (chance) · 2+ objects, simple · {} |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) | grounding head points at the object: validation (chance) · 2+ objects, simple · {} | paths: the selected one the best (chosen per path) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display(),
         kind_names,
         kind_names
     );
-    // A file's own grounding head, if it has one; none is added for the evaluation.
+    // A file's own grounding head and paths, if it has them; none are added for the evaluation.
     let settings = lelan_train::TrainerConfig {
         grounding_weight: 0.0,
         grounding_fused: false,
+        path_modes: 1,
         ..run.trainer.clone()
     };
     for file in files {
@@ -149,9 +150,10 @@ fn evaluate(
             ),
             None => "–".into(),
         };
+        let paths = v.paths.as_ref().map_or("–".into(), paths_cell);
         let g = &v.geometry;
         md += &format!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {kinds} | {pointing} |\n",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {kinds} | {pointing} | {paths} |\n",
             file.display(),
             v.pose,
             v.collision,
@@ -206,6 +208,23 @@ fn kinds_pointed(
 /// scores.
 fn pointing_cell(p: &lelan_train::PointingStats) -> String {
     format!("{:.2} of {} ({:.2})", p.rate(), p.samples, p.chance)
+}
+
+/// `0.71 of 256 (0.55 · 0.45)`: how often a head with several paths selected the one with
+/// the lowest objective, and the share of samples that selected each.
+fn paths_cell(p: &lelan_train::PathStats) -> String {
+    let n = p.samples.max(1) as f64;
+    let shares: Vec<String> = p
+        .chosen
+        .iter()
+        .map(|c| format!("{:.2}", *c as f64 / n))
+        .collect();
+    format!(
+        "{:.2} of {} ({})",
+        p.picked_best as f64 / n,
+        p.samples,
+        shares.join(" · ")
+    )
 }
 
 /// Runs the command.
@@ -387,8 +406,9 @@ fn multi_device(
     anyhow::ensure!(
         run.trainer.grounding_weight == 0.0
             && !run.trainer.grounding_fused
-            && run.trainer.clearance_weight == 0.0,
-        "--devices trains J_pose, J_smooth and J_col only: drop `grounding_weight`, `grounding_fused` and `clearance_weight`, or train on one device"
+            && run.trainer.clearance_weight == 0.0
+            && run.trainer.path_modes == 1,
+        "--devices trains J_pose, J_smooth and J_col of one path only: drop `grounding_weight`, `grounding_fused`, `clearance_weight` and `path_modes`, or train on one device"
     );
     let devices = crate::backend::devices(&args.backend, args.devices)?;
     let main = devices[0].clone();
@@ -478,6 +498,10 @@ fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()>
             format!(" J_ground {:.4}", s.grounding)
         } else {
             String::new()
+        } + &if s.path_select > 0.0 {
+            format!(" J_select {:.3}", s.path_select)
+        } else {
+            String::new()
         },
         v.pose,
         v.collision,
@@ -493,6 +517,9 @@ fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()>
         v.pointing.as_ref().map_or(String::new(), |p| format!(
             ", grounding head points at the object {}",
             pointing_cell(p)
+        )) + &v.paths.as_ref().map_or(String::new(), |p| format!(
+            ", the selected path the best {}",
+            paths_cell(p)
         )),
         r.steps_per_s,
         eta

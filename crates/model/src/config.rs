@@ -42,6 +42,11 @@ pub struct LelanConfig {
     /// file); `None`, every preset and every file written before the head existed, builds
     /// none. Its `channels` must be the FiLM network's.
     pub grounding: Option<GroundingHeadConfig>,
+    /// Paths the velocity head proposes, with a selector that picks the commands
+    /// ([`crate::head::VelocityHeadConfig::path_modes`]; ours, trained by winner-takes-all in
+    /// `lelan-train`); `None`, every preset and every file written before it existed, is the
+    /// official head's one path. At least 2 when given.
+    pub path_modes: Option<usize>,
 }
 
 /// The EfficientNet history branch of `lelan_col` (reference §5).
@@ -75,6 +80,7 @@ impl LelanConfig {
             v_max_mps: 0.5,
             w_max_radps: 1.0,
             grounding: None,
+            path_modes: None,
         }
     }
 
@@ -112,6 +118,7 @@ impl LelanConfig {
             v_max_mps: 0.5,
             w_max_radps: 1.0,
             grounding: None,
+            path_modes: None,
         }
     }
 
@@ -174,6 +181,13 @@ impl LelanConfig {
             ));
         }
         self.film.output_side(self.image_size_px)?;
+        if let Some(k) = self.path_modes
+            && k < 2
+        {
+            return Err(format!(
+                "path_modes {k} must be at least 2 (leave it out for the one path of the official head)"
+            ));
+        }
         if let Some(g) = &self.grounding {
             if g.channels != self.film.channels {
                 return Err(format!(

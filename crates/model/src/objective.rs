@@ -72,22 +72,36 @@ pub fn collision_objective_masked(
     teacher: Tensor<3>,
     valid: Tensor<1>,
 ) -> Tensor<1> {
+    let steps = teacher.dims()[1];
+    let per_sample = teacher_distance(trajectory, teacher);
+    let keep = kept_samples(target_m) * valid;
+    let kept = keep.clone().sum();
+    // Denominator: values per kept sample × kept samples, at least 1 so all-masked gives 0.
+    (per_sample * keep).sum() / (kept.clamp_min(1.0) * (steps * 2) as f64)
+}
+
+/// Per sample `[batch]`, the summed squared distance of the first teacher-length poses to the
+/// teacher `[batch, steps, 2]` (J_col before its mask and mean).
+fn teacher_distance(trajectory: &CameraTrajectory, teacher: Tensor<3>) -> Tensor<1> {
     let [batch, steps, two] = teacher.dims();
     assert_eq!(
         two, 2,
         "teacher waypoints are (forward, left) pairs, got {two} values"
     );
     let policy = trajectory.robot_forward_left(steps);
-    let per_sample = (policy - teacher * TEACHER_WAYPOINT_SPACING_M)
+    (policy - teacher * TEACHER_WAYPOINT_SPACING_M)
         .square()
         .sum_dim(2)
         .sum_dim(1)
-        .reshape([batch]);
+        .reshape([batch])
+}
+
+/// 1 for the samples whose target `[batch, 2]` lies farther ahead than
+/// [`COLLISION_MASK_MAX_Z_M`] (those J_col and J_clear count), 0 for the others.
+fn kept_samples(target_m: Tensor<2>) -> Tensor<1> {
+    let batch = target_m.dims()[0];
     let z = target_m.narrow(1, 1, 1).reshape([batch]);
-    let keep = z.greater_elem(COLLISION_MASK_MAX_Z_M).float() * valid;
-    let kept = keep.clone().sum();
-    // Denominator: values per kept sample × kept samples, at least 1 so all-masked gives 0.
-    (per_sample * keep).sum() / (kept.clamp_min(1.0) * (steps * 2) as f64)
+    z.greater_elem(COLLISION_MASK_MAX_Z_M).float()
 }
 
 /// J_clear, ours (not the official code's): how far the predicted poses reach into the
@@ -100,6 +114,21 @@ pub fn collision_objective_masked(
 pub fn clearance_objective(
     trajectory: &CameraTrajectory,
     target_m: Tensor<2>,
+    obstacles_m: Tensor<3>,
+    valid: Tensor<2>,
+    clearance_m: f64,
+) -> Tensor<1> {
+    let [_, steps] = trajectory.x_m.dims();
+    let per_sample = intrusion(trajectory, obstacles_m, valid, clearance_m);
+    let keep = kept_samples(target_m);
+    let kept = keep.clone().sum();
+    (per_sample * keep).sum() / (kept.clamp_min(1.0) * steps as f64)
+}
+
+/// Per sample `[batch]`, the poses' summed squared intrusion into the obstacle points'
+/// clearance (J_clear before its mask and mean).
+fn intrusion(
+    trajectory: &CameraTrajectory,
     obstacles_m: Tensor<3>,
     valid: Tensor<2>,
     clearance_m: f64,
@@ -118,14 +147,102 @@ pub fn clearance_objective(
     // A small floor keeps the gradient of the distance finite at a point on the path.
     let distance = (diff.square().sum_dim(3).reshape([batch, steps, points]) + 1e-8).sqrt();
     let intrusion = (distance.neg() + clearance_m).clamp_min(0.0).square();
-    let per_sample = (intrusion * valid.reshape([batch, 1, points]))
+    (intrusion * valid.reshape([batch, 1, points]))
         .sum_dim(2)
         .sum_dim(1)
-        .reshape([batch]);
-    let z = target_m.narrow(1, 1, 1).reshape([batch]);
-    let keep = z.greater_elem(COLLISION_MASK_MAX_Z_M).float();
-    let kept = keep.clone().sum();
-    (per_sample * keep).sum() / (kept.clamp_min(1.0) * steps as f64)
+        .reshape([batch])
+}
+
+/// What one batch's samples are trained against, for [`per_sample_objective`]: the labels of
+/// [`pose_objective`], [`collision_objective_masked`] and [`clearance_objective`].
+#[derive(Debug, Clone)]
+pub struct SampleLabels {
+    /// `[rows, 2]`, `(x, z)` metres.
+    pub target_m: Tensor<2>,
+    /// `[rows, steps, 2]`, normalised (forward, left).
+    pub teacher: Tensor<3>,
+    /// `[rows]`, 1 where the object has a teacher.
+    pub teacher_valid: Tensor<1>,
+    /// `[rows, points, 2]`, (forward, left) metres.
+    pub obstacles_m: Tensor<3>,
+    /// `[rows, points]`, 1 for real points.
+    pub obstacles_valid: Tensor<2>,
+}
+
+impl SampleLabels {
+    /// Each row repeated `copies` times in place (`[b0, b0, …, b1, b1, …]`): the labels of a
+    /// batch for `copies` paths per sample laid out as `[batch · copies]`.
+    pub fn repeated(&self, copies: usize) -> Self {
+        fn rows<const D: usize, const E: usize>(t: Tensor<D>, copies: usize) -> Tensor<D> {
+            let mut dims = t.dims();
+            let inner: Tensor<E> = t.unsqueeze_dim(1);
+            let out = inner.repeat_dim(1, copies);
+            dims[0] *= copies;
+            out.reshape(dims)
+        }
+        Self {
+            target_m: rows::<2, 3>(self.target_m.clone(), copies),
+            teacher: rows::<3, 4>(self.teacher.clone(), copies),
+            teacher_valid: rows::<1, 2>(self.teacher_valid.clone(), copies),
+            obstacles_m: rows::<3, 4>(self.obstacles_m.clone(), copies),
+            obstacles_valid: rows::<2, 3>(self.obstacles_valid.clone(), copies),
+        }
+    }
+}
+
+/// How [`per_sample_objective`] weighs the objectives (the trainer's `collision_weight`,
+/// `clearance_weight` and `clearance_m`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObjectiveWeights {
+    /// Weight of J_col.
+    pub collision: f64,
+    /// Weight of J_clear.
+    pub clearance: f64,
+    /// Clearance of J_clear, metres.
+    pub clearance_m: f64,
+}
+
+/// What each of `rows = batch · copies` paths adds to `J_pose + J_smooth + w_col · J_col +
+/// w_clear · J_clear` of its batch (`[rows]`; a batch's rows are `copies` paths of each of its
+/// samples, laid out as [`SampleLabels::repeated`]). With `copies = 1` the rows sum to that
+/// total; with more, the `copies` rows of one sample are what each path would add in its
+/// place, so a winner-takes-all loss can keep one of them per sample.
+pub fn per_sample_objective(
+    trajectory: &CameraTrajectory,
+    v_mps: Tensor<2>,
+    w_radps: Tensor<2>,
+    labels: &SampleLabels,
+    copies: usize,
+    weights: ObjectiveWeights,
+) -> Tensor<1> {
+    let [rows, n] = v_mps.dims();
+    let batch = (rows / copies.max(1)) as f64;
+    let steps = labels.teacher.dims()[1];
+    let pose = (trajectory.final_position() - labels.target_m.clone())
+        .square()
+        .sum_dim(1)
+        .reshape([rows])
+        / (2.0 * batch);
+    let step_change = |t: Tensor<2>| {
+        (t.clone().narrow(1, 0, n - 1) - t.narrow(1, 1, n - 1))
+            .square()
+            .sum_dim(1)
+            .reshape([rows])
+    };
+    let smooth = (step_change(v_mps) + step_change(w_radps)) / (batch * (n - 1) as f64);
+    let keep = kept_samples(labels.target_m.clone());
+    let keep_col = keep.clone() * labels.teacher_valid.clone();
+    let per_kept = |keep: &Tensor<1>| (keep.clone().sum() / copies.max(1) as f64).clamp_min(1.0);
+    let collision = teacher_distance(trajectory, labels.teacher.clone()) * keep_col.clone()
+        / (per_kept(&keep_col) * (steps * 2) as f64);
+    let clearance = intrusion(
+        trajectory,
+        labels.obstacles_m.clone(),
+        labels.obstacles_valid.clone(),
+        weights.clearance_m,
+    ) * keep.clone()
+        / (per_kept(&keep) * n as f64);
+    pose + smooth + collision * weights.collision + clearance * weights.clearance
 }
 
 #[cfg(test)]
@@ -271,5 +388,102 @@ mod tests {
             checked += usize::from(fd.abs() > 1e-4);
         }
         assert!(checked >= 2, "the points should touch the path");
+    }
+
+    #[test]
+    fn per_sample_rows_sum_to_the_batch_objectives_and_repeat_per_path() {
+        let device = Device::flex();
+        let (batch, n, steps, points) = (3, 24, 8, 4);
+        let wave = |len: usize, a: f32, f: f32| -> Vec<f32> {
+            (0..len).map(|i| a * (f * i as f32 + 0.3).sin()).collect()
+        };
+        let v = t2(
+            wave(batch * n, 0.2, 0.7).iter().map(|x| 0.3 + x).collect(),
+            [batch, n],
+        );
+        let w = t2(wave(batch * n, 0.5, 1.3), [batch, n]);
+        let traj = integrate(v.clone(), w.clone(), 0.333);
+        // Targets 2.5, 0.8 (masked for J_col and J_clear) and 3 m ahead.
+        let target_m = t2(vec![0.4, 2.5, -0.2, 0.8, -0.6, 3.0], [batch, 2]);
+        let teacher: Vec<f32> = (0..batch * steps)
+            .flat_map(|i| [1.3 * (i % steps + 1) as f32, 0.4 * (i as f32).cos()])
+            .collect();
+        let labels = SampleLabels {
+            target_m: target_m.clone(),
+            teacher: Tensor::from_data(TensorData::new(teacher, [batch, steps, 2]), &device),
+            teacher_valid: Tensor::from_data(
+                TensorData::new(vec![1.0f32, 1.0, 0.0], [batch]),
+                &device,
+            ),
+            obstacles_m: Tensor::from_data(
+                TensorData::new(
+                    wave(batch * points * 2, 0.6, 2.1)
+                        .iter()
+                        .map(|x| x + 0.8)
+                        .collect::<Vec<_>>(),
+                    [batch, points, 2],
+                ),
+                &device,
+            ),
+            obstacles_valid: Tensor::from_data(
+                TensorData::new(
+                    vec![
+                        1.0f32, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0,
+                    ],
+                    [batch, points],
+                ),
+                &device,
+            ),
+        };
+        let weights = ObjectiveWeights {
+            collision: 20.0,
+            clearance: 50.0,
+            clearance_m: 0.4,
+        };
+        let col = scalar(collision_objective_masked(
+            &traj,
+            target_m.clone(),
+            labels.teacher.clone(),
+            labels.teacher_valid.clone(),
+        ));
+        let clear = scalar(clearance_objective(
+            &traj,
+            target_m.clone(),
+            labels.obstacles_m.clone(),
+            labels.obstacles_valid.clone(),
+            0.4,
+        ));
+        assert!(col > 1e-3 && clear > 1e-5, "J_col {col}, J_clear {clear}");
+        let total = scalar(pose_objective(&traj, target_m))
+            + scalar(smooth_objective(v.clone(), w.clone()))
+            + 20.0 * col
+            + 50.0 * clear;
+        let rows = per_sample_objective(&traj, v.clone(), w.clone(), &labels, 1, weights);
+        let summed = scalar(rows.clone().sum());
+        assert!(
+            total > 0.1 && (summed - total).abs() < 1e-6 * total,
+            "rows sum to {summed}, the batch objectives to {total}"
+        );
+        // Two copies of each path: each sample's two rows are what its one row was.
+        let repeat = |t: Tensor<2>| {
+            t.unsqueeze_dim::<3>(1)
+                .repeat_dim(1, 2)
+                .reshape([2 * batch, n])
+        };
+        let (v2, w2) = (repeat(v), repeat(w));
+        let traj2 = integrate(v2.clone(), w2.clone(), 0.333);
+        let twice = per_sample_objective(&traj2, v2, w2, &labels.repeated(2), 2, weights)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32");
+        let once = rows.into_data().try_to_vec::<f32>().expect("f32");
+        for (b, one) in once.iter().enumerate() {
+            for copy in &twice[2 * b..2 * b + 2] {
+                assert!(
+                    (copy - one).abs() <= 1e-6 * one.abs().max(1e-3),
+                    "sample {b}: {copy} against {one}"
+                );
+            }
+        }
     }
 }

@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor};
 
 use crate::config::LelanConfig;
 use crate::grounding::{GroundingHead, channels_last};
-use crate::head::{VelocityHead, VelocityHeadConfig};
+use crate::head::{PathModes, VelocityHead, VelocityHeadConfig};
 use crate::kinematics::{CameraTrajectory, integrate};
 use crate::transformer::{EncoderLayer, EncoderLayerConfig, sinusoidal_positions};
 use crate::vision::{EfficientNet, FilmNetwork};
@@ -41,6 +41,9 @@ pub struct PolicyOutput {
     /// ([`crate::grounding`]), for a policy with the head on the paths that train it
     /// ([`LelanPolicy::forward`] and the host FiLM path's taped forward); `None` otherwise.
     pub grounding: Option<Tensor<2>>,
+    /// Every path a head with several proposes, and the selector's logits; the commands above
+    /// are the selected path. `None` for the official head's one path.
+    pub modes: Option<PathModes>,
 }
 
 /// The EfficientNet branch of `lelan_col`: frames → `[batch, frames, d_model]` tokens.
@@ -103,6 +106,7 @@ impl LelanConfig {
                 self.v_max_mps,
                 self.w_max_radps,
             )
+            .with_path_modes(self.path_modes.unwrap_or(1))
             .init(device),
             grounding: self.grounding.as_ref().map(|g| g.init(device)),
             image_size_px: self.image_size_px,
@@ -268,7 +272,7 @@ impl LelanPolicy {
             x = layer.forward(x);
         }
         let embedding = x.mean_dim(1).reshape([batch, d_model]);
-        let (v_mps, w_radps) = self.head.forward(embedding.clone());
+        let (v_mps, w_radps, modes) = self.head.forward_modes(embedding.clone());
         let trajectory = integrate(v_mps.clone(), w_radps.clone(), self.dt_s);
         PolicyOutput {
             film_features,
@@ -277,6 +281,7 @@ impl LelanPolicy {
             w_radps,
             trajectory,
             grounding,
+            modes,
         }
     }
 }

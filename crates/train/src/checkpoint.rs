@@ -80,7 +80,7 @@ impl Trainer {
         t.rng = SampleRng(config.seed ^ 0x5eed);
         t.config = config;
         t.step = 0;
-        Ok(t.with_grounding_head())
+        Ok(t.with_grounding_head().with_path_modes())
     }
 
     /// A fresh run whose policy and text tower are those of the native bundle `file`.
@@ -116,6 +116,7 @@ impl Trainer {
         let without_head = TrainerConfig {
             grounding_weight: 0.0,
             grounding_fused: false,
+            path_modes: 1,
             ..config.clone()
         };
         let mut trainer = Trainer::new(without_head, policy_config, text_config, device);
@@ -142,7 +143,7 @@ impl Trainer {
             )));
         }
         trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
-        Ok(trainer.with_grounding_head())
+        Ok(trainer.with_grounding_head().with_path_modes())
     }
 
     /// Resumes a run from a checkpoint on `device` (an autodiff device).

@@ -26,6 +26,7 @@ pub use run_file::{DatasetEntry, RunFile, RunFileError, SplitFrames};
 pub use schedule::learning_rate;
 pub use session::{MetricsLog, SessionError, Validation, write_bins};
 pub use trainer::{
-    BatchPlan, DrawError, PointingStats, StepStats, TrainModel, Trainer, TrainerConfig,
-    ValidationStats, forward_backward, gradients_params, path_optimizer,
+    BatchPlan, DrawError, LOSER_SHARE, PathStats, PointingStats, StepStats, TrainModel, Trainer,
+    TrainerConfig, ValidationStats, forward_backward, gradients_params, path_modes_loss,
+    path_optimizer,
 };

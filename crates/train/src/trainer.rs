@@ -2,16 +2,18 @@
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData, activation};
 use lelan_cpu::{CpuPolicy, TapedGradients};
 use lelan_data::batch::{HostBatch, SampleRng, Sampler};
+use lelan_model::head::PathModes;
 use lelan_model::text::{
     ClipTextConfig, ClipTextTower, ClipTokenizer, Padding, PromptEncoder, load_clip,
 };
 use lelan_model::weights::WeightError;
 use lelan_model::{
-    GroundingHeadConfig, LelanConfig, LelanPolicy, PolicyInput, box_target, clearance_objective,
-    collision_objective_masked, grounding_objective, pointing, pose_objective, smooth_objective,
+    GroundingHeadConfig, LelanConfig, LelanPolicy, ObjectiveWeights, PolicyInput, SampleLabels,
+    box_target, clearance_objective, collision_objective_masked, grounding_objective, integrate,
+    per_sample_objective, pointing, pose_objective, smooth_objective,
 };
 
 use crate::geometry::{Geometry, GeometryBin, SampleGeometry, geometry, geometry_bins};
@@ -63,6 +65,14 @@ pub struct TrainerConfig {
     /// [`lelan_model::grounding::GroundingHeadConfig::fused`]): a policy without a fused head
     /// gets one whose projection starts at zero. Default false.
     pub grounding_fused: bool,
+    /// Paths the velocity head proposes (ours, [`lelan_model::LelanConfig::path_modes`]);
+    /// 1, the default, is the official head. A policy with one path gets the others as
+    /// copies of its last layer and a selector that starts at zero (the commands unchanged).
+    /// Each sample trains the path whose objective is lowest (winner takes all; the others
+    /// share [`LOSER_SHARE`] of theirs) and the selector to pick it ([`path_modes_loss`]).
+    pub path_modes: usize,
+    /// Weight of the selector's cross-entropy against the path that won (default 0.1).
+    pub path_select_weight: f64,
     /// Side of the network input, pixels (`None`: the preset's `image_size_px`).
     pub image_px: Option<usize>,
     /// CLIP ViT-B/32 weights: train with the frozen CLIP text tower (its features computed
@@ -93,10 +103,21 @@ impl Default for TrainerConfig {
             clearance_m: 0.25,
             grounding_weight: 0.0,
             grounding_fused: false,
+            path_modes: 1,
+            path_select_weight: 0.1,
             image_px: None,
             frozen_clip: None,
             host_film: true,
         }
+    }
+}
+
+/// Reads every parameter, so that lazily initialised ones take their random values now.
+struct Materialise;
+
+impl ModuleVisitor for Materialise {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let _ = param.val();
     }
 }
 
@@ -117,6 +138,79 @@ pub struct StepStats {
     pub clearance: f64,
     /// J_ground of the batch (0 for a policy without a grounding head).
     pub grounding: f64,
+    /// The selector's cross-entropy against the winning paths (0 with one path).
+    pub path_select: f64,
+}
+
+/// The share of its objective a path that did not win a sample is trained on (a small pull
+/// that keeps every path near the data, so that none is left behind unused).
+pub const LOSER_SHARE: f64 = 0.05;
+
+/// The labels [`per_sample_objective`] reads, from a batch.
+fn labels_of(batch: &lelan_data::batch::Batch) -> SampleLabels {
+    SampleLabels {
+        target_m: batch.target_m.clone(),
+        teacher: batch.teacher.clone(),
+        teacher_valid: batch.teacher_valid.clone(),
+        obstacles_m: batch.obstacles_m.clone(),
+        obstacles_valid: batch.obstacles_valid.clone(),
+    }
+}
+
+/// Each path's [`per_sample_objective`], `[batch, modes]`.
+fn per_path_objective(
+    modes: &PathModes,
+    labels: &SampleLabels,
+    dt_s: f64,
+    weights: ObjectiveWeights,
+) -> Tensor<2> {
+    let [batch, k, n] = modes.v_mps.dims();
+    let v = modes.v_mps.clone().reshape([batch * k, n]);
+    let w = modes.w_radps.clone().reshape([batch * k, n]);
+    let trajectory = integrate(v.clone(), w.clone(), dt_s);
+    per_sample_objective(&trajectory, v, w, &labels.repeated(k), k, weights).reshape([batch, k])
+}
+
+/// Per sample the path with the lowest objective in `per_path` `[batch, modes]`, the first of
+/// equal ones (copies start equal).
+fn best_paths(per_path: &Tensor<2>) -> Result<Vec<usize>, String> {
+    let [_, k] = per_path.dims();
+    let values = host_values(per_path.clone().into_data())?;
+    Ok(values
+        .chunks_exact(k)
+        .map(|row| (0..k).fold(0, |best, i| if row[i] < row[best] { i } else { best }))
+        .collect())
+}
+
+/// The winner-takes-all loss of a head with several paths: per sample the lowest of the
+/// paths' objectives ([`per_sample_objective`]), [`LOSER_SHARE`] / (paths − 1) of each
+/// other's, and the
+/// selector's cross-entropy against the winner, weighted by `select_weight`. Returns the loss
+/// and the cross-entropy. With one path the loss is that path's
+/// `J_pose + J_smooth + w_col · J_col + w_clear · J_clear`.
+pub fn path_modes_loss(
+    modes: &PathModes,
+    labels: &SampleLabels,
+    dt_s: f64,
+    weights: ObjectiveWeights,
+    select_weight: f64,
+) -> Result<(Tensor<1>, Tensor<1>), String> {
+    let [batch, k, _] = modes.v_mps.dims();
+    let per_path = per_path_objective(modes, labels, dt_s, weights);
+    let mut mask = vec![0.0f32; batch * k];
+    for (b, best) in best_paths(&per_path)?.into_iter().enumerate() {
+        mask[b * k + best] = 1.0;
+    }
+    let device = per_path.device();
+    let won = Tensor::<2>::from_data(TensorData::new(mask, [batch, k]), &device);
+    let lost = won.clone().neg() + 1.0;
+    let paths = (per_path.clone() * won.clone()).sum()
+        + (per_path * lost).sum() * (LOSER_SHARE / (k - 1).max(1) as f64);
+    let select = (activation::log_softmax(modes.logits.clone(), 1) * won)
+        .sum()
+        .neg()
+        / batch as f64;
+    Ok((paths + select.clone() * select_weight, select))
 }
 
 /// Held-out metrics.
@@ -145,6 +239,20 @@ pub struct ValidationStats {
     /// For a policy with a grounding head: mean J_ground, and the share of samples whose
     /// largest grounding logit lies on a cell the object's box covers (`pointing`).
     pub pointing: Option<PointingStats>,
+    /// For a head with several paths: how its selector chose.
+    pub paths: Option<PathStats>,
+}
+
+/// How a head with several paths chose on held-out samples ([`ValidationStats::paths`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PathStats {
+    /// Held-out samples.
+    pub samples: usize,
+    /// Samples whose selected path is the one with the lowest objective (the one training
+    /// would have kept).
+    pub picked_best: usize,
+    /// Samples that selected each path.
+    pub chosen: Vec<usize>,
 }
 
 /// The grounding head on held-out samples ([`ValidationStats::pointing`]).
@@ -415,6 +523,7 @@ impl Trainer {
             rows: Default::default(),
         }
         .with_grounding_head()
+        .with_path_modes()
     }
 
     /// Gives a policy without a grounding head a linear one (random weights from the device's
@@ -442,12 +551,6 @@ impl Trainer {
         if let Some(config) = config {
             // Parameters take their random values when first read: read every one now, so
             // that the head's draws come after them and leave them as without a head.
-            struct Materialise;
-            impl ModuleVisitor for Materialise {
-                fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                    let _ = param.val();
-                }
-            }
             self.model.visit(&mut Materialise);
             let fresh = config.init(&self.device);
             let head = match self.model.policy.grounding.take() {
@@ -460,6 +563,33 @@ impl Trainer {
             self.model.policy.grounding = Some(head);
             self.policy_config.grounding = Some(config);
         }
+        self
+    }
+
+    /// Gives a policy with one path the run's [`TrainerConfig::path_modes`]: the other paths'
+    /// last layers copies of its own, the selector zero (so the commands are unchanged until a
+    /// step). A policy that has paths already, or a run with one, is left as it is.
+    pub fn with_path_modes(mut self) -> Self {
+        let k = self.config.path_modes;
+        if k < 2 || self.model.policy.head.selector.is_some() {
+            return self;
+        }
+        self.model.visit(&mut Materialise);
+        let head = &mut self.model.policy.head;
+        let last = head.layers.last().expect("the head has layers").clone();
+        let copy = |p: &Param<Tensor<2>>| Param::from_tensor(p.val());
+        head.modes = (1..k)
+            .map(|_| burn::nn::Linear {
+                weight: copy(&last.weight),
+                bias: last.bias.as_ref().map(|b| Param::from_tensor(b.val())),
+            })
+            .collect();
+        head.selector = Some(lelan_model::head::zero_linear(
+            self.policy_config.d_model,
+            k,
+            &self.device,
+        ));
+        self.policy_config.path_modes = Some(k);
         self
     }
 
@@ -588,6 +718,8 @@ impl Trainer {
         let mut per_sample = Vec::new();
         // Sums over samples, divided at the end.
         let mut ground: Option<PointingStats> = None;
+        let mut paths: Option<PathStats> = None;
+        let (dt_s, weights) = (self.policy_config.dt_s, self.objective_weights());
         let reach_m = self.policy_config.horizon as f64
             * self.policy_config.dt_s
             * self.policy_config.v_max_mps;
@@ -604,6 +736,20 @@ impl Trainer {
                 for hit in pointing(logits, target).into_iter().flatten() {
                     g.hits += usize::from(hit);
                     g.samples += 1;
+                }
+            }
+            if let Some(modes) = &out.modes {
+                let per_path = per_path_objective(modes, &labels_of(&batch), dt_s, weights);
+                let chosen = host_values(modes.logits.clone().argmax(1).float().into_data())?;
+                let p = paths.get_or_insert_with(|| PathStats {
+                    chosen: vec![0; modes.logits.dims()[1]],
+                    ..PathStats::default()
+                });
+                for (best, chose) in best_paths(&per_path)?.into_iter().zip(chosen) {
+                    let chose = chose as usize;
+                    p.samples += 1;
+                    p.picked_best += usize::from(chose == best);
+                    p.chosen[chose] += 1;
                 }
             }
             let targets = host_values(batch.target_m.clone().into_data())?;
@@ -645,7 +791,17 @@ impl Trainer {
                 chance: g.chance / n,
                 ..g
             }),
+            paths,
         })
+    }
+
+    /// The weights of J_col and J_clear this run trains with.
+    fn objective_weights(&self) -> ObjectiveWeights {
+        ObjectiveWeights {
+            collision: self.config.collision_weight,
+            clearance: self.config.clearance_weight,
+            clearance_m: self.config.clearance_m,
+        }
     }
 
     /// One optimiser step on a batch drawn from `sampler`.
@@ -673,6 +829,9 @@ impl Trainer {
         let (clearance_weight, clearance_m) =
             (self.config.clearance_weight, self.config.clearance_m);
         let grounding_weight = self.config.grounding_weight;
+        let (dt_s, select_weight) = (self.policy_config.dt_s, self.config.path_select_weight);
+        let weights = self.objective_weights();
+        let mut failed = None;
         let grads = forward_backward(
             &self.model.policy,
             &self.model,
@@ -684,37 +843,60 @@ impl Trainer {
                 let collision = collision_objective_masked(
                     &out.trajectory,
                     batch.target_m.clone(),
-                    batch.teacher,
-                    batch.teacher_valid,
+                    batch.teacher.clone(),
+                    batch.teacher_valid.clone(),
                 );
                 let smooth = smooth_objective(out.v_mps.clone(), out.w_radps.clone());
-                let mut loss = pose.clone() + smooth.clone();
-                if collision_weight > 0.0 {
-                    loss = loss + collision.clone() * collision_weight;
-                }
                 // Logged also when it is not trained on (weight 0).
                 let clear = clearance_objective(
                     &out.trajectory,
                     batch.target_m.clone(),
-                    batch.obstacles_m,
-                    batch.obstacles_valid,
+                    batch.obstacles_m.clone(),
+                    batch.obstacles_valid.clone(),
                     clearance_m,
                 );
-                if clearance_weight > 0.0 {
-                    loss = loss + clear.clone() * clearance_weight;
-                }
+                let mut select = None;
+                let mut loss = match &out.modes {
+                    Some(modes) => {
+                        let labels = labels_of(&batch);
+                        match path_modes_loss(modes, &labels, dt_s, weights, select_weight) {
+                            Ok((loss, ce)) => {
+                                select = Some(ce);
+                                loss
+                            }
+                            Err(e) => {
+                                failed = Some(e);
+                                pose.clone()
+                            }
+                        }
+                    }
+                    None => {
+                        let mut loss = pose.clone() + smooth.clone();
+                        if collision_weight > 0.0 {
+                            loss = loss + collision.clone() * collision_weight;
+                        }
+                        if clearance_weight > 0.0 {
+                            loss = loss + clear.clone() * clearance_weight;
+                        }
+                        loss
+                    }
+                };
                 let ground = grounding_of(out, batch.target_box).map(|(j, _)| j);
                 if let Some(j) = &ground
                     && grounding_weight > 0.0
                 {
                     loss = loss + j.clone() * grounding_weight;
                 }
-                parts = Some((pose, smooth, collision, clear, ground));
+                parts = Some((pose, smooth, collision, clear, ground, select));
                 loss
             },
         )?;
+        if let Some(e) = failed {
+            return Err(format!("the paths' loss: {e}").into());
+        }
         self.rng = rng;
-        let (pose, smooth, collision, clear, ground) = parts.ok_or("the loss was not computed")?;
+        let (pose, smooth, collision, clear, ground, select) =
+            parts.ok_or("the loss was not computed")?;
         let lr = learning_rate(
             self.step,
             self.config.learning_rate,
@@ -731,6 +913,7 @@ impl Trainer {
             collision: collision.into_scalar::<f64>(),
             clearance: clear.into_scalar::<f64>(),
             grounding: ground.map_or(0.0, |j| j.into_scalar::<f64>()),
+            path_select: select.map_or(0.0, |j| j.into_scalar::<f64>()),
         };
         self.step += 1;
         Ok(stats)
@@ -835,6 +1018,7 @@ mod tests {
             w_radps: w,
             trajectory: trajectory.clone(),
             grounding: None,
+            modes: None,
         };
         let batch = Batch {
             image: Tensor::zeros([n, 3, 1, 1], &device),
@@ -867,5 +1051,73 @@ mod tests {
         let summary = crate::geometry::geometry(&g);
         assert_eq!(summary.with_teacher, 2);
         assert!((summary.teacher_followed - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn path_modes_loss_keeps_each_samples_best_path_and_scores_the_selector_against_it() {
+        let device = Device::flex();
+        let (batch, k, n, steps, points) = (2, 2, 24, 8, 2);
+        // Path 0 straight at 0.3 m/s, path 1 turning left; sample 0's target straight ahead
+        // (path 0 wins), sample 1's ahead on the left (path 1 wins).
+        let mut v = Vec::new();
+        let mut w = Vec::new();
+        for _ in 0..batch {
+            for path in 0..k {
+                v.extend(std::iter::repeat_n(0.3f32, n));
+                w.extend(std::iter::repeat_n(
+                    if path == 0 { 0.0f32 } else { 0.15 },
+                    n,
+                ));
+            }
+        }
+        let t3 = |v: Vec<f32>, shape: [usize; 3]| {
+            Tensor::<3>::from_data(TensorData::new(v, shape), &device)
+        };
+        let t2 = |v: Vec<f32>, shape: [usize; 2]| {
+            Tensor::<2>::from_data(TensorData::new(v, shape), &device)
+        };
+        let modes = PathModes {
+            v_mps: t3(v, [batch, k, n]),
+            w_radps: t3(w, [batch, k, n]),
+            logits: t2(vec![0.5, -0.5, 1.0, 1.0], [batch, k]),
+        };
+        let labels = SampleLabels {
+            target_m: t2(vec![0.0, 2.4, -1.2, 1.9], [batch, 2]),
+            teacher: Tensor::zeros([batch, steps, 2], &device),
+            teacher_valid: Tensor::zeros([batch], &device),
+            obstacles_m: t3(
+                vec![1.0, 0.2, 1.5, -0.1, 1.0, 0.4, 0.8, 0.6],
+                [batch, points, 2],
+            ),
+            obstacles_valid: Tensor::ones([batch, points], &device),
+        };
+        let weights = ObjectiveWeights {
+            collision: 20.0,
+            clearance: 50.0,
+            clearance_m: 0.4,
+        };
+        // Each path on its own, as a one-path batch.
+        let alone = |path: usize| -> Vec<f64> {
+            let v = modes.v_mps.clone().narrow(1, path, 1).reshape([batch, n]);
+            let w = modes.w_radps.clone().narrow(1, path, 1).reshape([batch, n]);
+            let trajectory = integrate(v.clone(), w.clone(), 0.333);
+            host_values(per_sample_objective(&trajectory, v, w, &labels, 1, weights).into_data())
+                .expect("f32")
+        };
+        let (first, second) = (alone(0), alone(1));
+        assert!(
+            first[0] < second[0] && second[1] < first[1],
+            "{first:?} {second:?}"
+        );
+        let log_softmax = |a: f64, b: f64| a - (a.exp() + b.exp()).ln();
+        let select = -(log_softmax(0.5, -0.5) + log_softmax(1.0, 1.0)) / 2.0;
+        let expected = first[0] + second[1] + LOSER_SHARE * (second[0] + first[1]) + 0.3 * select;
+        let (loss, ce) = path_modes_loss(&modes, &labels, 0.333, weights, 0.3).expect("loss");
+        let (loss, ce) = (loss.into_scalar::<f64>(), ce.into_scalar::<f64>());
+        assert!((ce - select).abs() < 1e-6, "selector {ce} against {select}");
+        assert!(
+            (loss - expected).abs() < 1e-5 * expected,
+            "loss {loss} against {expected}"
+        );
     }
 }
