@@ -1,6 +1,6 @@
 //! The paper's table layout: columns, per-method scores, the paired table, Markdown.
 
-use lelan_sim::episode::{EpisodeKind, EpisodeResult};
+use lelan_sim::episode::{Ending, EpisodeKind, EpisodeResult};
 use lelan_sim::prompt::PromptKind;
 use lelan_sim::scores::{Paired, PairingError, ScoreRow, endings_markdown, paired, score};
 use lelan_sim::world::SceneKind;
@@ -20,6 +20,12 @@ pub struct MethodScores {
     /// Success per episode, in episode order (the same for every method of a run): for
     /// pairing any two methods, not only against the first.
     pub successes: Vec<bool>,
+    /// How each episode ended, in episode order.
+    pub endings: Vec<Ending>,
+    /// Per episode, the closest the body came to the target, metres
+    /// ([`EpisodeResult::closest_to_target_m`]): how near an episode that ended touching
+    /// something else had got.
+    pub closest_to_target_m: Vec<f32>,
 }
 
 /// A column of [`MethodScores::against_first`].
@@ -190,6 +196,8 @@ pub fn method_scores(
                 paired_columns(&runs[0].1, results)?
             },
             successes: results.iter().map(|r| r.success).collect(),
+            endings: results.iter().map(|r| r.ending).collect(),
+            closest_to_target_m: results.iter().map(|r| r.closest_to_target_m).collect(),
         });
     }
     Ok(methods)

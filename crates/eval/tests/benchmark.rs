@@ -162,8 +162,26 @@ fn a_policy_that_cannot_act_fails_the_run_naming_the_episode_and_the_error() {
         .run("ok", &specs, &mut driver)
         .expect("prompts that encode");
     assert_eq!(results.len(), 2);
+    let endings: Vec<_> = results.iter().map(|r| r.ending).collect();
+    let closest: Vec<_> = results.iter().map(|r| r.closest_to_target_m).collect();
     let scores = method_scores(&[("ok".into(), results)]).expect("one run pairs with nothing");
-    assert_eq!(scores[0].columns[0].episodes, 2);
+    let total = &scores[0].columns[0];
+    assert_eq!(total.episodes, 2);
+    // Per episode, how it ended and how near it came: the total column's endings counted.
+    assert_eq!(
+        (&scores[0].endings, &scores[0].closest_to_target_m),
+        (&endings, &closest)
+    );
+    let json = serde_json::to_value(&scores[0]).expect("json");
+    for (name, count) in json["columns"][0]["endings"].as_object().expect("endings") {
+        let per_episode = json["endings"]
+            .as_array()
+            .expect("per episode")
+            .iter()
+            .filter(|e| e.as_str() == Some(name.as_str()))
+            .count();
+        assert_eq!(count.as_u64(), Some(per_episode as u64), "{name}");
+    }
 }
 
 #[test]
