@@ -125,6 +125,29 @@ pub fn clearance_objective(
     (per_sample * keep).sum() / (kept.clamp_min(1.0) * steps as f64)
 }
 
+/// `valid` `[batch, points]` with the obstacle points `obstacles_m` `[batch, points, 2]`
+/// (robot frame (forward, left) metres) that lie within `radius_m` of the sample's target
+/// `target_m` `[batch, 2]` (camera frame (x, z) metres) set to 0: what stands right beside or
+/// behind the target (a neighbour, the wall it stands against), which a path that arrives must
+/// come near, left out of [`clearance_objective`].
+pub fn points_away_from_target(
+    obstacles_m: Tensor<3>,
+    valid: Tensor<2>,
+    target_m: Tensor<2>,
+    radius_m: f64,
+) -> Tensor<2> {
+    let [batch, points, _] = obstacles_m.dims();
+    // (x, z) camera → (forward, left) = (z, −x) robot.
+    let forward = target_m.clone().narrow(1, 1, 1);
+    let left = target_m.narrow(1, 0, 1).neg();
+    let target = Tensor::cat(vec![forward, left], 1).reshape([batch, 1, 2]);
+    let distance2 = (obstacles_m - target)
+        .square()
+        .sum_dim(2)
+        .reshape([batch, points]);
+    valid * distance2.greater_elem(radius_m * radius_m).float()
+}
+
 /// Per sample `[batch]`, the poses' summed squared intrusion into the obstacle points'
 /// clearance (J_clear before its mask and mean).
 fn intrusion(
@@ -485,5 +508,28 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn points_beside_the_target_leave_the_clearance_objective() {
+        let device = Device::flex();
+        // Target at x = −0.5 (left), z = 2: robot frame (2, 0.5). Points at 0.3 m, 0.6 m and
+        // 1.5 m from it; the second is padding already.
+        let target = t2(vec![-0.5, 2.0], [1, 2]);
+        let points = Tensor::<3>::from_data(
+            TensorData::new(vec![2.3f32, 0.5, 2.0, 1.1, 0.5, 0.5], [1, 3, 2]),
+            &device,
+        );
+        let valid = t2(vec![1.0, 0.0, 1.0], [1, 3]);
+        let kept = points_away_from_target(points.clone(), valid.clone(), target.clone(), 0.5)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32");
+        assert_eq!(kept, vec![0.0, 0.0, 1.0]);
+        let wider = points_away_from_target(points, valid, target, 2.0)
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32");
+        assert_eq!(wider, vec![0.0, 0.0, 0.0]);
     }
 }

@@ -13,7 +13,7 @@ use lelan_model::weights::WeightError;
 use lelan_model::{
     GroundingHeadConfig, LelanConfig, LelanPolicy, ObjectiveWeights, PolicyInput, SampleLabels,
     box_target, clearance_objective, collision_objective_masked, grounding_objective, integrate,
-    per_sample_objective, pointing, pose_objective, smooth_objective,
+    per_sample_objective, pointing, points_away_from_target, pose_objective, smooth_objective,
 };
 
 use crate::geometry::{Geometry, GeometryBin, SampleGeometry, geometry, geometry_bins};
@@ -57,6 +57,10 @@ pub struct TrainerConfig {
     pub clearance_weight: f64,
     /// The clearance J_clear keeps from each obstacle point, metres (the teacher's).
     pub clearance_m: f64,
+    /// J_clear leaves out the obstacle points within this distance of the labeled target,
+    /// metres ([`lelan_model::points_away_from_target`]: a neighbour or the wall behind it,
+    /// which an arriving path must come near). 0, the default, keeps every point.
+    pub clearance_target_free_m: f64,
     /// Weight of J_ground, the grounding head's cross-entropy against where the prompted
     /// object's box lies in the image ([`lelan_model::grounding`]); a policy without the head
     /// gets a linear one (ours; the commands do not read it). 0, the default, trains none.
@@ -101,6 +105,7 @@ impl Default for TrainerConfig {
             collision_weight: 0.0,
             clearance_weight: 0.0,
             clearance_m: 0.25,
+            clearance_target_free_m: 0.0,
             grounding_weight: 0.0,
             grounding_fused: false,
             path_modes: 1,
@@ -823,7 +828,15 @@ impl Trainer {
         rng_after: SampleRng,
     ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
         let rng = rng_after;
-        let (input, batch) = self.input_from(host.to_device(&self.device))?;
+        let (input, mut batch) = self.input_from(host.to_device(&self.device))?;
+        if self.config.clearance_target_free_m > 0.0 {
+            batch.obstacles_valid = points_away_from_target(
+                batch.obstacles_m.clone(),
+                batch.obstacles_valid.clone(),
+                batch.target_m.clone(),
+                self.config.clearance_target_free_m,
+            );
+        }
         let mut parts = None;
         let collision_weight = self.config.collision_weight;
         let (clearance_weight, clearance_m) =
