@@ -133,6 +133,102 @@ fn resumed_run_equals_uninterrupted_run() {
     );
 }
 
+/// Checks a trainer given a new part (a head, paths) against the same run without it: every
+/// weight of `plain` the same, and the same commands, bit for bit, on one image and two prompts
+/// (without dropout). Returns both outputs.
+fn same_commands(
+    plain: &Trainer,
+    extended: &Trainer,
+    what: &str,
+) -> (lelan_model::PolicyOutput, lelan_model::PolicyOutput) {
+    let extended_weights = native_tensors(&extended.model);
+    for (k, t) in &native_tensors(&plain.model) {
+        assert_eq!(
+            t.data, extended_weights[k].data,
+            "{k}: the weights besides {what}"
+        );
+    }
+    let s = policy_config().image_size_px;
+    let image = burn::tensor::Tensor::<4>::random(
+        [2, 3, s, s],
+        burn::tensor::Distribution::Normal(0.0, 1.0),
+        &Device::flex(),
+    );
+    let prompts = ["go to the chair".to_string(), "the red table".to_string()];
+    let run = |t: &Trainer| {
+        t.model.policy.valid().forward(lelan_model::PolicyInput {
+            image: image.clone(),
+            text: t.text_features(&prompts).expect("text").without_autodiff(),
+            history: None,
+        })
+    };
+    let (a, b) = (run(plain), run(extended));
+    let bits = |t: &burn::tensor::Tensor<2>| -> Vec<u32> {
+        let v = t.clone().into_data().try_to_vec::<f32>().expect("f32");
+        v.iter().map(|x| x.to_bits()).collect()
+    };
+    assert_eq!(bits(&a.v_mps), bits(&b.v_mps), "v with {what}");
+    assert_eq!(bits(&a.w_radps), bits(&b.w_radps), "ω with {what}");
+    (a, b)
+}
+
+/// A run made by `new`, stopped after 2 steps and resumed from its checkpoint in `dir`, takes
+/// the last two of `losses` (those of 4 uninterrupted steps ending at `straight`) and ends
+/// with `straight`'s weights bit for bit. Returns the resumed trainer.
+fn resumes_like(
+    new: impl Fn() -> Trainer,
+    straight: &Trainer,
+    losses: &[lelan_train::StepStats],
+    sampler: &Sampler<'_>,
+    dir: &Path,
+    what: &str,
+) -> Trainer {
+    let checkpoint = dir.join("checkpoint.safetensors");
+    let mut first = new();
+    for _ in 0..2 {
+        first.step(sampler).expect("step");
+    }
+    first.save(&checkpoint).expect("save");
+    drop(first);
+    let mut resumed = Trainer::resume(&checkpoint, Device::flex().autodiff()).expect("resume");
+    let resumed_losses: Vec<_> = (0..2)
+        .map(|_| resumed.step(sampler).expect("step"))
+        .collect();
+    assert_eq!(
+        resumed_losses,
+        losses[2..].to_vec(),
+        "{what}: same batches, same losses"
+    );
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&straight.model),
+        &native_tensors(&resumed.model),
+        &format!("{what}, after resume"),
+    );
+    resumed
+}
+
+/// `t`'s policy bundle written to `dir` and loaded back: its config, and a policy with `t`'s
+/// weights bit for bit.
+fn bundle_round_trip(t: &Trainer, dir: &Path) -> (LelanConfig, lelan_model::LelanPolicy) {
+    let bundle = dir.join("policy.safetensors");
+    lelan_model::weights::save_native_bundle(
+        &t.model.policy,
+        &t.policy_config,
+        t.model.text.as_ref().expect("tower"),
+        &t.text_config,
+        &bundle,
+    )
+    .expect("save bundle");
+    let (config, loaded) =
+        lelan_model::weights::load_native(&bundle, &Device::flex()).expect("load bundle");
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&t.model.policy),
+        &native_tensors(&loaded),
+        "the bundle's weights",
+    );
+    (config, loaded)
+}
+
 /// A fused grounding head given to a policy starts at zero: the commands are those of the
 /// same policy without it, bit for bit. Trained with J_ground, its run resumes exactly too,
 /// and the policy bundle it saves loads back with the head and gives the same commands.
@@ -150,18 +246,11 @@ fn a_fused_grounding_head_starts_as_the_policy_without_it_and_resumes_exactly() 
     };
     let new =
         |c: TrainerConfig| Trainer::new(c, policy_config(), ClipTextConfig::tiny(), device.clone());
-    // Parameters take their random values when first read: read each trainer's before the
-    // next one seeds the generator again.
+    // Parameters take their random values when first read: the helpers read each trainer's
+    // before the next one seeds the generator again.
     let plain = new(config());
-    let plain_weights = native_tensors(&plain.model);
+    let _ = native_tensors(&plain.model);
     let mut fused = new(fused_config());
-    let fused_weights = native_tensors(&fused.model);
-    for (k, t) in &plain_weights {
-        assert_eq!(
-            t.data, fused_weights[k].data,
-            "{k}: the weights besides the head"
-        );
-    }
     assert!(plain.model.policy.grounding.is_none());
     assert!(fused.model.policy.is_fused());
     assert!(
@@ -171,33 +260,8 @@ fn a_fused_grounding_head_starts_as_the_policy_without_it_and_resumes_exactly() 
             .as_ref()
             .is_some_and(|g| g.fused)
     );
-    // Without dropout (inference): the same image and prompts through both.
-    let s = policy_config().image_size_px;
-    let image = burn::tensor::Tensor::<4>::random(
-        [2, 3, s, s],
-        burn::tensor::Distribution::Normal(0.0, 1.0),
-        &Device::flex(),
-    );
-    let prompts = ["go to the chair".to_string(), "the red table".to_string()];
-    let run = |t: &Trainer| {
-        t.model.policy.valid().forward(lelan_model::PolicyInput {
-            image: image.clone(),
-            text: t.text_features(&prompts).expect("text").without_autodiff(),
-            history: None,
-        })
-    };
-    let (a, b) = (run(&plain), run(&fused));
+    let (a, b) = same_commands(&plain, &fused, "a fused head at zero");
     assert!(b.grounding.is_some() && a.grounding.is_none());
-    let bits = |t: burn::tensor::Tensor<2>| -> Vec<u32> {
-        let v = t.into_data().try_to_vec::<f32>().expect("f32");
-        v.iter().map(|x| x.to_bits()).collect()
-    };
-    assert_eq!(bits(a.v_mps), bits(b.v_mps), "v with a fused head at zero");
-    assert_eq!(
-        bits(a.w_radps),
-        bits(b.w_radps),
-        "ω with a fused head at zero"
-    );
 
     let mut losses = Vec::new();
     for _ in 0..4 {
@@ -209,54 +273,26 @@ fn a_fused_grounding_head_starts_as_the_policy_without_it_and_resumes_exactly() 
             .all(|l| l.grounding.is_finite() && l.grounding > 0.0)
     );
     let dir = scratch_dir("resume_fused");
-    let checkpoint = dir.join("checkpoint.safetensors");
-    let mut first = new(fused_config());
-    for _ in 0..2 {
-        first.step(&sampler).expect("step");
-    }
-    first.save(&checkpoint).expect("save");
-    drop(first);
-    let mut resumed = Trainer::resume(&checkpoint, device.clone()).expect("resume");
+    let resumed = resumes_like(
+        || new(fused_config()),
+        &fused,
+        &losses,
+        &sampler,
+        &dir,
+        "a fused head",
+    );
     assert!(resumed.model.policy.is_fused());
-    let resumed_losses: Vec<_> = (0..2)
-        .map(|_| resumed.step(&sampler).expect("step"))
-        .collect();
-    assert_eq!(
-        resumed_losses,
-        losses[2..].to_vec(),
-        "same batches, same losses"
-    );
-    lelan_tests::assert_bit_identical(
-        &native_tensors(&fused.model),
-        &native_tensors(&resumed.model),
-        "a fused head, after resume",
-    );
 
     // The policy bundle: its config has the head, its commands are the trained ones.
-    let bundle = dir.join("policy.safetensors");
-    lelan_model::weights::save_native_bundle(
-        &fused.model.policy,
-        &fused.policy_config,
-        fused.model.text.as_ref().expect("tower"),
-        &fused.text_config,
-        &bundle,
-    )
-    .expect("save bundle");
-    let (config, loaded) =
-        lelan_model::weights::load_native(&bundle, &Device::flex()).expect("load bundle");
+    let (config, loaded) = bundle_round_trip(&fused, &dir);
     assert_eq!(config.grounding, fused.policy_config.grounding);
     assert!(loaded.is_fused());
-    lelan_tests::assert_bit_identical(
-        &native_tensors(&fused.model.policy),
-        &native_tensors(&loaded),
-        "the bundle's weights",
-    );
 }
 
 /// Paths given to a policy with one start as copies of its last layer and a selector at zero:
 /// the commands are those of the policy without them, bit for bit, and the selector's first
 /// cross-entropy is ln 2. Trained winner-takes-all, the run resumes exactly, and its bundle
-/// loads back with the paths and gives the same commands.
+/// loads back with the paths.
 #[test]
 fn paths_given_to_a_policy_start_as_its_one_path_and_resume_exactly() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
@@ -275,43 +311,17 @@ fn paths_given_to_a_policy_start_as_its_one_path_and_resume_exactly() {
     let plain_weights = native_tensors(&plain.model);
     let mut paths = new(paths_config());
     let paths_weights = native_tensors(&paths.model);
-    for (k, t) in &plain_weights {
-        assert_eq!(
-            t.data, paths_weights[k].data,
-            "{k}: the weights besides the paths"
-        );
-    }
     let last = plain.model.policy.head.layers.len() - 1;
-    for (copy, of) in [("weight", "weight"), ("bias", "bias")] {
+    for part in ["weight", "bias"] {
         assert_eq!(
-            paths_weights[&format!("policy.head.modes.0.{copy}")].data,
-            plain_weights[&format!("policy.head.layers.{last}.{of}")].data,
-            "the second path's {copy} copies the first's"
+            paths_weights[&format!("policy.head.modes.0.{part}")].data,
+            plain_weights[&format!("policy.head.layers.{last}.{part}")].data,
+            "the second path's {part} copies the first's"
         );
     }
     assert_eq!(paths.policy_config.path_modes, Some(2));
-    let s = policy_config().image_size_px;
-    let image = burn::tensor::Tensor::<4>::random(
-        [2, 3, s, s],
-        burn::tensor::Distribution::Normal(0.0, 1.0),
-        &Device::flex(),
-    );
-    let prompts = ["go to the chair".to_string(), "the red table".to_string()];
-    let run = |t: &Trainer| {
-        t.model.policy.valid().forward(lelan_model::PolicyInput {
-            image: image.clone(),
-            text: t.text_features(&prompts).expect("text").without_autodiff(),
-            history: None,
-        })
-    };
-    let (a, b) = (run(&plain), run(&paths));
+    let (a, b) = same_commands(&plain, &paths, "copied paths");
     assert!(b.modes.is_some() && a.modes.is_none());
-    let bits = |t: burn::tensor::Tensor<2>| -> Vec<u32> {
-        let v = t.into_data().try_to_vec::<f32>().expect("f32");
-        v.iter().map(|x| x.to_bits()).collect()
-    };
-    assert_eq!(bits(a.v_mps), bits(b.v_mps), "v with copied paths");
-    assert_eq!(bits(a.w_radps), bits(b.w_radps), "ω with copied paths");
 
     let mut losses = Vec::new();
     for _ in 0..4 {
@@ -323,46 +333,18 @@ fn paths_given_to_a_policy_start_as_its_one_path_and_resume_exactly() {
         losses[0].path_select
     );
     let dir = scratch_dir("resume_paths");
-    let checkpoint = dir.join("checkpoint.safetensors");
-    let mut first = new(paths_config());
-    for _ in 0..2 {
-        first.step(&sampler).expect("step");
-    }
-    first.save(&checkpoint).expect("save");
-    drop(first);
-    let mut resumed = Trainer::resume(&checkpoint, device.clone()).expect("resume");
+    let resumed = resumes_like(
+        || new(paths_config()),
+        &paths,
+        &losses,
+        &sampler,
+        &dir,
+        "paths",
+    );
     assert_eq!(resumed.policy_config.path_modes, Some(2));
-    let resumed_losses: Vec<_> = (0..2)
-        .map(|_| resumed.step(&sampler).expect("step"))
-        .collect();
-    assert_eq!(
-        resumed_losses,
-        losses[2..].to_vec(),
-        "same batches, same losses"
-    );
-    lelan_tests::assert_bit_identical(
-        &native_tensors(&paths.model),
-        &native_tensors(&resumed.model),
-        "paths, after resume",
-    );
-    let bundle = dir.join("policy.safetensors");
-    lelan_model::weights::save_native_bundle(
-        &paths.model.policy,
-        &paths.policy_config,
-        paths.model.text.as_ref().expect("tower"),
-        &paths.text_config,
-        &bundle,
-    )
-    .expect("save bundle");
-    let (config, loaded) =
-        lelan_model::weights::load_native(&bundle, &Device::flex()).expect("load bundle");
+    let (config, loaded) = bundle_round_trip(&paths, &dir);
     assert_eq!(config.path_modes, Some(2));
     assert_eq!(loaded.head.modes.len(), 1);
-    lelan_tests::assert_bit_identical(
-        &native_tensors(&paths.model.policy),
-        &native_tensors(&loaded),
-        "the bundle's weights",
-    );
 }
 
 mod mixing_and_teachers {
