@@ -64,7 +64,10 @@ fn expected(policy: &Policy, image: &RgbImage, prompt: &str) -> Twist {
 }
 
 /// Calls `/lelan/set_parameters` (rcl_interfaces/SetParameters) with `prompt`, waiting at
-/// most 20 s for the answer.
+/// most 20 s for the answer. The request is sent again every second until one is answered (a
+/// request written before discovery matched the node's reader, or its answer before the node's
+/// writer matched ours, is lost; setting the same prompt twice is harmless), and nothing here
+/// blocks: a node that never answers fails the test instead of hanging it.
 fn set_prompt_parameter(peer: &mut Ros2, prompt: &str) {
     use ros2_client::rcl_interfaces::{SetParametersRequest, SetParametersResponse};
     use ros2_client::{Name, Parameter, ParameterValue, ServiceMapping, ServiceTypeName};
@@ -80,7 +83,7 @@ fn set_prompt_parameter(peer: &mut Ros2, prompt: &str) {
             qos,
         )
         .expect("parameter client");
-    let request = SetParametersRequest {
+    let request = || SetParametersRequest {
         parameter: vec![
             Parameter {
                 name: "prompt".into(),
@@ -89,29 +92,26 @@ fn set_prompt_parameter(peer: &mut Ros2, prompt: &str) {
             .into(),
         ],
     };
-    let (done, answer) = std::sync::mpsc::channel();
-    std::thread::scope(|scope| {
-        let node = peer.node();
-        let client = &client;
-        scope.spawn(move || {
-            let response = futures::executor::block_on(async {
-                client.wait_for_service(node).await;
-                let id = client
-                    .async_send_request(request)
-                    .await
-                    .expect("request sent");
-                client.async_receive_response(id).await.expect("response")
-            });
-            let _ = done.send(response);
-        });
-        let response = answer
-            .recv_timeout(Duration::from_secs(20))
-            .expect("the node answers set_parameters within 20 s");
+    let start = Instant::now();
+    let mut sent_at: Option<Instant> = None;
+    let response = loop {
         assert!(
-            response.results.iter().all(|r| r.successful),
-            "the prompt parameter was refused"
+            start.elapsed() < Duration::from_secs(20),
+            "the node answers set_parameters within 20 s"
         );
-    });
+        if sent_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+            client.send_request(request()).expect("request sent");
+            sent_at = Some(Instant::now());
+        }
+        if let Some((_, response)) = client.receive_response().expect("response") {
+            break response;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    assert!(
+        response.results.iter().all(|r| r.successful),
+        "the prompt parameter was refused"
+    );
 }
 
 #[test]
