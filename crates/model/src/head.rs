@@ -2,8 +2,8 @@
 //! proposed paths and a selector.
 
 use burn::config::Config;
-use burn::module::{Module, Param};
-use burn::nn::{Linear, LinearConfig};
+use burn::module::Module;
+use burn::nn::{Initializer, Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, activation};
 
 /// Configuration of a [`VelocityHead`].
@@ -41,7 +41,7 @@ impl VelocityHeadConfig {
             modes: (0..extra)
                 .map(|_| LinearConfig::new(last[0], last[1]).init(device))
                 .collect(),
-            selector: (extra > 0).then(|| zero_linear(self.d_input, self.path_modes, device)),
+            selector: (extra > 0).then(|| zero_selector(self.d_input, self.path_modes, device)),
             horizon: self.horizon,
             v_max_mps: self.v_max_mps,
             w_max_radps: self.w_max_radps,
@@ -49,13 +49,12 @@ impl VelocityHeadConfig {
     }
 }
 
-/// A `Linear(d_input → d_output)` whose weight and bias are zero: a selector that starts
-/// with every path equally likely.
-pub fn zero_linear(d_input: usize, d_output: usize, device: &Device) -> Linear {
-    let mut linear = LinearConfig::new(d_input, d_output).init(device);
-    linear.weight = Param::from_tensor(Tensor::zeros([d_input, d_output], device));
-    linear.bias = Some(Param::from_tensor(Tensor::zeros([d_output], device)));
-    linear
+/// The selector of `paths` paths over inputs of width `d_input`: a linear map whose weight and
+/// bias start at zero, every path equally likely.
+pub fn zero_selector(d_input: usize, paths: usize, device: &Device) -> Linear {
+    LinearConfig::new(d_input, paths)
+        .with_initializer(Initializer::Zeros)
+        .init(device)
 }
 
 /// Every path a head with several proposes ([`VelocityHeadConfig::path_modes`] > 1).
@@ -150,6 +149,7 @@ pub fn select_path(paths: Tensor<3>, index: Tensor<2, Int>) -> Tensor<2> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use burn::module::Param;
     use burn::tensor::TensorData;
 
     #[test]

@@ -37,18 +37,23 @@ impl Objectives {
 
 /// J_pose: `target_m` is `[batch, 2]` as `(x, z)` metres in the current camera frame.
 pub fn pose_objective(trajectory: &CameraTrajectory, target_m: Tensor<2>) -> Tensor<1> {
-    (trajectory.final_position() - target_m).square().mean()
+    end_offset(trajectory, target_m).square().mean()
+}
+
+/// The end point's offset from the target, `[batch, 2]` metres (J_pose before its mean).
+fn end_offset(trajectory: &CameraTrajectory, target_m: Tensor<2>) -> Tensor<2> {
+    trajectory.final_position() - target_m
 }
 
 /// J_smooth over `v`, `ω` `[batch, N]`.
 pub fn smooth_objective(v_mps: Tensor<2>, w_radps: Tensor<2>) -> Tensor<1> {
-    let step_change = |t: Tensor<2>| {
-        let [_, n] = t.dims();
-        (t.clone().narrow(1, 0, n - 1) - t.narrow(1, 1, n - 1))
-            .square()
-            .mean()
-    };
-    step_change(v_mps) + step_change(w_radps)
+    step_changes(v_mps).square().mean() + step_changes(w_radps).square().mean()
+}
+
+/// Each command's change to the next, `[batch, N − 1]` (J_smooth before its square and mean).
+fn step_changes(t: Tensor<2>) -> Tensor<2> {
+    let [_, n] = t.dims();
+    t.clone().narrow(1, 0, n - 1) - t.narrow(1, 1, n - 1)
 }
 
 /// J_col: `teacher` is `[batch, steps, 2]` in normalised (forward, left) units; it is scaled
@@ -241,18 +246,10 @@ pub fn per_sample_objective(
     let [rows, n] = v_mps.dims();
     let batch = (rows / copies.max(1)) as f64;
     let steps = labels.teacher.dims()[1];
-    let pose = (trajectory.final_position() - labels.target_m.clone())
-        .square()
-        .sum_dim(1)
-        .reshape([rows])
-        / (2.0 * batch);
-    let step_change = |t: Tensor<2>| {
-        (t.clone().narrow(1, 0, n - 1) - t.narrow(1, 1, n - 1))
-            .square()
-            .sum_dim(1)
-            .reshape([rows])
-    };
-    let smooth = (step_change(v_mps) + step_change(w_radps)) / (batch * (n - 1) as f64);
+    let per_row = |t: Tensor<2>| t.square().sum_dim(1).reshape([rows]);
+    let pose = per_row(end_offset(trajectory, labels.target_m.clone())) / (2.0 * batch);
+    let smooth =
+        (per_row(step_changes(v_mps)) + per_row(step_changes(w_radps))) / (batch * (n - 1) as f64);
     let keep = kept_samples(labels.target_m.clone());
     let keep_col = keep.clone() * labels.teacher_valid.clone();
     let per_kept = |keep: &Tensor<1>| (keep.clone().sum() / copies.max(1) as f64).clamp_min(1.0);

@@ -589,7 +589,7 @@ impl Trainer {
                 bias: last.bias.as_ref().map(|b| Param::from_tensor(b.val())),
             })
             .collect();
-        head.selector = Some(lelan_model::head::zero_linear(
+        head.selector = Some(lelan_model::head::zero_selector(
             self.policy_config.d_model,
             k,
             &self.device,
@@ -838,9 +838,6 @@ impl Trainer {
             );
         }
         let mut parts = None;
-        let collision_weight = self.config.collision_weight;
-        let (clearance_weight, clearance_m) =
-            (self.config.clearance_weight, self.config.clearance_m);
         let grounding_weight = self.config.grounding_weight;
         let (dt_s, select_weight) = (self.policy_config.dt_s, self.config.path_select_weight);
         let weights = self.objective_weights();
@@ -866,7 +863,7 @@ impl Trainer {
                     batch.target_m.clone(),
                     batch.obstacles_m.clone(),
                     batch.obstacles_valid.clone(),
-                    clearance_m,
+                    weights.clearance_m,
                 );
                 let mut select = None;
                 let mut loss = match &out.modes {
@@ -885,11 +882,11 @@ impl Trainer {
                     }
                     None => {
                         let mut loss = pose.clone() + smooth.clone();
-                        if collision_weight > 0.0 {
-                            loss = loss + collision.clone() * collision_weight;
+                        if weights.collision > 0.0 {
+                            loss = loss + collision.clone() * weights.collision;
                         }
-                        if clearance_weight > 0.0 {
-                            loss = loss + clear.clone() * clearance_weight;
+                        if weights.clearance > 0.0 {
+                            loss = loss + clear.clone() * weights.clearance;
                         }
                         loss
                     }
