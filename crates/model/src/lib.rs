@@ -39,8 +39,8 @@ pub use grounding::{
 };
 pub use kinematics::{CameraTrajectory, integrate};
 pub use objective::{
-    ObjectiveWeights, Objectives, SampleLabels, clearance_objective, collision_objective,
-    collision_objective_masked, per_sample_objective, points_away_from_target, pose_objective,
+    Clearance, ObjectiveWeights, Objectives, SampleLabels, clearance_objective,
+    collision_objective, collision_objective_masked, per_sample_objective, pose_objective,
     smooth_objective,
 };
 pub use policy::{HistoryEncoder, LelanPolicy, PolicyInput, PolicyOutput};

@@ -109,57 +109,95 @@ fn kept_samples(target_m: Tensor<2>) -> Tensor<1> {
     z.greater_elem(COLLISION_MASK_MAX_Z_M).float()
 }
 
+/// The clearance J_clear keeps from each obstacle point, metres: `clearance_m`, or
+/// `near_target_m` for the points within `near_target_radius_m` of the sample's labeled
+/// target (what stands beside or behind it, a neighbour or the wall it stands against, which a
+/// path that arrives must come near). `near_target_m = 0` leaves those points out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Clearance {
+    /// Metres, for the points farther than `near_target_radius_m` from the target.
+    pub clearance_m: f64,
+    /// Metres from the target within which a point keeps `near_target_m` instead; 0 for none.
+    pub near_target_radius_m: f64,
+    /// Metres, for the points near the target.
+    pub near_target_m: f64,
+}
+
+impl Clearance {
+    /// The same clearance from every point.
+    pub fn uniform(clearance_m: f64) -> Self {
+        Self {
+            clearance_m,
+            near_target_radius_m: 0.0,
+            near_target_m: 0.0,
+        }
+    }
+
+    /// `[batch, points]`: each point's clearance, metres. `obstacles_m` is `[batch, points, 2]`
+    /// robot frame (forward, left), `target_m` `[batch, 2]` camera frame (x, z).
+    pub fn per_point(&self, obstacles_m: Tensor<3>, target_m: Tensor<2>) -> Tensor<2> {
+        let [batch, points, _] = obstacles_m.dims();
+        let far = Tensor::<2>::zeros([batch, points], &obstacles_m.device()) + self.clearance_m;
+        if self.near_target_radius_m <= 0.0 {
+            return far;
+        }
+        // (x, z) camera → (forward, left) = (z, −x) robot.
+        let forward = target_m.clone().narrow(1, 1, 1);
+        let left = target_m.narrow(1, 0, 1).neg();
+        let target = Tensor::cat(vec![forward, left], 1).reshape([batch, 1, 2]);
+        let distance2 = (obstacles_m - target)
+            .square()
+            .sum_dim(2)
+            .reshape([batch, points]);
+        let near = distance2
+            .lower_equal_elem(self.near_target_radius_m * self.near_target_radius_m)
+            .float();
+        far + near * (self.near_target_m - self.clearance_m)
+    }
+}
+
+impl From<f64> for Clearance {
+    fn from(clearance_m: f64) -> Self {
+        Self::uniform(clearance_m)
+    }
+}
+
 /// J_clear, ours (not the official code's): how far the predicted poses reach into the
 /// clearance of the obstacle points the labels saw. `obstacles_m` is `[batch, points, 2]`
 /// robot frame `(forward, left)` metres and `valid` `[batch, points]` marks real points. Each
-/// of the trajectory's poses adds `Σ_points max(0, clearance_m − |pose − point|)²`; the result
-/// is the mean over poses and over the samples J_col keeps (target farther than 1 m ahead),
-/// 0 when none is kept. Unlike J_col's one teacher it does not say which side to pass on, so
-/// a left and a right swerve around the same obstacle do not average into a collision.
+/// of the trajectory's poses adds `Σ_points max(0, c − |pose − point|)²`, `c` the point's
+/// [`Clearance`]; the result is the mean over poses and over the samples J_col keeps (target
+/// farther than 1 m ahead), 0 when none is kept. Unlike J_col's one teacher it does not say
+/// which side to pass on, so a left and a right swerve around the same obstacle do not
+/// average into a collision.
 pub fn clearance_objective(
     trajectory: &CameraTrajectory,
     target_m: Tensor<2>,
     obstacles_m: Tensor<3>,
     valid: Tensor<2>,
-    clearance_m: f64,
+    clearance: impl Into<Clearance>,
 ) -> Tensor<1> {
     let [_, steps] = trajectory.x_m.dims();
-    let per_sample = intrusion(trajectory, obstacles_m, valid, clearance_m);
+    let per_sample = intrusion(
+        trajectory,
+        target_m.clone(),
+        obstacles_m,
+        valid,
+        clearance.into(),
+    );
     let keep = kept_samples(target_m);
     let kept = keep.clone().sum();
     (per_sample * keep).sum() / (kept.clamp_min(1.0) * steps as f64)
-}
-
-/// `valid` `[batch, points]` with the obstacle points `obstacles_m` `[batch, points, 2]`
-/// (robot frame (forward, left) metres) that lie within `radius_m` of the sample's target
-/// `target_m` `[batch, 2]` (camera frame (x, z) metres) set to 0: what stands right beside or
-/// behind the target (a neighbour, the wall it stands against), which a path that arrives must
-/// come near, left out of [`clearance_objective`].
-pub fn points_away_from_target(
-    obstacles_m: Tensor<3>,
-    valid: Tensor<2>,
-    target_m: Tensor<2>,
-    radius_m: f64,
-) -> Tensor<2> {
-    let [batch, points, _] = obstacles_m.dims();
-    // (x, z) camera → (forward, left) = (z, −x) robot.
-    let forward = target_m.clone().narrow(1, 1, 1);
-    let left = target_m.narrow(1, 0, 1).neg();
-    let target = Tensor::cat(vec![forward, left], 1).reshape([batch, 1, 2]);
-    let distance2 = (obstacles_m - target)
-        .square()
-        .sum_dim(2)
-        .reshape([batch, points]);
-    valid * distance2.greater_elem(radius_m * radius_m).float()
 }
 
 /// Per sample `[batch]`, the poses' summed squared intrusion into the obstacle points'
 /// clearance (J_clear before its mask and mean).
 fn intrusion(
     trajectory: &CameraTrajectory,
+    target_m: Tensor<2>,
     obstacles_m: Tensor<3>,
     valid: Tensor<2>,
-    clearance_m: f64,
+    clearance: Clearance,
 ) -> Tensor<1> {
     let [batch, points, two] = obstacles_m.dims();
     assert_eq!(
@@ -167,6 +205,9 @@ fn intrusion(
         "obstacle points are (forward, left) pairs, got {two} values"
     );
     let [_, steps] = trajectory.x_m.dims();
+    let clearance_m = clearance
+        .per_point(obstacles_m.clone(), target_m)
+        .reshape([batch, 1, points]);
     // [batch, steps, 1, 2] − [batch, 1, points, 2]
     let poses = trajectory
         .robot_forward_left(steps)
@@ -174,7 +215,7 @@ fn intrusion(
     let diff = poses - obstacles_m.reshape([batch, 1, points, 2]);
     // A small floor keeps the gradient of the distance finite at a point on the path.
     let distance = (diff.square().sum_dim(3).reshape([batch, steps, points]) + 1e-8).sqrt();
-    let intrusion = (distance.neg() + clearance_m).clamp_min(0.0).square();
+    let intrusion = (clearance_m - distance).clamp_min(0.0).square();
     (intrusion * valid.reshape([batch, 1, points]))
         .sum_dim(2)
         .sum_dim(1)
@@ -219,15 +260,15 @@ impl SampleLabels {
 }
 
 /// How [`per_sample_objective`] weighs the objectives (the trainer's `collision_weight`,
-/// `clearance_weight` and `clearance_m`).
+/// `clearance_weight` and clearance keys).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObjectiveWeights {
     /// Weight of J_col.
     pub collision: f64,
     /// Weight of J_clear.
     pub clearance: f64,
-    /// Clearance of J_clear, metres.
-    pub clearance_m: f64,
+    /// Clearance of J_clear.
+    pub clearance_m: Clearance,
 }
 
 /// What each of `rows = batch · copies` paths adds to `J_pose + J_smooth + w_col · J_col +
@@ -257,6 +298,7 @@ pub fn per_sample_objective(
         / (per_kept(&keep_col) * (steps * 2) as f64);
     let clearance = intrusion(
         trajectory,
+        labels.target_m.clone(),
         labels.obstacles_m.clone(),
         labels.obstacles_valid.clone(),
         weights.clearance_m,
@@ -458,7 +500,7 @@ mod tests {
         let weights = ObjectiveWeights {
             collision: 20.0,
             clearance: 50.0,
-            clearance_m: 0.4,
+            clearance_m: 0.4.into(),
         };
         let col = scalar(collision_objective_masked(
             &traj,
@@ -508,25 +550,78 @@ mod tests {
     }
 
     #[test]
-    fn points_beside_the_target_leave_the_clearance_objective() {
+    fn points_beside_the_target_keep_their_own_clearance() {
         let device = Device::flex();
         // Target at x = −0.5 (left), z = 2: robot frame (2, 0.5). Points at 0.3 m, 0.6 m and
-        // 1.5 m from it; the second is padding already.
+        // 1.5 m from it.
         let target = t2(vec![-0.5, 2.0], [1, 2]);
         let points = Tensor::<3>::from_data(
             TensorData::new(vec![2.3f32, 0.5, 2.0, 1.1, 0.5, 0.5], [1, 3, 2]),
             &device,
         );
-        let valid = t2(vec![1.0, 0.0, 1.0], [1, 3]);
-        let kept = points_away_from_target(points.clone(), valid.clone(), target.clone(), 0.5)
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32");
-        assert_eq!(kept, vec![0.0, 0.0, 1.0]);
-        let wider = points_away_from_target(points, valid, target, 2.0)
-            .into_data()
-            .try_to_vec::<f32>()
-            .expect("f32");
-        assert_eq!(wider, vec![0.0, 0.0, 0.0]);
+        let clearance = Clearance {
+            clearance_m: 0.35,
+            near_target_radius_m: 0.5,
+            near_target_m: 0.25,
+        };
+        let per_point = |c: Clearance| {
+            c.per_point(points.clone(), target.clone())
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("f32")
+        };
+        let close =
+            |got: Vec<f32>, want: [f32; 3]| got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-6);
+        assert!(close(per_point(clearance), [0.25, 0.35, 0.35]));
+        let wider = Clearance {
+            near_target_radius_m: 2.0,
+            ..clearance
+        };
+        assert!(close(per_point(wider), [0.25, 0.25, 0.25]));
+        assert!(close(per_point(Clearance::uniform(0.3)), [0.3, 0.3, 0.3]));
+        // Straight ahead at 0.5 m/s: pose k at forward 0.1665 (k + 1), passing the point
+        // (2.3, 0.5) 0.5 m to the side of it (no intrusion either way) and the point (2.2, 0.2),
+        // 0.36 m from the target, at 0.2 m: intrusion 0.05² per pose at 0.25, 0.15² at 0.35,
+        // none when left out.
+        let v = t2(vec![0.5; 24], [1, 24]);
+        let traj = integrate(v, t2(vec![0.0; 24], [1, 24]), 0.333);
+        let points = Tensor::<3>::from_data(
+            TensorData::new(vec![2.3f32, 0.5, 2.2, 0.2], [1, 2, 2]),
+            &device,
+        );
+        let valid = t2(vec![1.0, 1.0], [1, 2]);
+        let j = |c: Clearance| {
+            scalar(clearance_objective(
+                &traj,
+                target.clone(),
+                points.clone(),
+                valid.clone(),
+                c,
+            ))
+        };
+        let expected = |c: f64| {
+            (0..24)
+                .map(|k| {
+                    let d = (0.1665 * (k + 1) as f64 - 2.2).hypot(0.2);
+                    (c - d).max(0.0).powi(2)
+                })
+                .sum::<f64>()
+                / 24.0
+        };
+        for (c, want) in [
+            (clearance, expected(0.25)),
+            (Clearance::uniform(0.35), expected(0.35)),
+            (
+                Clearance {
+                    near_target_m: 0.0,
+                    ..clearance
+                },
+                0.0,
+            ),
+        ] {
+            let got = j(c);
+            assert!((got - want).abs() < 1e-6, "{c:?}: {got} against {want}");
+        }
+        assert!(expected(0.25) > 5e-5 && expected(0.35) > 2.0 * expected(0.25));
     }
 }

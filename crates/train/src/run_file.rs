@@ -396,6 +396,18 @@ mod tests {
         )
         .expect("run file with a target limit");
         assert_eq!(near.max_target_distance_m, 4.0);
+        // The near-target radius of J_clear also under its first name (points left out).
+        let first_name = RunFile::parse(
+            "[trainer]\nclearance_target_free_m = 0.5\n[[dataset]]\nkind = \"ours\"\npath = \"x\"\n",
+        )
+        .expect("run file with the radius's first name");
+        assert_eq!(
+            (
+                first_name.trainer.clearance_near_target_radius_m,
+                first_name.trainer.clearance_near_target_m
+            ),
+            (0.5, 0.0)
+        );
         assert!(
             (run.trainer.learning_rate - 1e-4).abs() < 1e-20
                 && (run.trainer.weight_decay - 0.01).abs() < 1e-20

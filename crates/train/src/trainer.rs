@@ -11,9 +11,9 @@ use lelan_model::text::{
 };
 use lelan_model::weights::WeightError;
 use lelan_model::{
-    GroundingHeadConfig, LelanConfig, LelanPolicy, ObjectiveWeights, PolicyInput, SampleLabels,
-    box_target, clearance_objective, collision_objective_masked, grounding_objective, integrate,
-    per_sample_objective, pointing, points_away_from_target, pose_objective, smooth_objective,
+    Clearance, GroundingHeadConfig, LelanConfig, LelanPolicy, ObjectiveWeights, PolicyInput,
+    SampleLabels, box_target, clearance_objective, collision_objective_masked, grounding_objective,
+    integrate, per_sample_objective, pointing, pose_objective, smooth_objective,
 };
 
 use crate::geometry::{Geometry, GeometryBin, SampleGeometry, geometry, geometry_bins};
@@ -57,10 +57,15 @@ pub struct TrainerConfig {
     pub clearance_weight: f64,
     /// The clearance J_clear keeps from each obstacle point, metres (the teacher's).
     pub clearance_m: f64,
-    /// J_clear leaves out the obstacle points within this distance of the labeled target,
-    /// metres ([`lelan_model::points_away_from_target`]: a neighbour or the wall behind it,
-    /// which an arriving path must come near). 0, the default, keeps every point.
-    pub clearance_target_free_m: f64,
+    /// Metres from the labeled target within which an obstacle point keeps
+    /// `clearance_near_target_m` instead of `clearance_m` ([`lelan_model::Clearance`]: a
+    /// neighbour or the wall behind it, which an arriving path must come near). 0, the
+    /// default, gives every point `clearance_m`. Also read as `clearance_target_free_m`.
+    #[serde(alias = "clearance_target_free_m")]
+    pub clearance_near_target_radius_m: f64,
+    /// The clearance J_clear keeps from the points near the target, metres; 0, the default,
+    /// leaves them out.
+    pub clearance_near_target_m: f64,
     /// Weight of J_ground, the grounding head's cross-entropy against where the prompted
     /// object's box lies in the image ([`lelan_model::grounding`]); a policy without the head
     /// gets a linear one (ours; the commands do not read it). 0, the default, trains none.
@@ -105,7 +110,8 @@ impl Default for TrainerConfig {
             collision_weight: 0.0,
             clearance_weight: 0.0,
             clearance_m: 0.25,
-            clearance_target_free_m: 0.0,
+            clearance_near_target_radius_m: 0.0,
+            clearance_near_target_m: 0.0,
             grounding_weight: 0.0,
             grounding_fused: false,
             path_modes: 1,
@@ -805,7 +811,11 @@ impl Trainer {
         ObjectiveWeights {
             collision: self.config.collision_weight,
             clearance: self.config.clearance_weight,
-            clearance_m: self.config.clearance_m,
+            clearance_m: Clearance {
+                clearance_m: self.config.clearance_m,
+                near_target_radius_m: self.config.clearance_near_target_radius_m,
+                near_target_m: self.config.clearance_near_target_m,
+            },
         }
     }
 
@@ -828,15 +838,7 @@ impl Trainer {
         rng_after: SampleRng,
     ) -> Result<StepStats, Box<dyn std::error::Error + Send + Sync>> {
         let rng = rng_after;
-        let (input, mut batch) = self.input_from(host.to_device(&self.device))?;
-        if self.config.clearance_target_free_m > 0.0 {
-            batch.obstacles_valid = points_away_from_target(
-                batch.obstacles_m.clone(),
-                batch.obstacles_valid.clone(),
-                batch.target_m.clone(),
-                self.config.clearance_target_free_m,
-            );
-        }
+        let (input, batch) = self.input_from(host.to_device(&self.device))?;
         let mut parts = None;
         let grounding_weight = self.config.grounding_weight;
         let (dt_s, select_weight) = (self.policy_config.dt_s, self.config.path_select_weight);
@@ -1104,7 +1106,7 @@ mod tests {
         let weights = ObjectiveWeights {
             collision: 20.0,
             clearance: 50.0,
-            clearance_m: 0.4,
+            clearance_m: 0.4.into(),
         };
         // Each path on its own, as a one-path batch.
         let alone = |path: usize| -> Vec<f64> {
