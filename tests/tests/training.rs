@@ -537,6 +537,35 @@ fn fine_tuning_from_a_policy_bundle_starts_from_its_weights() {
     assert_eq!(tuned.config, other);
     assert_eq!(tuned.policy_config, policy_config());
 
+    // At another input side whose FiLM map is as large (224 and 256 px both end at 2×2) the
+    // weights are the bundle's; at one that ends larger (288 px: 3×3) it is refused.
+    let wider = TrainerConfig {
+        image_px: Some(256),
+        ..other.clone()
+    };
+    let tuned = Trainer::fine_tune(&bundle, wider, device.clone()).expect("fine-tune at 256");
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&trained.model),
+        &native_tensors(&tuned.model),
+        "fine-tuned at 256 px",
+    );
+    assert_eq!(tuned.policy_config.image_size_px, 256);
+    let too_wide = TrainerConfig {
+        image_px: Some(288),
+        ..other.clone()
+    };
+    let Err(err) = Trainer::fine_tune(&bundle, too_wide, device.clone()) else {
+        panic!("fine-tuned at a side whose map does not fit the weights");
+    };
+    let err = err.to_string();
+    assert!(
+        err.contains("224×224")
+            && err.contains("2×2")
+            && err.contains("288")
+            && err.contains("3×3"),
+        "{err}"
+    );
+
     // A bundle holding tensors its config builds nothing for (here a grounding head the config
     // does not name) is refused, naming one, instead of losing them.
     let mut with_head = trained.model.policy.clone();

@@ -73,9 +73,11 @@ impl Trainer {
     ) -> Result<Self, CheckpointError> {
         let (bytes, file) = read_checkpoint(path)?;
         if let Some(policy_config) = native_config(&file, path)? {
+            let policy_config = at_input_side(policy_config, config.image_px, path)?;
             return Self::from_bundle(&file, policy_config, path, config, device);
         }
         let mut t = Self::resume_read(&bytes, &file, path, device)?;
+        t.policy_config = at_input_side(t.policy_config.clone(), config.image_px, path)?;
         t.optimizer = crate::trainer::optimizer(&config);
         t.rng = SampleRng(config.seed ^ 0x5eed);
         t.config = config;
@@ -257,4 +259,36 @@ mod erased {
             serde_json::to_string(self)
         }
     }
+}
+/// `config` taking `image_px`-pixel images (unchanged for `None`): a fine-tune at another input
+/// side keeps every weight, so the FiLM network must map both sides to maps of one size (96,
+/// 112 and 128 pixels all end at 1×1 in `tiny()`); otherwise the error names both.
+fn at_input_side(
+    config: LelanConfig,
+    image_px: Option<usize>,
+    path: &Path,
+) -> Result<LelanConfig, CheckpointError> {
+    let Some(px) = image_px.filter(|&px| px != config.image_size_px) else {
+        return Ok(config);
+    };
+    let side = |s: usize| config.film.output_side(s);
+    let bad = |reason: String| CheckpointError::Bad {
+        path: path.to_owned(),
+        reason,
+    };
+    let (from, to) = (
+        side(config.image_size_px).map_err(bad)?,
+        side(px).map_err(bad)?,
+    );
+    if from != to {
+        return Err(bad(format!(
+            "its FiLM network maps its {0}×{0} images to a {1}×{1} map and `image_px` = {2} to \
+             {3}×{3}: its weights fit only sides that end at {1}×{1}",
+            config.image_size_px, from, px, to
+        )));
+    }
+    Ok(LelanConfig {
+        image_size_px: px,
+        ..config
+    })
 }
