@@ -550,6 +550,24 @@ fn fine_tuning_from_a_policy_bundle_starts_from_its_weights() {
         "fine-tuned at 256 px",
     );
     assert_eq!(tuned.policy_config.image_size_px, 256);
+    // So from a training checkpoint.
+    let checkpoint = dir.join("checkpoint.safetensors");
+    trained.save(&checkpoint).expect("save checkpoint");
+    let from_checkpoint = Trainer::fine_tune(
+        &checkpoint,
+        TrainerConfig {
+            image_px: Some(256),
+            ..other.clone()
+        },
+        device.clone(),
+    )
+    .expect("fine-tune a checkpoint at 256");
+    lelan_tests::assert_bit_identical(
+        &native_tensors(&trained.model),
+        &native_tensors(&from_checkpoint.model),
+        "a checkpoint fine-tuned at 256 px",
+    );
+    assert_eq!(from_checkpoint.policy_config.image_size_px, 256);
     let too_wide = TrainerConfig {
         image_px: Some(288),
         ..other.clone()

@@ -267,8 +267,8 @@ pub struct ObjectiveWeights {
     pub collision: f64,
     /// Weight of J_clear.
     pub clearance: f64,
-    /// Clearance of J_clear.
-    pub clearance_m: Clearance,
+    /// The clearance J_clear keeps from each obstacle point.
+    pub clearance_kept: Clearance,
 }
 
 /// What each of `rows = batch · copies` paths adds to `J_pose + J_smooth + w_col · J_col +
@@ -301,7 +301,7 @@ pub fn per_sample_objective(
         labels.target_m.clone(),
         labels.obstacles_m.clone(),
         labels.obstacles_valid.clone(),
-        weights.clearance_m,
+        weights.clearance_kept,
     ) * keep.clone()
         / (per_kept(&keep) * n as f64);
     pose + smooth + collision * weights.collision + clearance * weights.clearance
@@ -500,7 +500,7 @@ mod tests {
         let weights = ObjectiveWeights {
             collision: 20.0,
             clearance: 50.0,
-            clearance_m: 0.4.into(),
+            clearance_kept: 0.4.into(),
         };
         let col = scalar(collision_objective_masked(
             &traj,

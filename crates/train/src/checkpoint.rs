@@ -260,6 +260,7 @@ mod erased {
         }
     }
 }
+
 /// `config` taking `image_px`-pixel images (unchanged for `None`): a fine-tune at another input
 /// side keeps every weight, so the FiLM network must map both sides to maps of one size (96,
 /// 112 and 128 pixels all end at 1×1 in `tiny()`); otherwise the error names both.

@@ -811,7 +811,7 @@ impl Trainer {
         ObjectiveWeights {
             collision: self.config.collision_weight,
             clearance: self.config.clearance_weight,
-            clearance_m: Clearance {
+            clearance_kept: Clearance {
                 clearance_m: self.config.clearance_m,
                 near_target_radius_m: self.config.clearance_near_target_radius_m,
                 near_target_m: self.config.clearance_near_target_m,
@@ -865,7 +865,7 @@ impl Trainer {
                     batch.target_m.clone(),
                     batch.obstacles_m.clone(),
                     batch.obstacles_valid.clone(),
-                    weights.clearance_m,
+                    weights.clearance_kept,
                 );
                 let mut select = None;
                 let mut loss = match &out.modes {
@@ -1106,7 +1106,7 @@ mod tests {
         let weights = ObjectiveWeights {
             collision: 20.0,
             clearance: 50.0,
-            clearance_m: 0.4.into(),
+            clearance_kept: 0.4.into(),
         };
         // Each path on its own, as a one-path batch.
         let alone = |path: usize| -> Vec<f64> {
