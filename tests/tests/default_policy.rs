@@ -2,7 +2,7 @@
 //! must reach at least the floor set from its measured score (weights/README.md).
 
 use lelan_eval::baseline::StraightAhead;
-use lelan_eval::{GoalPlanner, PolicyDriver, eval_episodes, eval_rig};
+use lelan_eval::{GoalPlanner, PolicyDriver, benchmark_episodes, eval_rig};
 use lelan_sim::catalog::Category;
 use lelan_sim::episode::{EpisodeKind, EpisodeSpec, StartDraw, run_episode, run_episode_in};
 use lelan_sim::geometry::{Pose2, V2};
@@ -34,7 +34,7 @@ fn the_default_policy_reaches_its_floor_on_held_out_episodes() {
     let (mut driver, robot, rig) = shipped_policy();
     // Seed 0 of the held-out worlds, static last-mile episodes from the benchmark's wide start
     // (12 of them: 4 scene kinds × 3 prompt kinds).
-    let specs: Vec<_> = eval_episodes(0..1, StartDraw::Wide, &rig, &robot)
+    let specs: Vec<_> = benchmark_episodes(0..1, StartDraw::Wide, &robot)
         .into_iter()
         .filter(|s| s.kind == EpisodeKind::LastMile)
         .collect();
@@ -163,7 +163,7 @@ const PLANNED_FLOOR: usize = 11;
 #[test]
 fn the_planner_takes_the_default_policy_around_obstacles() {
     let (mut driver, robot, rig) = shipped_policy();
-    let specs: Vec<_> = eval_episodes(0..2, StartDraw::Narrow, &rig, &robot)
+    let specs: Vec<_> = benchmark_episodes(0..2, StartDraw::Narrow, &robot)
         .into_iter()
         .filter(|s| s.kind == EpisodeKind::Obstacle)
         .collect();

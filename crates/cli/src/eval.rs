@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use lelan_eval::{
     Baseline, FrontEnds, GOAL_WINDOW_S, GoalPlanner, PolicyDriver, Progress, Runner,
-    describe_ending, episode_pictures, eval_episodes, eval_rig, front_ends, method_scores,
+    benchmark_episodes, describe_ending, episode_pictures, eval_rig, front_ends, method_scores,
     paper_markdown, shuffled_prompts,
 };
 use lelan_infer::PrepareOptions;
@@ -72,7 +72,9 @@ pub struct EvalArgs {
     /// fresh episodes a choice made on the first.
     #[arg(long, default_value_t = 0)]
     pub first_seed: u64,
-    /// Camera image side, pixels (default: the first policy's input size, else 96).
+    /// Camera image side, pixels (default: the first policy's input size, else 96); a policy
+    /// of another input side sees the image resized. The episodes are the same at every side
+    /// (drawn with the 96-pixel camera: `lelan_eval::EPISODE_DRAW_PX`).
     #[arg(long)]
     pub size: Option<usize>,
     /// Output folder (eval.md, eval.json, pictures).
@@ -171,7 +173,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let mut json = Vec::new();
     for &draw in &a.start {
         let t = Instant::now();
-        let specs = eval_episodes(seeds.clone(), draw, &rig, &robot);
+        let specs = benchmark_episodes(seeds.clone(), draw, &robot);
         anyhow::ensure!(
             !specs.is_empty(),
             "no episodes to run: --seeds {} gives no world seeds",

@@ -33,7 +33,7 @@ pub struct Ros2RobotArgs {
     #[arg(long, default_value = "wide", value_parser = crate::eval::parse_start)]
     pub start: StartDraw,
     /// Camera image side, pixels (pinhole 90° at 0.5 m; `lelan eval` uses the policy's input
-    /// size, 96 for the default weights).
+    /// size, 96 for the default weights). The episodes are the same at every side.
     #[arg(long, default_value_t = 96)]
     pub size: usize,
     /// How long to wait for the node's command each tick, seconds.
@@ -220,7 +220,7 @@ pub fn run(a: Ros2RobotArgs) -> anyhow::Result<()> {
     );
     let robot = RobotConfig::default();
     let rig = lelan_eval::eval_rig(a.size);
-    let specs = lelan_eval::eval_episodes(a.seed..a.seed + 1, a.start, &rig, &robot);
+    let specs = lelan_eval::benchmark_episodes(a.seed..a.seed + 1, a.start, &robot);
     anyhow::ensure!(
         a.first_episode < specs.len(),
         "seed {} has {} episodes; --first-episode {} is past them",

@@ -382,7 +382,7 @@ fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let rig = CameraRig::pinhole(a.size, a.size, 90.0, 0.5, 0.0);
     let t = Instant::now();
     let seeds = a.first_seed..a.first_seed + a.seeds;
-    let specs = lelan_eval::eval_episodes(seeds, a.start, &rig, &robot);
+    let specs = lelan_eval::benchmark_episodes(seeds, a.start, &robot);
     println!(
         "{} held-out episodes from {} seeds (from {}) × 4 scene kinds, {} start ({:.1} s)",
         specs.len(),

@@ -18,6 +18,22 @@ pub fn eval_rig(size: usize) -> CameraRig {
     CameraRig::pinhole(size, size, 90.0, 0.5, 0.0)
 }
 
+/// Side of the camera that decides which episodes the benchmark draws (a target must show
+/// enough of its pixels at the start): 96, the side of every table so far. [`benchmark_episodes`]
+/// draws with it whatever camera the policies then see, so policies of different input sides
+/// run the same episodes.
+pub const EPISODE_DRAW_PX: usize = 96;
+
+/// The benchmark's episodes: [`eval_episodes`] drawn with the [`EPISODE_DRAW_PX`] camera, the
+/// same list for every camera size the episodes are then run with.
+pub fn benchmark_episodes(
+    seeds: std::ops::Range<u64>,
+    draw: StartDraw,
+    robot: &RobotConfig,
+) -> Vec<EpisodeSpec> {
+    eval_episodes(seeds, draw, &eval_rig(EPISODE_DRAW_PX), robot)
+}
+
 /// Held-out episodes: for each world seed in `seeds` and each scene kind, one episode per
 /// episode kind × prompt kind where the world offers one, starting as `draw` says. Starts,
 /// targets and prompts are drawn from one generator in that order, so a seed's episodes

@@ -5,7 +5,7 @@
 //!
 //! ```no_run
 //! use burn::tensor::Device;
-//! use lelan_eval::{PolicyDriver, Runner, eval_episodes, eval_rig, paper_columns};
+//! use lelan_eval::{PolicyDriver, Runner, benchmark_episodes, eval_rig, paper_columns};
 //! use lelan_infer::{LoadOptions, Policy};
 //! use lelan_sim::episode::StartDraw;
 //! use lelan_sim::robot::RobotConfig;
@@ -15,7 +15,7 @@
 //! let policy = Policy::load(weights, &LoadOptions::default(), &Device::flex())?;
 //! let mut driver = PolicyDriver::new(policy);
 //! let (robot, rig) = (RobotConfig::default(), eval_rig(driver.image_px()));
-//! let specs = eval_episodes(0..1, StartDraw::Narrow, &rig, &robot);
+//! let specs = benchmark_episodes(0..1, StartDraw::Narrow, &robot);
 //! let results = Runner::new(&rig, &robot).run("policy", &specs, &mut driver)?;
 //! println!("total success {:.2}", paper_columns(&results)[0].success);
 //! # Ok(()) }
@@ -32,7 +32,10 @@ mod run;
 mod table;
 
 pub use driver::PolicyDriver;
-pub use episodes::{describe_ending, episode_pictures, eval_episodes, eval_rig, shuffled_prompts};
+pub use episodes::{
+    EPISODE_DRAW_PX, benchmark_episodes, describe_ending, episode_pictures, eval_episodes,
+    eval_rig, shuffled_prompts,
+};
 pub use error::EvalError;
 pub use front_ends::{GOAL_WINDOW_S, GoalPlanner, LookAround, LookAroundConfig};
 pub use on_policy::{Filming, PolicyWalk, policy_walks};

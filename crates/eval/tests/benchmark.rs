@@ -5,8 +5,8 @@
 use burn::tensor::Device;
 use lelan_eval::baseline::StraightAhead;
 use lelan_eval::{
-    EvalError, PAIRED_GROUPS, PolicyDriver, Runner, eval_episodes, eval_rig, method_scores,
-    paired_columns, paper_columns, shuffled_prompts,
+    EPISODE_DRAW_PX, EvalError, PAIRED_GROUPS, PolicyDriver, Runner, benchmark_episodes,
+    eval_episodes, eval_rig, method_scores, paired_columns, paper_columns, shuffled_prompts,
 };
 use lelan_infer::Policy;
 use lelan_model::LelanConfig;
@@ -67,6 +67,38 @@ fn a_blind_controller_pairs_with_its_shuffled_prompt_run_without_a_discordant_ep
         &mut straight,
     );
     assert!(paired_columns(&own, &other).is_err());
+}
+
+#[test]
+fn the_benchmark_runs_the_same_episodes_at_every_camera_size() {
+    // Visibility at the start is counted in pixels, so a draw with the camera a policy sees
+    // would give a 128-pixel policy other episodes than a 96-pixel one; the benchmark draws
+    // with the 96-pixel camera and runs the list with any other. A blind controller then
+    // ends every episode the same way whatever the camera.
+    let robot = RobotConfig::default();
+    let specs = benchmark_episodes(0..1, StartDraw::Wide, &robot);
+    assert_eq!(EPISODE_DRAW_PX, 96);
+    assert_eq!(
+        specs,
+        eval_episodes(0..1, StartDraw::Wide, &eval_rig(96), &robot)
+    );
+    let at_128 = eval_episodes(0..1, StartDraw::Wide, &eval_rig(128), &robot);
+    let differing = specs.iter().zip(&at_128).filter(|(a, b)| a != b).count();
+    assert!(
+        differing > 0 || specs.len() != at_128.len(),
+        "the 128-pixel draw matches the 96-pixel one: the fixed draw no longer needed?"
+    );
+    let mut straight = StraightAhead {
+        v_mps: robot.v_max_mps,
+    };
+    let endings = |side: usize, c: &mut StraightAhead| -> Vec<(bool, f32, f32)> {
+        specs
+            .iter()
+            .map(|s| run_episode(s, &eval_rig(side), &robot, c, None))
+            .map(|r| (r.success, r.duration_s, r.path_length_m))
+            .collect()
+    };
+    assert_eq!(endings(32, &mut straight), endings(64, &mut straight));
 }
 
 #[test]
