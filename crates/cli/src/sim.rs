@@ -379,7 +379,7 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
 
 fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let robot = RobotConfig::default();
-    let rig = CameraRig::pinhole(a.size, a.size, 90.0, 0.5, 0.0);
+    let rig = lelan_eval::eval_rig(a.size);
     let t = Instant::now();
     let seeds = a.first_seed..a.first_seed + a.seeds;
     let specs = lelan_eval::benchmark_episodes(seeds, a.start, &robot);

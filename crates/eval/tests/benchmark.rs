@@ -70,11 +70,11 @@ fn a_blind_controller_pairs_with_its_shuffled_prompt_run_without_a_discordant_ep
 }
 
 #[test]
-fn the_benchmark_runs_the_same_episodes_at_every_camera_size() {
+fn the_benchmark_draws_its_episodes_with_the_96_pixel_camera() {
     // Visibility at the start is counted in pixels, so a draw with the camera a policy sees
     // would give a 128-pixel policy other episodes than a 96-pixel one; the benchmark draws
-    // with the 96-pixel camera and runs the list with any other. A blind controller then
-    // ends every episode the same way whatever the camera.
+    // with the 96-pixel camera and runs the list with any other (`lelan eval` at another
+    // camera size: crates/cli/tests/eval_camera.rs).
     let robot = RobotConfig::default();
     let specs = benchmark_episodes(0..1, StartDraw::Wide, &robot);
     assert_eq!(EPISODE_DRAW_PX, 96);
@@ -88,17 +88,6 @@ fn the_benchmark_runs_the_same_episodes_at_every_camera_size() {
         differing > 0 || specs.len() != at_128.len(),
         "the 128-pixel draw matches the 96-pixel one: the fixed draw no longer needed?"
     );
-    let mut straight = StraightAhead {
-        v_mps: robot.v_max_mps,
-    };
-    let endings = |side: usize, c: &mut StraightAhead| -> Vec<(bool, f32, f32)> {
-        specs
-            .iter()
-            .map(|s| run_episode(s, &eval_rig(side), &robot, c, None))
-            .map(|r| (r.success, r.duration_s, r.path_length_m))
-            .collect()
-    };
-    assert_eq!(endings(32, &mut straight), endings(64, &mut straight));
 }
 
 #[test]
