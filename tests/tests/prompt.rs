@@ -30,11 +30,12 @@ fn cached_real_length_and_full_context_agree() {
     let first = values(enc.encode(prompt).expect("encodes").feature);
     let second = values(enc.encode(prompt).expect("cached").feature);
     assert_eq!(first, second, "a cache hit returns the same feature");
-    let tokens = enc.tokenizer().tokenize(prompt);
-    let full = values(
-        enc.tower()
-            .forward(&[tokens], Padding::FullContext, &device()),
-    );
+    let tokens = enc.tokenizer().expect("a CLIP encoder").tokenize(prompt);
+    let full = values(enc.tower().expect("a CLIP encoder").forward(
+        &[tokens],
+        Padding::FullContext,
+        &device(),
+    ));
     // Causal mask: the padding after EOT cannot change the pooled row.
     assert!(
         max_abs_diff(&first, &full) < 1e-5,
@@ -69,16 +70,17 @@ fn empty_and_whitespace_prompts_are_rejected() {
 fn long_prompts_are_truncated_and_say_by_how_much() {
     let enc = encoder(3);
     let long = format!("go to the chair {}", "and the table ".repeat(30));
-    let n_bpe = enc.tokenizer().encode(&long).len();
+    let n_bpe = enc.tokenizer().expect("a CLIP encoder").encode(&long).len();
     let out = enc.encode(&long).expect("encodes");
     assert_eq!(out.dropped_tokens, n_bpe - 75);
     // The feature is that of the first 75 BPE tokens.
-    let tokens = enc.tokenizer().tokenize(&long);
+    let tokens = enc.tokenizer().expect("a CLIP encoder").tokenize(&long);
     assert_eq!(tokens.ids.len(), 77);
-    let direct = values(
-        enc.tower()
-            .forward(&[tokens], Padding::RealLength, &device()),
-    );
+    let direct = values(enc.tower().expect("a CLIP encoder").forward(
+        &[tokens],
+        Padding::RealLength,
+        &device(),
+    ));
     assert_eq!(values(out.feature), direct);
 }
 
@@ -87,7 +89,8 @@ fn feature_cache_is_reused_and_invalidated_by_new_weights() {
     let dir = scratch_dir("feature-cache");
     let path = dir.join("text_features.safetensors");
     let enc = encoder(4);
-    let (mut cache, state) = FeatureCache::open(&path, enc.tower()).expect("open");
+    let (mut cache, state) =
+        FeatureCache::open(&path, enc.tower().expect("a CLIP encoder")).expect("open");
     assert_eq!(state, CacheState::New);
     let prompts = ["go to the chair", "go to the door", "go to the chair"];
     assert_eq!(
@@ -113,13 +116,14 @@ fn feature_cache_is_reused_and_invalidated_by_new_weights() {
             .all(|(a, b)| (a - b).abs() < 1e-5)
     );
 
-    let (reopened, state) = FeatureCache::open(&path, enc.tower()).expect("reopen");
+    let (reopened, state) =
+        FeatureCache::open(&path, enc.tower().expect("a CLIP encoder")).expect("reopen");
     assert_eq!(state, CacheState::Reused);
     assert_eq!(reopened, cache);
 
     let other = encoder(5);
-    let (fresh, state) =
-        FeatureCache::open(&path, other.tower()).expect("reopen with other weights");
+    let (fresh, state) = FeatureCache::open(&path, other.tower().expect("a CLIP encoder"))
+        .expect("reopen with other weights");
     assert_eq!(state, CacheState::Invalidated);
     assert!(fresh.is_empty());
 }

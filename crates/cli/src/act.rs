@@ -12,7 +12,8 @@ pub struct ActArgs {
     /// Policy file: native bundle, official `.pth`, or converted safetensors.
     #[arg(long)]
     pub weights: PathBuf,
-    /// CLIP weights, when the policy file has no text encoder.
+    /// Text encoder weights (CLIP, or MiniLM's model.safetensors), when the policy file has
+    /// no text encoder.
     #[arg(long)]
     pub clip: Option<PathBuf>,
     /// The current camera image (PNG or JPEG, any size, read as RGB).

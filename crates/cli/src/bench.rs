@@ -327,7 +327,9 @@ fn text(prompt: &str, args: &BenchArgs) -> anyhow::Result<()> {
         let device = crate::backend::device(backend)?;
         let tower = ClipTextConfig::vit_b32().init(&device);
         let encoder = PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone());
-        let tokens = encoder.tokenizer().tokenize(prompt);
+        let tokenizer = encoder.tokenizer().expect("a CLIP encoder");
+        let tower = encoder.tower().expect("a CLIP encoder");
+        let tokens = tokenizer.tokenize(prompt);
         println!(
             "CLIP ViT-B/32 text tower on {backend}, prompt {prompt:?} ({} tokens), median of {} runs",
             tokens.ids.len(),
@@ -335,10 +337,10 @@ fn text(prompt: &str, args: &BenchArgs) -> anyhow::Result<()> {
         );
         let one = std::slice::from_ref(&tokens);
         let (real, _) = median_ms(args.runs, args.warmup, &device, || {
-            finish(encoder.tower().forward(one, Padding::RealLength, &device))
+            finish(tower.forward(one, Padding::RealLength, &device))
         });
         let (full, _) = median_ms(args.runs, args.warmup, &device, || {
-            finish(encoder.tower().forward(one, Padding::FullContext, &device))
+            finish(tower.forward(one, Padding::FullContext, &device))
         });
         let (cached, _) = median_ms(args.runs, args.warmup, &device, || {
             if let Ok(e) = encoder.encode(prompt) {

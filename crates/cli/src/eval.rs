@@ -43,7 +43,8 @@ pub struct EvalArgs {
     /// Policy files to evaluate (native bundles; official checkpoints with --clip).
     #[arg(long, value_delimiter = ',')]
     pub weights: Vec<PathBuf>,
-    /// CLIP weights for official checkpoints.
+    /// Text encoder weights for files without one: CLIP for official checkpoints, MiniLM's
+    /// model.safetensors for a policy trained on MiniLM features.
     #[arg(long)]
     pub clip: Option<PathBuf>,
     /// Baselines to run as well: oracle, keyword (the classical planner with either

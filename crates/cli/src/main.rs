@@ -57,13 +57,15 @@ enum Command {
     /// topics, types and QoS.
     Ros2(Box<ros2::Ros2Args>),
     /// Encode prompts with a text tower from a weight file (CLIP with OpenAI, LeLaN or Hugging
-    /// Face names, safetensors or .pth; or a native policy bundle's own tower) and print each
+    /// Face names, safetensors or .pth; a native policy bundle's own tower; or the MiniLM
+    /// sentence encoder) and print each
     /// feature; with several prompts, also their cosine similarities, to see which words the
     /// tower tells apart.
     Encode {
-        /// CLIP weights, a LeLaN checkpoint that holds them under `text_encoder.`, or a native
-        /// policy bundle with a text tower (`lelan train`'s `policy.safetensors`).
-        #[arg(long)]
+        /// CLIP weights, a LeLaN checkpoint that holds them under `text_encoder.`, a native
+        /// policy bundle with a text tower (`lelan train`'s `policy.safetensors`), or the
+        /// MiniLM sentence encoder (all-MiniLM-L6-v2's `model.safetensors`).
+        #[arg(long, alias = "text-encoder")]
         clip: PathBuf,
         /// The prompts, e.g. "go to the white and grey chair".
         #[arg(required = true)]
@@ -107,40 +109,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn encode(clip: &std::path::Path, prompts: &[String], backend: &str) -> anyhow::Result<()> {
-    use lelan_model::text::{ClipTextConfig, ClipTokenizer, PromptEncoder, load_clip};
-    use lelan_model::weights::{is_pth, native_text, read_file};
     let device = backend::device(backend)?;
-    let native = if is_pth(clip) {
-        None
-    } else {
-        native_text(&read_file(clip)?, clip, &device)?
-    };
-    let tower = match native {
-        Some((config, tower)) => {
-            eprintln!(
-                "the bundle's own text tower: width {}, {} layers, {}-wide features",
-                config.width, config.num_layers, config.embed_dim
-            );
-            tower
-        }
-        None => {
-            let (tower, report) = load_clip(&ClipTextConfig::vit_b32(), clip, &device)?;
-            eprintln!(
-                "loaded {} CLIP parameters ({} other tensors ignored)",
-                report.loaded,
-                report.ignored.len()
-            );
-            tower
-        }
-    };
-    let encoder = PromptEncoder::new(ClipTokenizer::openai(), tower, device);
+    let encoder = lelan_model::text::load_prompt_encoder(clip, &device)?;
+    eprintln!("{}", encoder.describe());
     let mut features = Vec::with_capacity(prompts.len());
     for prompt in prompts {
-        let tokens = encoder.tokenizer().tokenize(prompt);
+        let (ids, _) = encoder.token_ids(prompt)?;
         let out = encoder.encode(prompt)?;
         if out.dropped_tokens > 0 {
             eprintln!(
-                "warning: {prompt:?} is {} BPE tokens over CLIP's 77-token context; they were dropped",
+                "warning: {prompt:?} is {} tokens over the encoder's context; they were dropped",
                 out.dropped_tokens
             );
         }
@@ -153,7 +131,7 @@ fn encode(clip: &std::path::Path, prompts: &[String], backend: &str) -> anyhow::
         if prompts.len() > 1 {
             println!("{prompt:?}");
         }
-        println!("tokens {:?}", tokens.ids);
+        println!("tokens {ids:?}");
         println!(
             "feature [{}], L2 norm {norm:.4}, first 8: {:?}",
             values.len(),

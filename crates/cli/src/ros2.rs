@@ -33,7 +33,8 @@ pub struct Ros2Args {
     /// Policy file: native bundle, official `.pth`, or converted safetensors.
     #[arg(long, default_value = "weights/tiny.safetensors")]
     pub weights: PathBuf,
-    /// CLIP weights, when the policy file has no text encoder.
+    /// Text encoder weights (CLIP, or MiniLM's model.safetensors), when the policy file has
+    /// no text encoder.
     #[arg(long)]
     pub clip: Option<PathBuf>,
     /// Backend to run on.

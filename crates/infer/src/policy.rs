@@ -7,7 +7,7 @@ use std::sync::{Mutex, MutexGuard, PoisonError};
 use burn::tensor::{Device, Tensor, TensorData};
 use image::{ImageBuffer, Rgb};
 use lelan_model::text::{
-    ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_clip,
+    ClipNaming, ClipTextConfig, ClipTokenizer, PromptEncoder, apply_clip, load_prompt_encoder,
 };
 use lelan_model::weights::{load_any, native_text};
 use lelan_model::{LelanConfig, LelanPolicy, PolicyInput};
@@ -39,7 +39,8 @@ pub enum CpuPath {
 /// the prepared CPU path on a host device.
 #[derive(Debug, Clone, Default)]
 pub struct LoadOptions {
-    /// CLIP ViT-B/32 weights for the text tower: needed by official checkpoints that lack
+    /// The text encoder's weights (CLIP ViT-B/32, or all-MiniLM-L6-v2's `model.safetensors`
+    /// for a policy trained on MiniLM features): needed by official checkpoints that lack
     /// one and by native files without a text tower; replaces the file's own when given.
     pub clip: Option<PathBuf>,
     /// Where the image encoders run.
@@ -157,12 +158,7 @@ impl Policy {
             let clip = clip.ok_or_else(|| InferError::NoTextEncoder {
                 path: path.to_owned(),
             })?;
-            let (tower, _) = load_clip(&ClipTextConfig::vit_b32(), clip, device)?;
-            Ok(PromptEncoder::new(
-                ClipTokenizer::openai(),
-                tower,
-                device.clone(),
-            ))
+            Ok(load_prompt_encoder(clip, device)?)
         };
         let loaded = load_any(path, None, device)?;
         let text = if loaded.native {
@@ -174,7 +170,10 @@ impl Policy {
             }
         } else {
             let tower = match clip {
-                Some(clip) => load_clip(&ClipTextConfig::vit_b32(), clip, device)?.0,
+                Some(clip) => {
+                    let text = load_prompt_encoder(clip, device)?;
+                    return Self::from_parts(loaded.config, loaded.policy, text, device);
+                }
                 None if loaded
                     .file
                     .tensors
@@ -204,7 +203,7 @@ impl Policy {
         text: PromptEncoder,
         device: &Device,
     ) -> Result<Self, InferError> {
-        let found = text.tower().text_projection.val().dims()[1];
+        let found = text.dim();
         if found != config.text_dim {
             return Err(InferError::TextWidth {
                 expected: config.text_dim,

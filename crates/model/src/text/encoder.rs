@@ -8,8 +8,10 @@ use std::sync::Mutex;
 
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::minilm::MiniLm;
 use super::tokenizer::{ClipTokenizer, Tokens};
 use super::tower::{ClipTextTower, Padding};
+use super::wordpiece::{WordPiece, WordPieceTokens};
 use crate::weights::{
     HostTensor, WeightError, parameter_fingerprint, read_file, to_bytes, write_atomic,
 };
@@ -32,49 +34,144 @@ pub enum PromptError {
 pub struct EncodedPrompt {
     /// Text feature `[1, embed_dim]`.
     pub feature: Tensor<2>,
-    /// BPE tokens cut to fit the 77-token context (0 unless the prompt was too long): the
-    /// caller should warn when this is not 0.
+    /// Tokens cut to fit the encoder's context (77 BPE tokens for CLIP, 256 pieces for
+    /// MiniLM; 0 unless the prompt was too long): the caller should warn when this is not 0.
     pub dropped_tokens: usize,
 }
 
-/// Tokenizer + tower + cache: what a policy calls with the user's prompt.
+/// The text model behind a [`PromptEncoder`].
+#[derive(Debug)]
+enum TextModel {
+    /// A CLIP text tower (ViT-B/32's, or the small trainable one of `tiny()`).
+    Clip {
+        tokenizer: ClipTokenizer,
+        tower: ClipTextTower,
+    },
+    /// The frozen all-MiniLM-L6-v2 sentence encoder.
+    MiniLm { tokenizer: WordPiece, model: MiniLm },
+}
+
+/// Tokenizer + text model + cache: what a policy calls with the user's prompt.
 #[derive(Debug)]
 pub struct PromptEncoder {
-    tokenizer: ClipTokenizer,
-    tower: ClipTextTower,
+    model: TextModel,
     device: Device,
     cache: Mutex<HashMap<String, (Vec<f32>, usize)>>,
 }
 
 impl PromptEncoder {
-    /// An encoder running `tower` on `device`.
+    /// An encoder running the CLIP `tower` on `device`.
     pub fn new(tokenizer: ClipTokenizer, tower: ClipTextTower, device: Device) -> Self {
+        Self::with_model(TextModel::Clip { tokenizer, tower }, device)
+    }
+
+    /// An encoder running the MiniLM sentence encoder on `device`. Its feature is the unit
+    /// sentence embedding times √width ([`MINILM_FEATURE_SCALE`]).
+    pub fn minilm(tokenizer: WordPiece, model: MiniLm, device: Device) -> Self {
+        Self::with_model(TextModel::MiniLm { tokenizer, model }, device)
+    }
+
+    fn with_model(model: TextModel, device: Device) -> Self {
         Self {
-            tokenizer,
-            tower,
+            model,
             device,
             cache: Mutex::new(HashMap::new()),
         }
     }
 
-    /// The tower (for training it, or fingerprinting it).
-    pub fn tower(&self) -> &ClipTextTower {
-        &self.tower
+    /// The CLIP tower (for training it, or fingerprinting it); `None` for MiniLM.
+    pub fn tower(&self) -> Option<&ClipTextTower> {
+        match &self.model {
+            TextModel::Clip { tower, .. } => Some(tower),
+            TextModel::MiniLm { .. } => None,
+        }
     }
 
-    /// The tokenizer.
-    pub fn tokenizer(&self) -> &ClipTokenizer {
-        &self.tokenizer
+    /// The CLIP tokenizer; `None` for MiniLM.
+    pub fn tokenizer(&self) -> Option<&ClipTokenizer> {
+        match &self.model {
+            TextModel::Clip { tokenizer, .. } => Some(tokenizer),
+            TextModel::MiniLm { .. } => None,
+        }
     }
 
-    fn tokens(&self, prompt: &str) -> Result<Tokens, PromptError> {
-        let tokens = self.tokenizer.tokenize(prompt);
-        if tokens.ids.len() <= 2 {
+    /// Width of the features this encoder gives.
+    pub fn dim(&self) -> usize {
+        match &self.model {
+            TextModel::Clip { tower, .. } => tower.text_projection.val().dims()[1],
+            TextModel::MiniLm { model, .. } => model.width(),
+        }
+    }
+
+    /// What the encoder is, in a few words (for messages).
+    pub fn describe(&self) -> String {
+        match &self.model {
+            TextModel::Clip { tower, .. } => {
+                let [_, width] = tower.positional_embedding.val().dims();
+                format!(
+                    "CLIP text tower: width {width}, {} layers, {}-wide features",
+                    tower.blocks.len(),
+                    self.dim()
+                )
+            }
+            TextModel::MiniLm { model, .. } => format!(
+                "MiniLM sentence encoder (all-MiniLM-L6-v2): {} layers, {}-wide features",
+                model.layers.len(),
+                self.dim()
+            ),
+        }
+    }
+
+    /// Token ids of `prompt` and how many were cut, or why it cannot be encoded.
+    pub fn token_ids(&self, prompt: &str) -> Result<(Vec<u32>, usize), PromptError> {
+        let (ids, dropped) = match &self.model {
+            TextModel::Clip { tokenizer, .. } => {
+                let t = tokenizer.tokenize(prompt);
+                (t.ids.clone(), t.dropped)
+            }
+            TextModel::MiniLm { tokenizer, .. } => {
+                let t = tokenizer.tokenize(prompt);
+                (t.ids, t.dropped)
+            }
+        };
+        if ids.len() <= 2 {
             return Err(PromptError::Empty {
                 prompt: prompt.to_owned(),
             });
         }
-        Ok(tokens)
+        Ok((ids, dropped))
+    }
+
+    /// Features `[prompts, dim]` of checked prompts, one batch.
+    fn run(&self, prompts: &[&str]) -> Result<(Tensor<2>, Vec<usize>), PromptError> {
+        match &self.model {
+            TextModel::Clip { tokenizer, tower } => {
+                let tokens: Vec<Tokens> = prompts
+                    .iter()
+                    .map(|p| {
+                        self.token_ids(p)?;
+                        Ok(tokenizer.tokenize(p))
+                    })
+                    .collect::<Result<_, PromptError>>()?;
+                let dropped = tokens.iter().map(|t| t.dropped).collect();
+                Ok((
+                    tower.forward(&tokens, Padding::RealLength, &self.device),
+                    dropped,
+                ))
+            }
+            TextModel::MiniLm { tokenizer, model } => {
+                let tokens: Vec<WordPieceTokens> = prompts
+                    .iter()
+                    .map(|p| {
+                        self.token_ids(p)?;
+                        Ok(tokenizer.tokenize(p))
+                    })
+                    .collect::<Result<_, PromptError>>()?;
+                let dropped = tokens.iter().map(|t| t.dropped).collect();
+                let feature = model.forward(&tokens, &self.device) * MINILM_FEATURE_SCALE;
+                Ok((feature, dropped))
+            }
+        }
     }
 
     /// Encodes one prompt; a prompt seen before is answered from the cache.
@@ -83,17 +180,12 @@ impl PromptEncoder {
         let (values, dropped) = match hit {
             Some(entry) => entry,
             None => {
-                let tokens = self.tokens(prompt)?;
-                let feature = self.tower.forward(
-                    std::slice::from_ref(&tokens),
-                    Padding::RealLength,
-                    &self.device,
-                );
+                let (feature, dropped) = self.run(&[prompt])?;
                 let values = feature
                     .into_data()
                     .try_into_vec_as::<f32>()
                     .unwrap_or_default();
-                let entry = (values, tokens.dropped);
+                let entry = (values, dropped[0]);
                 if let Ok(mut c) = self.cache.lock() {
                     c.insert(prompt.to_owned(), entry.clone());
                 }
@@ -108,17 +200,16 @@ impl PromptEncoder {
         })
     }
 
-    /// Features `[prompts, embed_dim]` of many prompts in one real-length batch, uncached.
+    /// Features `[prompts, dim]` of many prompts in one real-length batch, uncached.
     pub fn encode_batch(&self, prompts: &[&str]) -> Result<Tensor<2>, PromptError> {
-        let tokens: Vec<Tokens> = prompts
-            .iter()
-            .map(|p| self.tokens(p))
-            .collect::<Result<_, _>>()?;
-        Ok(self
-            .tower
-            .forward(&tokens, Padding::RealLength, &self.device))
+        Ok(self.run(prompts)?.0)
     }
 }
+
+/// The MiniLM feature's scale: √384, so that each of its 384 components has mean square 1
+/// (the unit sentence embedding's are 1/384), the scale a freshly initialised linear layer
+/// expects of its input.
+pub const MINILM_FEATURE_SCALE: f64 = 19.595917942265423;
 
 /// Text features by prompt, for training with a frozen tower: computed once per distinct
 /// prompt, saved beside a dataset, and discarded when the tower's weights change.

@@ -6,9 +6,16 @@ use std::path::Path;
 
 use burn::tensor::Device;
 
+use super::encoder::PromptEncoder;
+use super::minilm::{MiniLmConfig, apply_minilm, is_bert_file};
+use super::tokenizer::ClipTokenizer;
 use super::tower::{ClipTextConfig, ClipTextTower};
+use super::wordpiece::WordPiece;
 use crate::weights::official::Layout;
-use crate::weights::{HostTensor, KeyMap, LoadReport, WeightError, apply_module, read_tensors};
+use crate::weights::{
+    HostTensor, KeyMap, LoadReport, WeightError, apply_module, is_pth, native_text, read_file,
+    read_tensors,
+};
 
 /// The key naming of a CLIP text checkpoint.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -188,4 +195,39 @@ pub fn load_clip(
     let tensors = read_tensors(path)?;
     let naming = ClipNaming::detect(tensors.keys());
     apply_clip(config, &tensors, &naming, path, device)
+}
+
+/// The prompt encoder a weight file holds: a native policy bundle's own text tower, the
+/// MiniLM sentence encoder (a `BertModel` file such as all-MiniLM-L6-v2's
+/// `model.safetensors`), or CLIP ViT-B/32's text tower (OpenAI, LeLaN or Hugging Face names,
+/// safetensors or `.pth`).
+pub fn load_prompt_encoder(path: &Path, device: &Device) -> Result<PromptEncoder, WeightError> {
+    let tensors = if is_pth(path) {
+        read_tensors(path)?
+    } else {
+        let file = read_file(path)?;
+        if let Some((_, tower)) = native_text(&file, path, device)? {
+            return Ok(PromptEncoder::new(
+                ClipTokenizer::openai(),
+                tower,
+                device.clone(),
+            ));
+        }
+        file.tensors
+    };
+    if is_bert_file(&tensors) {
+        let (model, _) = apply_minilm(&MiniLmConfig::all_minilm_l6_v2(), &tensors, path, device)?;
+        return Ok(PromptEncoder::minilm(
+            WordPiece::minilm(),
+            model,
+            device.clone(),
+        ));
+    }
+    let naming = ClipNaming::detect(tensors.keys());
+    let (tower, _) = apply_clip(&ClipTextConfig::vit_b32(), &tensors, &naming, path, device)?;
+    Ok(PromptEncoder::new(
+        ClipTokenizer::openai(),
+        tower,
+        device.clone(),
+    ))
 }
