@@ -39,8 +39,10 @@ pub struct EncodedPrompt {
     pub dropped_tokens: usize,
 }
 
-/// The text model behind a [`PromptEncoder`].
+/// The text model behind a [`PromptEncoder`] (one per encoder, so the variants' sizes do not
+/// matter).
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)]
 enum TextModel {
     /// A CLIP text tower (ViT-B/32's, or the small trainable one of `tiny()`).
     Clip {
