@@ -44,12 +44,12 @@ fn frozen_clip_features_feed_the_policy_and_resume_exactly() {
         warmup_steps: 1,
         total_steps: 4,
         seed: 4,
-        frozen_clip: Some(clip.clone()),
+        frozen_text: Some(clip.clone()),
         ..TrainerConfig::default()
     };
     let device = Device::flex().autodiff();
     // A preset whose text width is not CLIP's is refused with both widths named.
-    let err = Trainer::new_frozen_clip(config.clone(), LelanConfig::tiny(), device.clone())
+    let err = Trainer::new_frozen_text(config.clone(), LelanConfig::tiny(), device.clone())
         .expect_err("width");
     assert!(
         err.to_string().contains("128") && err.to_string().contains("512"),
@@ -57,7 +57,7 @@ fn frozen_clip_features_feed_the_policy_and_resume_exactly() {
     );
 
     let mut straight =
-        Trainer::new_frozen_clip(config.clone(), policy_config.clone(), device.clone())
+        Trainer::new_frozen_text(config.clone(), policy_config.clone(), device.clone())
             .expect("trainer");
     assert!(straight.model.text.is_none());
     let before = native_tensors(&straight.model);
@@ -110,7 +110,7 @@ fn frozen_clip_features_feed_the_policy_and_resume_exactly() {
 
     let checkpoint = dir.join("checkpoint.safetensors");
     let mut first =
-        Trainer::new_frozen_clip(config, policy_config, device.clone()).expect("trainer");
+        Trainer::new_frozen_text(config, policy_config, device.clone()).expect("trainer");
     for _ in 0..2 {
         first.step(&sampler).expect("step");
     }

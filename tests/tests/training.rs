@@ -444,6 +444,132 @@ fn a_history_encoder_added_in_a_fine_tune_starts_deaf_and_learns() {
     );
 }
 
+/// A frozen MiniLM encoder (`frozen_text`) in a fine-tune replaces a bundle's trainable tower:
+/// the policy's `text_dim` becomes 384, the FiLM generator's weight starts at zero with the
+/// bundle's bias, so every prompt first gives the commands the bundle gives for a zero text
+/// feature, bit for bit; two steps later two prompts give different commands.
+#[test]
+fn a_frozen_minilm_replaces_a_bundles_tower_and_starts_from_its_film_bias() {
+    let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
+    let report = scan(&root, true).expect("scan");
+    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let device = Device::flex().autodiff();
+    let (trained, _dir, bundle) = saved_bundle("bundle-minilm", &device);
+    let frozen = TrainerConfig {
+        frozen_text: Some(lelan_tests::minilm_weights()),
+        ..config()
+    };
+    let mut tuned = Trainer::fine_tune(&bundle, frozen, device).expect("fine-tune");
+    assert_eq!(
+        (
+            tuned.policy_config.text_dim,
+            tuned.policy_config.film.text_dim
+        ),
+        (384, 384)
+    );
+    assert!(tuned.model.text.is_none(), "no trainable tower");
+    let weights = native_tensors(&tuned.model);
+    let generator = &weights["policy.film.generator.weight"];
+    assert_eq!(generator.shape[0], 384);
+    assert!(generator.data.iter().all(|&w| w == 0.0));
+    assert_eq!(
+        weights["policy.film.generator.bias"].data,
+        native_tensors(&trained.model)["policy.film.generator.bias"].data
+    );
+    let s = policy_config().image_size_px;
+    let image = burn::tensor::Tensor::<4>::random(
+        [2, 3, s, s],
+        burn::tensor::Distribution::Normal(0.0, 1.0),
+        &Device::flex(),
+    );
+    let commands = |t: &Trainer, text: burn::tensor::Tensor<2>| {
+        t.model
+            .policy
+            .valid()
+            .forward(lelan_model::PolicyInput {
+                image: image.clone(),
+                text,
+                history: None,
+            })
+            .v_mps
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32")
+    };
+    let per_prompt = |t: &Trainer, prompt: &str| {
+        let prompts = [prompt.to_string(), prompt.to_string()];
+        commands(
+            t,
+            t.text_features(&prompts).expect("text").without_autodiff(),
+        )
+    };
+    let zero_text = burn::tensor::Tensor::<2>::zeros([2, 128], &Device::flex());
+    let at_zero = commands(&trained, zero_text);
+    assert_eq!(per_prompt(&tuned, "go to the chair"), at_zero);
+    assert_eq!(per_prompt(&tuned, "the red table on the left"), at_zero);
+    for _ in 0..2 {
+        tuned.step(&sampler).expect("a step on MiniLM features");
+    }
+    assert_ne!(
+        per_prompt(&tuned, "go to the chair"),
+        per_prompt(&tuned, "the red table on the left"),
+        "the prompt counts after two steps"
+    );
+}
+
+/// The text map of a fine-tune onto a frozen encoder, in the one case with a known answer: the
+/// "frozen encoder" is the bundle's own tower, so the least-squares map from its features to
+/// themselves is the identity on their span (up to the 1e-4 ridge), and the fitted FiLM
+/// generator gives every prompt, fitted or held out, the bundle's FiLM parameters.
+#[test]
+fn a_text_map_onto_the_bundles_own_tower_is_the_identity() {
+    let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let device = Device::flex().autodiff();
+    let (trained, _dir, bundle) = saved_bundle("bundle-text-map", &device);
+    let frozen = TrainerConfig {
+        frozen_text: Some(bundle.clone()),
+        ..config()
+    };
+    let mut tuned = Trainer::fine_tune(&bundle, frozen, device).expect("fine-tune");
+    let colours = [
+        "red", "green", "blue", "white", "black", "grey", "brown", "yellow",
+    ];
+    let nouns = [
+        "chair", "table", "sofa", "monitor", "fridge", "plant", "door", "box",
+    ];
+    let verbs = [
+        "go to the",
+        "head to the",
+        "find the",
+        "take me to the",
+        "approach the",
+    ];
+    let mut prompts = Vec::new();
+    for v in verbs {
+        for c in colours {
+            for n in nouns {
+                prompts.push(format!("{v} {c} {n}"));
+            }
+        }
+    }
+    let fit = tuned.fit_text_map(&bundle, &prompts).expect("fit");
+    assert_eq!((fit.fit_prompts, fit.held_out_prompts), (256, 64));
+    assert!(fit.r2_fit > 0.9999 && fit.r2_held_out > 0.999, "{fit:?}");
+    // The FiLM parameters of every prompt, fitted and held out, are the bundle's.
+    let text = tuned
+        .text_features(&prompts)
+        .expect("text")
+        .without_autodiff();
+    let film = |t: &Trainer| {
+        let generator = t.model.policy.film.generator.valid();
+        lelan_tests::values(generator.forward(text.clone()))
+    };
+    let reference: Vec<f32> = film(&trained).iter().map(|&v| v as f32).collect();
+    let err = lelan_tests::relative_error(&film(&tuned), &reference);
+    assert!(err < 1e-3, "FiLM parameters: relative error {err:.2e}");
+}
+
 mod mixing_and_teachers {
     use super::*;
     use lelan_data::batch::SampleRng;

@@ -17,7 +17,7 @@ pub struct TrainArgs {
     /// TOML run file (`lelan_train::RunFile`; every field has a default but the datasets).
     #[arg(long)]
     pub config: PathBuf,
-    /// Folder the run file's relative paths (datasets, out_dir, init_from, frozen_clip)
+    /// Folder the run file's relative paths (datasets, out_dir, init_from, frozen_text)
     /// resolve against (default: the run file's own folder).
     #[arg(long)]
     pub root: Option<PathBuf>,
@@ -26,7 +26,7 @@ pub struct TrainArgs {
     pub resume: bool,
     /// Train data-parallel on this many devices with burn's own multi-device `Learner`
     /// (one worker per device, gradients summed on the first, AdamW there; a constant
-    /// learning rate; no `--resume`, no frozen CLIP). 1 = our single-device trainer.
+    /// learning rate; no `--resume`, no frozen text encoder). 1 = our single-device trainer.
     #[arg(long, default_value_t = 1)]
     pub devices: usize,
     /// Backend to train on (flex: the CPU; wgpu: a GPU, through the modules' autodiff; with
@@ -308,9 +308,26 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         t
     } else if let Some(init) = &run.init_from {
         println!("fine-tuning from the weights of {}", init.display());
-        Trainer::fine_tune(init, run.trainer.clone(), device)?
-    } else if run.trainer.frozen_clip.is_some() {
-        Trainer::new_frozen_clip(run.trainer.clone(), policy_config, device)?
+        let mut t = Trainer::fine_tune(init, run.trainer.clone(), device)?;
+        let draws = run.trainer.frozen_text_fit_draws;
+        let had_tower = run.trainer.frozen_text.is_some()
+            && !lelan_model::weights::is_pth(init)
+            && lelan_model::weights::read_file(init)?
+                .metadata
+                .contains_key(lelan_model::weights::TEXT_CONFIG_KEY);
+        if had_tower && draws > 0 {
+            let prompts = lelan_train::drawn_prompts(&train, draws, run.trainer.seed ^ 0x7e47);
+            let fit = t
+                .fit_text_map(init, &prompts)
+                .map_err(|e| anyhow::anyhow!("fitting the text map: {e}"))?;
+            println!(
+                "FiLM generator fitted to the bundle's text tower: {} prompts (R² {:.3}), {} held out (R² {:.3})",
+                fit.fit_prompts, fit.r2_fit, fit.held_out_prompts, fit.r2_held_out
+            );
+        }
+        t
+    } else if run.trainer.frozen_text.is_some() {
+        Trainer::new_frozen_text(run.trainer.clone(), policy_config, device)?
     } else {
         Trainer::new(run.trainer.clone(), policy_config, text_config, device)
     };
@@ -400,8 +417,8 @@ fn multi_device(
         "--resume continues our single-device trainer's checkpoints; burn's multi-device Learner does not read them"
     );
     anyhow::ensure!(
-        run.trainer.frozen_clip.is_none() && run.init_from.is_none(),
-        "--devices trains the policy and the small text tower from scratch: drop `frozen_clip` and `init_from`"
+        run.trainer.frozen_text.is_none() && run.init_from.is_none(),
+        "--devices trains the policy and the small text tower from scratch: drop `frozen_text` and `init_from`"
     );
     anyhow::ensure!(
         run.trainer.grounding_weight == 0.0

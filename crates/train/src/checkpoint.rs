@@ -65,7 +65,9 @@ impl Trainer {
     /// A new run (fresh optimiser and schedule, step 0, `config`'s seed for the draws) that
     /// starts from the weights at `path`: fine-tuning a pre-trained policy. `path` is a
     /// training checkpoint, or a native policy bundle with its text tower (such as the shipped
-    /// `weights/tiny.safetensors`), whose own policy and text configs then replace the preset.
+    /// `weights/tiny.safetensors`), whose own policy and text configs then replace the preset;
+    /// with `frozen_text`, the bundle's tower gives way to that encoder
+    /// ([`Trainer::with_frozen_text`]).
     pub fn fine_tune(
         path: &Path,
         config: TrainerConfig,
@@ -82,7 +84,10 @@ impl Trainer {
         t.rng = SampleRng(config.seed ^ 0x5eed);
         t.config = config;
         t.step = 0;
-        Ok(t.with_history().with_grounding_head().with_path_modes())
+        Ok(t.with_history()
+            .with_grounding_head()
+            .with_path_modes()
+            .with_frozen_text()?)
     }
 
     /// A fresh run whose policy and text tower are those of the native bundle `file`.
@@ -97,11 +102,24 @@ impl Trainer {
             path: path.to_owned(),
             reason,
         };
-        if config.frozen_clip.is_some() {
-            return Err(bad(
-                "a policy bundle brings its own text tower; drop `frozen_clip` to fine-tune it"
-                    .into(),
-            ));
+        let without_head = TrainerConfig {
+            grounding_weight: 0.0,
+            grounding_fused: false,
+            path_modes: 1,
+            ..config.clone()
+        };
+        if config.frozen_text.is_some() && !file.metadata.contains_key(TEXT_CONFIG_KEY) {
+            // A policy trained on a frozen encoder: its own tensors, the encoder from the run.
+            let mut trainer = Trainer::new_frozen_text(without_head, policy_config, device)?;
+            trainer.config = config;
+            let values = stored_values(&trainer.model, file, path, |k| {
+                k.strip_prefix("policy.").unwrap_or(k)
+            })?;
+            trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
+            return Ok(trainer
+                .with_history()
+                .with_grounding_head()
+                .with_path_modes());
         }
         let text_config: ClipTextConfig = file
             .metadata
@@ -115,12 +133,6 @@ impl Trainer {
                 serde_json::from_str(j).map_err(|e| bad(format!("`{TEXT_CONFIG_KEY}`: {e}")))
             })?;
         // The head the run may add comes after the bundle's own weights are in.
-        let without_head = TrainerConfig {
-            grounding_weight: 0.0,
-            grounding_fused: false,
-            path_modes: 1,
-            ..config.clone()
-        };
         let mut trainer = Trainer::new(without_head, policy_config, text_config, device);
         trainer.config = config;
         // The trainer names the policy's tensors `policy.…`; a bundle names them bare.
@@ -148,7 +160,8 @@ impl Trainer {
         Ok(trainer
             .with_history()
             .with_grounding_head()
-            .with_path_modes())
+            .with_path_modes()
+            .with_frozen_text()?)
     }
 
     /// Resumes a run from a checkpoint on `device` (an autodiff device).
@@ -190,8 +203,8 @@ impl Trainer {
         let rng: u64 = meta("rng")?
             .parse()
             .map_err(|e| bad(format!("`rng`: {e}")))?;
-        let mut trainer = if config.frozen_clip.is_some() {
-            Trainer::new_frozen_clip(config, policy_config, device)?
+        let mut trainer = if config.frozen_text.is_some() {
+            Trainer::new_frozen_text(config, policy_config, device)?
         } else {
             Trainer::new(config, policy_config, text_config, device)
         };

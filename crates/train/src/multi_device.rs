@@ -4,7 +4,7 @@
 //! and one AdamW step is taken there.
 //!
 //! What this path does not have that [`crate::Trainer`] has: exact resume, the metrics CSV and
-//! loss plot, frozen CLIP (the trainable text tower of `tiny()` only), and the warm-up + cosine
+//! loss plot, a frozen text encoder (the trainable text tower of `tiny()` only), and the warm-up + cosine
 //! schedule (a constant learning rate). It is for scaling a run out, not for the default
 //! recipe.
 

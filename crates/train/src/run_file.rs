@@ -1,7 +1,7 @@
 //! The run file of `lelan train` (TOML): trainer settings, datasets and where the run goes,
 //! with the hold-out split of each dataset.
 //!
-//! Relative paths in a run file (datasets, `out_dir`, `init_from`, `frozen_clip`) resolve
+//! Relative paths in a run file (datasets, `out_dir`, `init_from`, `frozen_text`) resolve
 //! against a root: the run file's own folder unless the caller names another
 //! ([`RunFile::read`]), so a committed recipe runs from wherever it is called.
 
@@ -249,7 +249,7 @@ impl RunFile {
     }
 
     /// Joins every relative path of the run (datasets, `out_dir`, `init_from`,
-    /// `trainer.frozen_clip`) to `root`; absolute paths stay.
+    /// `trainer.frozen_text`) to `root`; absolute paths stay.
     pub fn resolve(&mut self, root: &Path) {
         let join = |p: &mut PathBuf| {
             if p.is_relative() {
@@ -263,7 +263,7 @@ impl RunFile {
         if let Some(p) = &mut self.init_from {
             join(p);
         }
-        if let Some(p) = &mut self.trainer.frozen_clip {
+        if let Some(p) = &mut self.trainer.frozen_text {
             join(p);
         }
     }
@@ -437,7 +437,7 @@ mod tests {
         std::fs::write(
             &file,
             "out_dir = \"ft\"\ninit_from = \"pt/checkpoint.safetensors\"\n\
-             [trainer]\nfrozen_clip = \"/models/clip.safetensors\"\n\
+             [trainer]\nfrozen_text = \"/models/clip.safetensors\"\n\
              [[dataset]]\nkind = \"ours\"\npath = \"labeled\"\n\
              [[dataset]]\nkind = \"ours\"\npath = \"/abs/labeled\"\n",
         )
@@ -452,9 +452,19 @@ mod tests {
         assert_eq!(beside.dataset[0].paths, [recipes.join("labeled")]);
         assert_eq!(beside.dataset[1].paths, [PathBuf::from("/abs/labeled")]);
         assert_eq!(
-            beside.trainer.frozen_clip,
+            beside.trainer.frozen_text,
             Some(PathBuf::from("/models/clip.safetensors"))
         );
+        // The older name of the key reads the same.
+        let old = dir.join("recipes/old.toml");
+        std::fs::write(
+            &old,
+            "out_dir = \"ft\"\n[trainer]\nfrozen_clip = \"/models/clip.safetensors\"\n\
+             [[dataset]]\nkind = \"ours\"\npath = \"labeled\"\n",
+        )
+        .expect("run file written");
+        let read = RunFile::read(&old, None).expect("valid run file");
+        assert_eq!(read.trainer.frozen_text, beside.trainer.frozen_text);
         let work = Path::new("/work/run");
         let rooted = RunFile::read(&file, Some(work)).expect("valid run file");
         assert_eq!(rooted.out_dir, work.join("ft"));

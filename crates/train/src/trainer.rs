@@ -6,9 +6,7 @@ use burn::tensor::{Device, Tensor, TensorData, activation};
 use lelan_cpu::{CpuPolicy, TapedGradients};
 use lelan_data::batch::{HostBatch, SampleRng, Sampler};
 use lelan_model::head::PathModes;
-use lelan_model::text::{
-    ClipTextConfig, ClipTextTower, ClipTokenizer, Padding, PromptEncoder, load_clip,
-};
+use lelan_model::text::{ClipTextConfig, ClipTextTower, ClipTokenizer, Padding, PromptEncoder};
 use lelan_model::weights::WeightError;
 use lelan_model::{
     Clearance, GroundingHeadConfig, LelanConfig, LelanPolicy, ObjectiveWeights, PolicyInput,
@@ -92,10 +90,18 @@ pub struct TrainerConfig {
     pub path_select_weight: f64,
     /// Side of the network input, pixels (`None`: the preset's `image_size_px`).
     pub image_px: Option<usize>,
-    /// CLIP ViT-B/32 weights: train with the frozen CLIP text tower (its features computed
-    /// once per prompt and cached) instead of a trainable one; the policy's `text_dim` must be
-    /// 512.
-    pub frozen_clip: Option<std::path::PathBuf>,
+    /// A frozen text encoder's weights: CLIP ViT-B/32 (512-wide features) or the MiniLM
+    /// sentence encoder (all-MiniLM-L6-v2's `model.safetensors`, 384-wide; see
+    /// `weights/fetch_minilm.sh`). Prompt features come from it (computed once per prompt and
+    /// cached) instead of a trainable tower; the policy's `text_dim` must be its width, or, when
+    /// fine-tuning a bundle, becomes it (the FiLM generator's weight starts at zero, its bias
+    /// kept). `frozen_clip`, the older name, is read too.
+    #[serde(alias = "frozen_clip")]
+    pub frozen_text: Option<std::path::PathBuf>,
+    /// When `frozen_text` replaces a fine-tuned bundle's tower (`lelan train` with `init_from`):
+    /// samples whose prompts fit the map from the new features onto the old tower's
+    /// ([`Trainer::fit_text_map`], default 8 192); 0 starts the FiLM generator's weight at zero.
+    pub frozen_text_fit_draws: usize,
     /// Run the FiLM network's forward and backward on the host
     /// (`lelan_cpu::CpuPolicy::forward_taped`: the same gradients; on a CPU device a step of
     /// `official()` at batch 16 is 2.1–2.5× faster, `tiny()` at batch 32 1.4×) instead of through
@@ -127,7 +133,8 @@ impl Default for TrainerConfig {
             path_modes: 1,
             path_select_weight: 0.1,
             image_px: None,
-            frozen_clip: None,
+            frozen_text: None,
+            frozen_text_fit_draws: 8192,
             host_film: true,
         }
     }
@@ -370,6 +377,22 @@ fn sample_geometry(
         .collect())
 }
 
+/// The frozen text encoder `config.frozen_text` names (CLIP ViT-B/32 or MiniLM), its
+/// parameters not tracked, so no graph is built for it.
+pub(crate) fn frozen_encoder(
+    config: &TrainerConfig,
+    device: &Device,
+) -> Result<PromptEncoder, WeightError> {
+    let path = config
+        .frozen_text
+        .clone()
+        .ok_or_else(|| WeightError::BadConfig {
+            path: Default::default(),
+            reason: "a frozen text encoder needs `frozen_text = \"ViT-B-32.safetensors\"` (or MiniLM's model.safetensors)".into(),
+        })?;
+    Ok(lelan_model::text::load_prompt_encoder(&path, device)?.no_grad())
+}
+
 /// A training run in memory.
 pub struct Trainer {
     /// Its settings.
@@ -386,7 +409,7 @@ pub struct Trainer {
     /// The sample generator (saved with checkpoints so a resumed run draws the same batches).
     pub rng: SampleRng,
     pub(crate) tokenizer: ClipTokenizer,
-    /// The frozen CLIP tower with its prompt cache (frozen-CLIP recipe).
+    /// The frozen text encoder with its prompt cache (`frozen_text`).
     pub(crate) frozen: Option<PromptEncoder>,
     /// The autodiff device.
     pub device: Device,
@@ -610,6 +633,30 @@ impl Trainer {
         self
     }
 
+    /// Puts the run's frozen text encoder ([`TrainerConfig::frozen_text`]) in place of the
+    /// trainable tower of a fine-tuned bundle. When its width differs from the policy's
+    /// `text_dim`, the FiLM generator gets a zero weight of the new width and keeps its bias:
+    /// the policy starts with the FiLM parameters its old tower gave on average, the same for
+    /// every prompt, and learns to read the new features. A run without one is left as it is.
+    pub fn with_frozen_text(mut self) -> Result<Self, WeightError> {
+        if self.config.frozen_text.is_none() {
+            return Ok(self);
+        }
+        let encoder = frozen_encoder(&self.config, &self.device)?;
+        let dim = encoder.dim();
+        if dim != self.policy_config.text_dim {
+            self.model.visit(&mut Materialise);
+            let generator = &mut self.model.policy.film.generator;
+            let [_, out] = generator.weight.val().dims();
+            generator.weight = Param::from_tensor(Tensor::zeros([dim, out], &self.device));
+            self.policy_config.text_dim = dim;
+            self.policy_config.film.text_dim = dim;
+        }
+        self.model.text = None;
+        self.frozen = Some(encoder);
+        Ok(self)
+    }
+
     /// Gives a policy with one path the run's [`TrainerConfig::path_modes`]: the other paths'
     /// last layers copies of its own, the selector zero (so the commands are unchanged until a
     /// step). A policy that has paths already, or a run with one, is left as it is.
@@ -637,45 +684,39 @@ impl Trainer {
         self
     }
 
-    /// A fresh run of the frozen-CLIP recipe: `config.frozen_clip` names the CLIP ViT-B/32
-    /// weights; only the policy is trained.
-    pub fn new_frozen_clip(
+    /// A fresh run with a frozen text encoder: `config.frozen_text` names CLIP ViT-B/32 or
+    /// MiniLM weights; only the policy is trained.
+    pub fn new_frozen_text(
         config: TrainerConfig,
         policy_config: LelanConfig,
         device: Device,
     ) -> Result<Self, WeightError> {
-        let path = config
-            .frozen_clip
-            .clone()
-            .ok_or_else(|| WeightError::BadConfig {
-                path: Default::default(),
-                reason: "the frozen-CLIP recipe needs `frozen_clip = \"ViT-B-32.safetensors\"`"
-                    .into(),
-            })?;
-        let text_config = ClipTextConfig::vit_b32();
-        if policy_config.text_dim != text_config.embed_dim {
+        let encoder = frozen_encoder(&config, &device)?;
+        let path = config.frozen_text.clone().unwrap_or_default();
+        if policy_config.text_dim != encoder.dim() {
             return Err(WeightError::BadConfig {
                 path,
                 reason: format!(
-                    "preset {} takes {}-wide prompt features, CLIP ViT-B/32 gives {}",
-                    policy_config.name, policy_config.text_dim, text_config.embed_dim
+                    "preset {} takes {}-wide prompt features, the {}",
+                    policy_config.name,
+                    policy_config.text_dim,
+                    encoder.describe()
                 ),
             });
         }
-        let (tower, _) = load_clip(&text_config, &path, &device)?;
-        let mut t = Self::new(config, policy_config, text_config, device.clone());
+        let mut t = Self::new(
+            config,
+            policy_config,
+            ClipTextConfig::vit_b32(),
+            device.clone(),
+        );
         t.model.text = None;
-        // No gradients into CLIP: its parameters stop tracking, so no graph is built for it.
-        t.frozen = Some(PromptEncoder::new(
-            ClipTokenizer::openai(),
-            tower.no_grad(),
-            device,
-        ));
+        t.frozen = Some(encoder);
         Ok(t)
     }
 
-    /// Prompt features `[prompts, text_dim]`: the trainable tower's, or frozen CLIP's from its
-    /// per-prompt cache (no gradient flows into CLIP).
+    /// Prompt features `[prompts, text_dim]`: the trainable tower's, or the frozen encoder's
+    /// from its per-prompt cache (no gradient flows into it).
     pub fn text_features(
         &self,
         prompts: &[String],
@@ -692,7 +733,7 @@ impl Trainer {
                 let tokens: Vec<_> = prompts.iter().map(|p| self.tokenizer.tokenize(p)).collect();
                 Ok(tower.forward(&tokens, Padding::RealLength, &self.device))
             }
-            (None, None) => Err("no text tower and no frozen CLIP".into()),
+            (None, None) => Err("no text tower and no frozen text encoder".into()),
         }
     }
 

@@ -6,6 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::Mutex;
 
+use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::minilm::MiniLm;
@@ -79,6 +80,21 @@ impl PromptEncoder {
             device,
             cache: Mutex::new(HashMap::new()),
         }
+    }
+
+    /// The same encoder with its parameters no longer tracked by autodiff (frozen).
+    pub fn no_grad(self) -> Self {
+        let model = match self.model {
+            TextModel::Clip { tokenizer, tower } => TextModel::Clip {
+                tokenizer,
+                tower: tower.no_grad(),
+            },
+            TextModel::MiniLm { tokenizer, model } => TextModel::MiniLm {
+                tokenizer,
+                model: model.no_grad(),
+            },
+        };
+        Self::with_model(model, self.device)
     }
 
     /// The CLIP tower (for training it, or fingerprinting it); `None` for MiniLM.
