@@ -501,3 +501,48 @@ fn a_stream_gives_a_history_policy_the_frame_of_history_ticks_before() {
         assert_eq!(three[t as usize], want, "three ticks back, tick {t}");
     }
 }
+
+/// A policy trained on MiniLM features (`text_dim` 384, no tower in its file) finds the
+/// encoder at `minilm/model.safetensors` beside it, and then acts as with the encoder given
+/// by hand (bit for bit) and as its network on MiniLM's feature; without it, loading fails
+/// naming what to pass.
+#[test]
+fn a_minilm_policy_finds_its_encoder_beside_it() {
+    let device = device();
+    let dir = scratch_dir("runtime-minilm-beside");
+    let mut config = LelanConfig::tiny();
+    config.text_dim = 384;
+    config.film.text_dim = 384;
+    let path = dir.join("policy.safetensors");
+    let network = config.init(&device);
+    save_native(&network, &config, &path).expect("save");
+    let err = Policy::load(&path, &LoadOptions::modules(), &device).expect_err("no encoder");
+    assert!(
+        matches!(err, InferError::NoTextEncoder { .. }) && err.to_string().contains("fetch_minilm"),
+        "{err}"
+    );
+    let minilm = lelan_tests::minilm_weights();
+    std::fs::create_dir_all(dir.join("minilm")).expect("folder");
+    std::os::unix::fs::symlink(&minilm, dir.join("minilm/model.safetensors")).expect("link");
+    let beside = Policy::load(&path, &LoadOptions::modules(), &device).expect("load");
+    let given = LoadOptions {
+        clip: Some(minilm.clone()),
+        ..LoadOptions::modules()
+    };
+    let by_hand = Policy::load(&path, &given, &device).expect("load");
+    let prompt = "go to the chair on the left";
+    let a = beside.act_rgb(&picture(), None, prompt).expect("act");
+    let b = by_hand.act_rgb(&picture(), None, prompt).expect("act");
+    assert_eq!((&a.v_mps, &a.w_radps), (&b.v_mps, &b.w_radps));
+    let encoder = lelan_model::text::load_prompt_encoder(&minilm, &device).expect("MiniLM");
+    let text = encoder.encode(prompt).expect("encode").feature;
+    let s = config.image_size_px;
+    let image = normalised_tensor(&resize_square(&picture(), s), &device);
+    let out = network.forward(PolicyInput {
+        image,
+        text,
+        history: None,
+    });
+    let v: Vec<f32> = values(out.v_mps).iter().map(|&v| v as f32).collect();
+    assert!(relative(&a.v_mps, &v) < 1e-5, "{:?} against {v:?}", a.v_mps);
+}

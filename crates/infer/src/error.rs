@@ -14,7 +14,7 @@ pub enum InferError {
     Prompt(#[from] PromptError),
     /// The file holds a policy but no text tower, and none was given.
     #[error(
-        "{path}: no text encoder in this file (no `text_encoder.*` or `text.*` tensors); pass the text encoder it was trained with (CLIP ViT-B/32 weights for 512-wide prompt features, all-MiniLM-L6-v2's model.safetensors for 384)"
+        "{path}: no text encoder in this file (no `text_encoder.*` or `text.*` tensors); pass the text encoder it was trained with (CLIP ViT-B/32 weights for 512-wide prompt features, all-MiniLM-L6-v2's model.safetensors, from weights/fetch_minilm.sh, for 384)"
     )]
     NoTextEncoder {
         /// The policy file.

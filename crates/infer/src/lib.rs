@@ -42,6 +42,6 @@ pub use image::{ImageRef, PixelLayout};
 pub use lelan_cpu::PrepareOptions;
 pub use planner::{LatticePlanner, Plan};
 pub use policy::{
-    Action, CpuPath, HISTORY_TICKS, LoadOptions, Observation, Policy, is_host_device,
+    Action, CpuPath, HISTORY_TICKS, LoadOptions, Observation, Policy, is_host_device, minilm_beside,
 };
 pub use safety::{Guarded, Odometry, SafetyConfig, SafetyGuard};

@@ -117,6 +117,15 @@ impl Action {
     }
 }
 
+/// Where a policy file without a text tower, trained on MiniLM features (`text_dim` 384),
+/// finds its encoder when none is given: `minilm/model.safetensors` beside the file (where
+/// `weights/fetch_minilm.sh` puts it for the shipped policy), if it is there.
+pub fn minilm_beside(policy: &Path, config: &LelanConfig) -> Option<PathBuf> {
+    let width = lelan_model::text::MiniLmConfig::all_minilm_l6_v2().width;
+    let path = policy.parent()?.join("minilm/model.safetensors");
+    (config.text_dim == width && path.exists()).then_some(path)
+}
+
 /// A loaded policy with its text encoder.
 #[derive(Debug)]
 pub struct Policy {
@@ -136,8 +145,8 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Loads a policy file: a native file (config in its metadata; text tower inside it or
-    /// given as `options.clip`), or an official checkpoint (`.pth` or converted safetensors,
+    /// Loads a policy file: a native file (config in its metadata; text tower inside it, given
+    /// as `options.clip`, or, for a policy trained on MiniLM features, [`minilm_beside`] it), or an official checkpoint (`.pth` or converted safetensors,
     /// whose `text_encoder.*` CLIP weights are used unless `options.clip` is given). On a host
     /// device the image encoders are prepared for the CPU path unless `options` says
     /// [`CpuPath::Off`] (the same outputs within 1e-5, 1.5–1.9× faster; [`is_host_device`]).
@@ -166,6 +175,10 @@ impl Policy {
                 (None, Some((_, tower))) => {
                     PromptEncoder::new(ClipTokenizer::openai(), tower, device.clone())
                 }
+                (None, None) => match minilm_beside(path, &loaded.config) {
+                    Some(minilm) => load_prompt_encoder(&minilm, device)?,
+                    None => text_from_clip()?,
+                },
                 _ => text_from_clip()?,
             }
         } else {
