@@ -545,4 +545,15 @@ fn a_minilm_policy_finds_its_encoder_beside_it() {
     });
     let v: Vec<f32> = values(out.v_mps).iter().map(|&v| v as f32).collect();
     assert!(relative(&a.v_mps, &v) < 1e-5, "{:?} against {v:?}", a.v_mps);
+    // The prepared CPU path (the default on a host device) gives the same, within its 1e-5.
+    let prepared = Policy::load(&path, &LoadOptions::default(), &device).expect("load");
+    assert!(prepared.is_prepared_for_cpu());
+    let c = prepared.act_rgb(&picture(), None, prompt).expect("act");
+    assert!(
+        relative(&c.v_mps, &a.v_mps) < 1e-5,
+        "{:?} against {:?}",
+        c.v_mps,
+        a.v_mps
+    );
+    assert!(relative(&c.w_radps, &a.w_radps) < 1e-5);
 }

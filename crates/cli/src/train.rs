@@ -242,6 +242,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         max_distance_m: run.max_target_distance_m,
         relation_probability: run.relational_prompts,
         relation_by_kind: run.relational_by_kind,
+        paraphrase_probability: run.paraphrase_prompts,
         ..SamplerConfig::default()
     };
     let text_config = if policy_config.text_dim == 512 {
@@ -289,6 +290,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         // and without relational prompts (the relational ones have their own measure).
         SamplerConfig {
             relation_probability: 0.0,
+            paraphrase_probability: 0.0,
             ..sampler_config
         },
     );

@@ -55,6 +55,12 @@ pub struct SamplerConfig {
     /// first ([`crate::relation::RelationKind`], uniformly over the kinds that hold), then one
     /// of its phrasings.
     pub relation_by_kind: bool,
+    /// Probability that a drawn prompt made from one of the offline instructor's templates
+    /// ([`crate::label::instruct::TEMPLATES`]) is reworded with one of [`PARAPHRASES`] around
+    /// the same description ("go to the red chair" → "make your way to the red chair"), so
+    /// that a text path learns to read the object, not the wording; 0, the default, leaves
+    /// prompts and the draws of earlier runs unchanged.
+    pub paraphrase_probability: f64,
     /// Rejections of one object's prompt/distance before another frame is drawn (5).
     pub rejections_per_frame: usize,
     /// Frames tried before giving up on a dataset with nothing valid (10 000).
@@ -71,6 +77,7 @@ impl Default for SamplerConfig {
             flip_probability: 0.5,
             relation_probability: 0.0,
             relation_by_kind: false,
+            paraphrase_probability: 0.0,
             rejections_per_frame: 5,
             max_frames_tried: 10_000,
         }
@@ -258,6 +265,12 @@ impl<'a> Sampler<'a> {
                     } else {
                         prompt
                     };
+                let prompt =
+                    if c.paraphrase_probability > 0.0 && rng.uniform() < c.paraphrase_probability {
+                        paraphrase(&prompt, rng).unwrap_or(prompt)
+                    } else {
+                        prompt
+                    };
                 return Ok(Draw {
                     frame: fi,
                     previous: self.previous[fi],
@@ -293,6 +306,47 @@ impl<'a> Sampler<'a> {
             flip: false,
         })
     }
+}
+
+/// Other wordings of a go-to instruction, for [`SamplerConfig::paraphrase_probability`]:
+/// none of them is one of the simulator's evaluation templates (`lelan_sim::prompt`), so an
+/// evaluation still asks in words the policy has not been trained on.
+pub const PARAPHRASES: [&str; 24] = [
+    "proceed to the {}",
+    "travel to the {}",
+    "make your way to the {}",
+    "reach the {}",
+    "roll over to the {}",
+    "bring me to the {}",
+    "steer toward the {}",
+    "i need you to get to the {}",
+    "would you go to the {}, please",
+    "locate the {} and go there",
+    "find the {}",
+    "the {}",
+    "{}",
+    "go up to the {}",
+    "move over to the {}",
+    "get me to the {}",
+    "continue to the {}",
+    "your goal is the {}",
+    "navigate over to the {} now",
+    "please move toward the {}",
+    "robot, go to the {}",
+    "can you reach the {}",
+    "stop at the {}",
+    "go and stand by the {}",
+];
+
+/// `prompt` reworded: its description (what one of the offline instructor's templates
+/// wraps) in a paraphrase drawn from [`PARAPHRASES`]; `None` when no template wraps it.
+pub fn paraphrase(prompt: &str, rng: &mut SampleRng) -> Option<String> {
+    let description = crate::label::instruct::TEMPLATES.iter().find_map(|t| {
+        let (before, after) = t.split_once("{}")?;
+        let d = prompt.strip_prefix(before)?.strip_suffix(after)?;
+        (!d.trim().is_empty()).then_some(d)
+    })?;
+    Some(PARAPHRASES[rng.below(PARAPHRASES.len())].replacen("{}", description, 1))
 }
 
 /// A relational prompt for object `object` ([`crate::relation::relations`], one drawn
@@ -495,6 +549,29 @@ mod tests {
         // Same seed, same draws.
         let (mut a, mut b) = (SampleRng(3), SampleRng(3));
         assert_eq!(sampler.draw(&mut a), sampler.draw(&mut b));
+    }
+
+    #[test]
+    fn a_paraphrase_keeps_the_description_in_other_words() {
+        let mut rng = SampleRng(5);
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..400 {
+            let p = paraphrase(
+                "please go over to the white and grey chair that is in this room",
+                &mut rng,
+            )
+            .expect("a template wraps it");
+            assert!(p.contains("white and grey chair"), "{p}");
+            seen.insert(p);
+        }
+        assert_eq!(seen.len(), PARAPHRASES.len(), "every wording is drawn");
+        assert_eq!(
+            paraphrase("go to the chair on the left", &mut rng)
+                .map(|p| p.contains("chair on the left")),
+            Some(true)
+        );
+        assert_eq!(paraphrase("drive to the red chair", &mut rng), None);
+        assert_eq!(paraphrase("go to the ", &mut rng), None);
     }
 
     #[test]

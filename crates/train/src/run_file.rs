@@ -165,6 +165,10 @@ pub struct RunFile {
     /// phrasings, which asks "next to" (three phrasings) three times as often as a side.
     #[serde(default)]
     pub relational_by_kind: bool,
+    /// Share of the draws whose prompt is reworded around the same description
+    /// (`lelan_data::batch::PARAPHRASES`: "make your way to the red chair"; default 0).
+    #[serde(default)]
+    pub paraphrase_prompts: f64,
 }
 
 /// Frames of one split of every dataset of a run, with their sampling weights.
@@ -207,6 +211,12 @@ impl RunFile {
             return Err(invalid(format!(
                 "max_target_distance_m = {} must be a positive number of metres",
                 run.max_target_distance_m
+            )));
+        }
+        if !(0.0..=1.0).contains(&run.paraphrase_prompts) {
+            return Err(invalid(format!(
+                "paraphrase_prompts = {} must be a share between 0 and 1",
+                run.paraphrase_prompts
             )));
         }
         if !(0.0..=1.0).contains(&run.relational_prompts) {
