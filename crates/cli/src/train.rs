@@ -85,7 +85,7 @@ fn evaluate(
         .map(|k| k.name())
         .join(" · ");
     let mut md = format!(
-        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) | grounding head points at the object: validation (chance) · 2+ objects, simple · {} | paths: the selected one the best (chosen per path) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "{} validation batches of {} on the held-out frames of {}\n\n| policy | J_pose | J_col | end error (m) | straight ahead (m) | along track (m) | cross track (m) | bearing slope | first turn to the target's side | teacher followed | swerves: side / gain (samples) | path into an obstacle (samples) | prompts followed (prompt-blind) | the same in the evaluation wordings | relational prompts followed (prompt-blind) | relational by kind: {} (the noun alone) | grounding head points at the object: validation (chance) · 2+ objects, simple · {} | paths: the selected one the best (chosen per path) |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         run.validation_batches,
         run.trainer.batch_size,
         run.out_dir.display(),
@@ -110,6 +110,15 @@ fn evaluate(
         };
         let grounding = trainer
             .grounding(val, &config)
+            .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
+        let reworded = trainer
+            .grounding(
+                val,
+                &GroundingConfig {
+                    wordings: lelan_data::label::instruct::EVALUATION_WORDINGS.to_vec(),
+                    ..config.clone()
+                },
+            )
             .map_err(|e| anyhow::anyhow!("grounding {}: {e}", file.display()))?;
         let (relational, tallies) = trainer
             .relational_grounding(val, &config)
@@ -153,7 +162,7 @@ fn evaluate(
         let paths = v.paths.as_ref().map_or("–".into(), paths_cell);
         let g = &v.geometry;
         md += &format!(
-            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {kinds} | {pointing} | {paths} |\n",
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} | {:.2} ({}) | {:.2} ({}) | {:.2} / {:.2} ({}) | {:.2} ({}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {:.2} of {} ({:.2}) | {kinds} | {pointing} | {paths} |\n",
             file.display(),
             v.pose,
             v.collision,
@@ -174,6 +183,9 @@ fn evaluate(
             grounding.rate(),
             grounding.prompts,
             grounding.chance(),
+            reworded.rate(),
+            reworded.prompts,
+            reworded.chance(),
             relational.rate(),
             relational.prompts,
             relational.chance()

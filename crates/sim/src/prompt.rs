@@ -74,13 +74,7 @@ pub fn templates(
             &["go to {}", "find {}"],
         ),
         Split::Eval => (
-            &[
-                "go toward the {}",
-                "head to the {}",
-                "drive to the {}",
-                "take me to the {}",
-                "walk over to the {}",
-            ],
+            &lelan_data::label::instruct::EVALUATION_WORDINGS,
             &[
                 "could you please head over to the {} over there, thank you",
                 "i would like you to drive up to the {} right now",

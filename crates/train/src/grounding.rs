@@ -54,6 +54,12 @@ pub struct GroundingConfig {
     /// asked for by its first relation in the first go-to template ("go to the chair on the
     /// left"), and followed means nearest among that noun's objects.
     pub relational: bool,
+    /// Ask each object by its description in these wordings instead of its stored prompt
+    /// (the `k`-th candidate of frame `f` in wording `(f + k) mod n`; empty, the default:
+    /// stored prompts), e.g. [`lelan_data::label::instruct::EVALUATION_WORDINGS`], to see
+    /// whether the text path reads the object or the training templates. Not with
+    /// `relational`.
+    pub wordings: Vec<&'static str>,
 }
 
 impl Default for GroundingConfig {
@@ -63,6 +69,7 @@ impl Default for GroundingConfig {
             max_distance_m: 5.0,
             min_bearing_gap_rad: 0.15,
             relational: false,
+            wordings: Vec::new(),
         }
     }
 }
@@ -276,8 +283,13 @@ fn qualify(
             if !usable(o) {
                 continue;
             }
+            let prompt = match (config.wordings.len(), &o.description) {
+                (0, _) => prompt.clone(),
+                (n, Some(d)) => config.wordings[(frame + g.objects.len()) % n].replacen("{}", d, 1),
+                (_, None) => continue,
+            };
             g.objects.push(oi);
-            g.prompts.push(prompt.clone());
+            g.prompts.push(prompt);
             g.targets_m.push((x, z));
         }
     }
@@ -483,6 +495,32 @@ mod tests {
             image: "unused.jpg".into(),
             objects,
         }
+    }
+
+    #[test]
+    fn wordings_ask_each_object_by_its_description_in_turn() {
+        let mut a = object(-1.0, 3.0, "go to the red chair");
+        let mut b = object(1.0, 3.0, "go to the blue box");
+        a.description = Some("red chair".into());
+        b.description = Some("blue box".into());
+        let f = frame(vec![a, b]);
+        let c = GroundingConfig {
+            wordings: vec!["head to the {}", "drive to the {}", "take me to the {}"],
+            ..GroundingConfig::default()
+        };
+        let got = grounding_frames(&[&f, &f], 224, &c);
+        assert_eq!(
+            got[0].prompts,
+            ["head to the red chair", "drive to the blue box"]
+        );
+        assert_eq!(
+            got[1].prompts,
+            ["drive to the red chair", "take me to the blue box"]
+        );
+        // An object without a description is no candidate: one left, no frame.
+        let mut bare = f.clone();
+        bare.objects[1].description = None;
+        assert!(grounding_frames(&[&bare], 224, &c).is_empty());
     }
 
     #[test]

@@ -74,6 +74,17 @@ pub const TEMPLATES: [&str; 6] = [
     "please go over to the {} that is in this room",
 ];
 
+/// The simulator's evaluation wordings of a simple go-to prompt (`lelan_sim::prompt`, held-out
+/// worlds): no training template or paraphrase ([`crate::batch::PARAPHRASES`]) is one of them,
+/// so a policy asked in them is asked in words it was not trained on.
+pub const EVALUATION_WORDINGS: [&str; 5] = [
+    "go toward the {}",
+    "head to the {}",
+    "drive to the {}",
+    "take me to the {}",
+    "walk over to the {}",
+];
+
 /// The offline default: every template with the description, plus the noun alone ("go to
 /// the chair", a prompt with the colours left out).
 #[derive(Debug, Clone, Default)]
