@@ -160,36 +160,26 @@ impl PromptEncoder {
         Ok((ids, dropped))
     }
 
-    /// Features `[prompts, dim]` of checked prompts, one batch.
+    /// Features `[prompts, dim]` of checked prompts, one batch, and the tokens each dropped.
     fn run(&self, prompts: &[&str]) -> Result<(Tensor<2>, Vec<usize>), PromptError> {
-        match &self.model {
+        for p in prompts {
+            self.token_ids(p)?;
+        }
+        Ok(match &self.model {
             TextModel::Clip { tokenizer, tower } => {
-                let tokens: Vec<Tokens> = prompts
-                    .iter()
-                    .map(|p| {
-                        self.token_ids(p)?;
-                        Ok(tokenizer.tokenize(p))
-                    })
-                    .collect::<Result<_, PromptError>>()?;
+                let tokens: Vec<Tokens> = prompts.iter().map(|p| tokenizer.tokenize(p)).collect();
                 let dropped = tokens.iter().map(|t| t.dropped).collect();
-                Ok((
-                    tower.forward(&tokens, Padding::RealLength, &self.device),
-                    dropped,
-                ))
+                let feature = tower.forward(&tokens, Padding::RealLength, &self.device);
+                (feature, dropped)
             }
             TextModel::MiniLm { tokenizer, model } => {
-                let tokens: Vec<WordPieceTokens> = prompts
-                    .iter()
-                    .map(|p| {
-                        self.token_ids(p)?;
-                        Ok(tokenizer.tokenize(p))
-                    })
-                    .collect::<Result<_, PromptError>>()?;
+                let tokens: Vec<WordPieceTokens> =
+                    prompts.iter().map(|p| tokenizer.tokenize(p)).collect();
                 let dropped = tokens.iter().map(|t| t.dropped).collect();
                 let feature = model.forward(&tokens, &self.device) * MINILM_FEATURE_SCALE;
-                Ok((feature, dropped))
+                (feature, dropped)
             }
-        }
+        })
     }
 
     /// Encodes one prompt; a prompt seen before is answered from the cache.

@@ -12,8 +12,9 @@ use burn::module::Module;
 use burn::nn::{Embedding, EmbeddingConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData, activation};
 
+use super::tower::scaled_scores;
 use super::wordpiece::WordPieceTokens;
-use crate::weights::official::Layout;
+use crate::weights::official::{Layout, torch_leaf};
 use crate::weights::{HostTensor, KeyMap, LoadReport, WeightError, apply_module, read_tensors};
 
 /// Configuration of a [`MiniLm`].
@@ -92,12 +93,8 @@ impl BertLayer {
     /// `x` `[batch, tokens, width]`; `padding` `[batch, 1, 1, tokens]`, true at padded keys.
     pub fn forward(&self, x: Tensor<3>, padding: Tensor<4, Bool>) -> Tensor<3> {
         let [batch, tokens, width] = x.dims();
-        let (heads, head_dim) = (self.num_heads, width / self.num_heads);
-        let split = |t: Tensor<3>| t.reshape([batch, tokens, heads, head_dim]).swap_dims(1, 2);
-        let q = split(self.query.forward(x.clone()));
-        let k = split(self.key.forward(x.clone()));
-        let v = split(self.value.forward(x.clone()));
-        let scores = q.matmul(k.swap_dims(2, 3)) / (head_dim as f64).sqrt();
+        let heads = self.num_heads;
+        let (scores, v) = scaled_scores([&self.query, &self.key, &self.value], x.clone(), heads);
         let scores = scores.mask_fill(
             padding.expand([batch, heads, tokens, tokens]),
             f32::NEG_INFINITY,
@@ -183,19 +180,8 @@ impl MiniLm {
 
 /// File key and layout of a native [`MiniLm`] parameter under `BertModel` names.
 fn bert_key(native: &str, linear_weight: bool) -> Option<(String, Layout)> {
-    let parts: Vec<&str> = native.split('.').collect();
-    let (leaf, path) = parts.split_last()?;
-    let leaf = match *leaf {
-        "gamma" | "weight" => "weight",
-        "beta" | "bias" => "bias",
-        _ => return None,
-    };
-    let layout = if linear_weight {
-        Layout::Transposed
-    } else {
-        Layout::Same
-    };
-    let key = match path {
+    let (path, leaf, layout) = torch_leaf(native, linear_weight)?;
+    let key = match path.as_slice() {
         [e @ ("word_embeddings" | "position_embeddings" | "token_type_embeddings")] => {
             format!("embeddings.{e}.{leaf}")
         }

@@ -77,6 +77,23 @@ impl ClipTextConfig {
     }
 }
 
+/// The attention scores `q·kᵀ/√d` `[batch, heads, tokens, tokens]` of `x` `[batch, tokens,
+/// width]` under the query, key and value projections, and the values split into heads
+/// `[batch, heads, tokens, head width]`.
+pub(crate) fn scaled_scores(
+    [query, key, value]: [&Linear; 3],
+    x: Tensor<3>,
+    heads: usize,
+) -> (Tensor<4>, Tensor<4>) {
+    let [batch, tokens, width] = x.dims();
+    let head_dim = width / heads;
+    let split = |t: Tensor<3>| t.reshape([batch, tokens, heads, head_dim]).swap_dims(1, 2);
+    let q = split(query.forward(x.clone()));
+    let k = split(key.forward(x.clone()));
+    let v = split(value.forward(x));
+    (q.matmul(k.swap_dims(2, 3)) / (head_dim as f64).sqrt(), v)
+}
+
 /// Multi-head self-attention with a causal mask (a token sees itself and what precedes it).
 #[derive(Module, Debug)]
 pub struct CausalSelfAttention {
@@ -96,12 +113,8 @@ impl CausalSelfAttention {
     /// `[batch, tokens, width]` → same shape.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [batch, tokens, width] = x.dims();
-        let (heads, head_dim) = (self.num_heads, width / self.num_heads);
-        let split = |t: Tensor<3>| t.reshape([batch, tokens, heads, head_dim]).swap_dims(1, 2);
-        let q = split(self.query.forward(x.clone()));
-        let k = split(self.key.forward(x.clone()));
-        let v = split(self.value.forward(x.clone()));
-        let scores = q.matmul(k.swap_dims(2, 3)) / (head_dim as f64).sqrt();
+        let heads = self.num_heads;
+        let (scores, v) = scaled_scores([&self.query, &self.key, &self.value], x.clone(), heads);
         // True strictly above the diagonal: the future, which the additive −inf mask hides.
         let future = Tensor::<2, Bool>::tril_mask([tokens, tokens], 0, &x.device())
             .reshape([1, 1, tokens, tokens]);

@@ -52,13 +52,15 @@ pub fn unused_reason(key: &str) -> Option<&'static str> {
         .map(|(_, why)| *why)
 }
 
-/// The official key of a native parameter path and how to convert it; `None` if the path is
-/// not part of the official graph. `linear_weight` tells whether the parameter is the weight
-/// of a burn `Linear` (stored transposed in PyTorch).
-pub fn official_key(native: &str, linear_weight: bool, d_model: usize) -> Option<(String, Layout)> {
-    let parts: Vec<&str> = native.split('.').collect();
-    let (leaf, path) = parts.split_last()?;
-    let leaf = match *leaf {
+/// A native parameter path split into its modules and PyTorch's leaf name (`weight` for
+/// burn's `weight`/`gamma`, `bias` for `bias`/`beta`; `None` for any other leaf), with the
+/// layout a PyTorch file stores it in (a `Linear` weight transposed).
+pub(crate) fn torch_leaf(
+    native: &str,
+    linear_weight: bool,
+) -> Option<(Vec<&str>, &'static str, Layout)> {
+    let mut parts: Vec<&str> = native.split('.').collect();
+    let leaf = match parts.pop()? {
         "gamma" | "weight" => "weight",
         "beta" | "bias" => "bias",
         _ => return None,
@@ -68,6 +70,15 @@ pub fn official_key(native: &str, linear_weight: bool, d_model: usize) -> Option
     } else {
         Layout::Same
     };
+    Some((parts, leaf, layout))
+}
+
+/// The official key of a native parameter path and how to convert it; `None` if the path is
+/// not part of the official graph. `linear_weight` tells whether the parameter is the weight
+/// of a burn `Linear` (stored transposed in PyTorch).
+pub fn official_key(native: &str, linear_weight: bool, d_model: usize) -> Option<(String, Layout)> {
+    let (path, leaf, layout) = torch_leaf(native, linear_weight)?;
+    let path = path.as_slice();
     const VE: &str = "vision_encoder";
     const OE: &str = "vision_encoder.obs_encoder";
     let conv_norm = |m: &str| match m {
