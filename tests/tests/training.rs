@@ -24,6 +24,12 @@ fn config() -> TrainerConfig {
     }
 }
 
+/// The frames of the official-dataset fixture (`shared/fixtures/official_dataset`).
+fn fixture_frames() -> Vec<lelan_data::format::official::Frame> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
+    scan(&root, true).expect("scan").frames
+}
+
 /// Held by every test here that builds a trainer: trainers seed and draw from the device's one
 /// generator (weights, dropout), so two at once would change each other's numbers.
 static DEVICE_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -39,9 +45,8 @@ fn policy_config() -> LelanConfig {
 #[test]
 fn resumed_run_equals_uninterrupted_run() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
-    let report = scan(&root, true).expect("scan");
-    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let frames = fixture_frames();
+    let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
     let device = Device::flex().autodiff();
 
     let mut straight = Trainer::new(
@@ -228,9 +233,8 @@ fn bundle_round_trip(t: &Trainer, dir: &Path) -> (LelanConfig, lelan_model::Lela
 #[test]
 fn a_fused_grounding_head_starts_as_the_policy_without_it_and_resumes_exactly() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
-    let report = scan(&root, true).expect("scan");
-    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let frames = fixture_frames();
+    let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
     let device = Device::flex().autodiff();
     let fused_config = || TrainerConfig {
         grounding_weight: 1.0,
@@ -289,9 +293,8 @@ fn a_fused_grounding_head_starts_as_the_policy_without_it_and_resumes_exactly() 
 #[test]
 fn paths_given_to_a_policy_start_as_its_one_path_and_resume_exactly() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
-    let report = scan(&root, true).expect("scan");
-    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let frames = fixture_frames();
+    let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
     let device = Device::flex().autodiff();
     let paths_config = || TrainerConfig {
         path_modes: 2,
@@ -376,9 +379,8 @@ fn save_bundle(t: &Trainer, path: &Path) {
 #[test]
 fn a_history_encoder_added_in_a_fine_tune_starts_deaf_and_learns() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
-    let report = scan(&root, true).expect("scan");
-    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let frames = fixture_frames();
+    let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
     let device = Device::flex().autodiff();
     let (trained, _dir, bundle) = saved_bundle("bundle-add-history", &device);
     let with_history = TrainerConfig {
@@ -451,9 +453,8 @@ fn a_history_encoder_added_in_a_fine_tune_starts_deaf_and_learns() {
 #[test]
 fn a_frozen_minilm_replaces_a_bundles_tower_and_starts_from_its_film_bias() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures/official_dataset");
-    let report = scan(&root, true).expect("scan");
-    let sampler = Sampler::new(report.frames.iter().collect(), SamplerConfig::default());
+    let frames = fixture_frames();
+    let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
     let device = Device::flex().autodiff();
     let (trained, _dir, bundle) = saved_bundle("bundle-minilm", &device);
     let frozen = TrainerConfig {
@@ -526,7 +527,7 @@ fn a_frozen_minilm_replaces_a_bundles_tower_and_starts_from_its_film_bias() {
 fn a_text_map_onto_the_bundles_own_tower_is_the_identity() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
     let device = Device::flex().autodiff();
-    let (trained, _dir, bundle) = saved_bundle("bundle-text-map", &device);
+    let (trained, dir, bundle) = saved_bundle("bundle-text-map", &device);
     let frozen = TrainerConfig {
         frozen_text: Some(bundle.clone()),
         ..config()
@@ -553,10 +554,6 @@ fn a_text_map_onto_the_bundles_own_tower_is_the_identity() {
             }
         }
     }
-    let fit = tuned.fit_text_map(&bundle, &prompts).expect("fit");
-    assert_eq!((fit.fit_prompts, fit.held_out_prompts), (256, 64));
-    assert!(fit.r2_fit > 0.9999 && fit.r2_held_out > 0.999, "{fit:?}");
-    // The FiLM parameters of every prompt, fitted and held out, are the bundle's.
     let text = tuned
         .text_features(&prompts)
         .expect("text")
@@ -566,8 +563,29 @@ fn a_text_map_onto_the_bundles_own_tower_is_the_identity() {
         lelan_tests::values(generator.forward(text.clone()))
     };
     let reference: Vec<f32> = film(&trained).iter().map(|&v| v as f32).collect();
-    let err = lelan_tests::relative_error(&film(&tuned), &reference);
-    assert!(err < 1e-3, "FiLM parameters: relative error {err:.2e}");
+    // From the bundle (bare names) and from the same run's training checkpoint (`policy.…`).
+    let checkpoint = dir.join("checkpoint.safetensors");
+    trained.save(&checkpoint).expect("checkpoint");
+    for source in [&bundle, &checkpoint] {
+        let fit = tuned
+            .fit_text_map(source, &prompts)
+            .expect("fit")
+            .expect("a tower to fit to");
+        assert_eq!((fit.fit_prompts, fit.held_out_prompts), (256, 64));
+        assert!(fit.r2_fit > 0.9999 && fit.r2_held_out > 0.999, "{fit:?}");
+        // The FiLM parameters of every prompt, fitted and held out, are the bundle's.
+        let err = lelan_tests::relative_error(&film(&tuned), &reference);
+        assert!(
+            err < 1e-3,
+            "{}: FiLM parameters, relative error {err:.2e}",
+            source.display()
+        );
+    }
+    // A file without a trainable tower (a policy trained on a frozen encoder) gives nothing.
+    let bare = dir.join("policy_without_tower.safetensors");
+    lelan_model::weights::save_native(&trained.model.policy, &trained.policy_config, &bare)
+        .expect("save");
+    assert_eq!(tuned.fit_text_map(&bare, &prompts), Ok(None));
 }
 
 mod mixing_and_teachers {

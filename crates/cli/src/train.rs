@@ -324,20 +324,17 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         println!("fine-tuning from the weights of {}", init.display());
         let mut t = Trainer::fine_tune(init, run.trainer.clone(), device)?;
         let draws = run.trainer.frozen_text_fit_draws;
-        let had_tower = run.trainer.frozen_text.is_some()
-            && !lelan_model::weights::is_pth(init)
-            && lelan_model::weights::read_file(init)?
-                .metadata
-                .contains_key(lelan_model::weights::TEXT_CONFIG_KEY);
-        if had_tower && draws > 0 {
+        if run.trainer.frozen_text.is_some() && draws > 0 {
             let prompts = lelan_train::drawn_prompts(&train, draws, run.trainer.seed ^ 0x7e47);
             let fit = t
                 .fit_text_map(init, &prompts)
                 .map_err(|e| anyhow::anyhow!("fitting the text map: {e}"))?;
-            println!(
-                "FiLM generator fitted to the bundle's text tower: {} prompts (R² {:.3}), {} held out (R² {:.3})",
-                fit.fit_prompts, fit.r2_fit, fit.held_out_prompts, fit.r2_held_out
-            );
+            if let Some(fit) = fit {
+                println!(
+                    "FiLM generator fitted to the bundle's text tower: {} prompts (R² {:.3}), {} held out (R² {:.3})",
+                    fit.fit_prompts, fit.r2_fit, fit.held_out_prompts, fit.r2_held_out
+                );
+            }
         }
         t
     } else if run.trainer.frozen_text.is_some() {

@@ -317,6 +317,14 @@ mod tests {
                 "{t} in both splits"
             );
         }
+        // Training's rewordings and the labeling templates stay out of the evaluation's too.
+        let data = lelan_data::label::instruct::TEMPLATES.iter();
+        for t in lelan_data::batch::PARAPHRASES.iter().chain(data) {
+            assert!(
+                !x.contains(t) && !y.contains(t) && !z.contains(t),
+                "{t} is an evaluation wording"
+            );
+        }
     }
 
     #[test]

@@ -10,7 +10,7 @@ use burn::module::Param;
 use burn::tensor::{Tensor, TensorData};
 use lelan_data::batch::{SampleRng, Sampler};
 use lelan_model::text::{ClipTokenizer, Padding};
-use lelan_model::weights::{native_text, read_file};
+use lelan_model::weights::{is_pth, native_text, read_file};
 
 use crate::Trainer;
 
@@ -131,23 +131,38 @@ fn host(t: Tensor<2>) -> Result<Vec<f64>, String> {
 impl Trainer {
     /// Sets the FiLM generator of a run with a frozen text encoder so that the encoder's
     /// features give, through the least-squares map [`ridge_fit`] fitted on `prompts` (all but
-    /// every fifth), the FiLM parameters the text tower of the bundle at `bundle` gave:
-    /// weight `A·W`, bias `b + c·W` for the bundle's generator `W`, `b`. Returns how much of
-    /// the old features' variance the map explains.
-    pub fn fit_text_map(&mut self, bundle: &Path, prompts: &[String]) -> Result<TextFit, String> {
-        let file = read_file(bundle).map_err(|e| e.to_string())?;
+    /// every fifth), the FiLM parameters the trainable text tower of `source` (the policy
+    /// bundle or training checkpoint the run was fine-tuned from) gave: weight `A·W`, bias
+    /// `b + c·W` for its generator `W`, `b`. Returns how much of the old features' variance
+    /// the map explains, or `None` when `source` has no trainable tower (a `.pth`, or a run on
+    /// a frozen encoder itself): nothing to fit to.
+    pub fn fit_text_map(
+        &mut self,
+        source: &Path,
+        prompts: &[String],
+    ) -> Result<Option<TextFit>, String> {
+        if is_pth(source) {
+            return Ok(None);
+        }
+        let file = read_file(source).map_err(|e| e.to_string())?;
+        // A checkpoint names the policy's tensors `policy.…`, a bundle bare; both name the
+        // tower's `text.…`, which a run on a frozen encoder does not have.
+        let stored = |name: &str| {
+            file.tensors
+                .get(name)
+                .or_else(|| file.tensors.get(&format!("policy.{name}")))
+        };
+        if !file.tensors.contains_key("text.token_embedding.weight") {
+            return Ok(None);
+        }
         let host_device = self.device.clone();
-        let (_, tower) = native_text(&file, bundle, &host_device)
+        let (_, tower) = native_text(&file, source, &host_device)
             .map_err(|e| e.to_string())?
-            .ok_or_else(|| format!("{}: no text tower to fit to", bundle.display()))?;
-        let weight = file
-            .tensors
-            .get("film.generator.weight")
-            .ok_or_else(|| format!("{}: no `film.generator.weight`", bundle.display()))?;
-        let bias = file
-            .tensors
-            .get("film.generator.bias")
-            .ok_or_else(|| format!("{}: no `film.generator.bias`", bundle.display()))?;
+            .ok_or_else(|| format!("{}: text tensors without a text config", source.display()))?;
+        let missing = |name: &str| format!("{}: no `{name}`", source.display());
+        let weight =
+            stored("film.generator.weight").ok_or_else(|| missing("film.generator.weight"))?;
+        let bias = stored("film.generator.bias").ok_or_else(|| missing("film.generator.bias"))?;
         let (q, g) = (weight.shape[0], weight.shape[1]);
         let p = self.policy_config.text_dim;
         if self.frozen.is_none() || self.model.policy.film.generator.weight.val().dims() != [p, g] {
@@ -209,7 +224,7 @@ impl Trainer {
             TensorData::new(new_b, [g]),
             &self.device,
         )));
-        Ok(fit)
+        Ok(Some(fit))
     }
 }
 

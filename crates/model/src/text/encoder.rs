@@ -145,36 +145,29 @@ impl PromptEncoder {
         let (ids, dropped) = match &self.model {
             TextModel::Clip { tokenizer, .. } => {
                 let t = tokenizer.tokenize(prompt);
-                (t.ids.clone(), t.dropped)
+                (t.ids, t.dropped)
             }
             TextModel::MiniLm { tokenizer, .. } => {
                 let t = tokenizer.tokenize(prompt);
                 (t.ids, t.dropped)
             }
         };
-        if ids.len() <= 2 {
-            return Err(PromptError::Empty {
-                prompt: prompt.to_owned(),
-            });
-        }
+        not_empty(prompt, &ids)?;
         Ok((ids, dropped))
     }
 
     /// Features `[prompts, dim]` of checked prompts, one batch, and the tokens each dropped.
     fn run(&self, prompts: &[&str]) -> Result<(Tensor<2>, Vec<usize>), PromptError> {
-        for p in prompts {
-            self.token_ids(p)?;
-        }
         Ok(match &self.model {
             TextModel::Clip { tokenizer, tower } => {
-                let tokens: Vec<Tokens> = prompts.iter().map(|p| tokenizer.tokenize(p)).collect();
+                let tokens: Vec<Tokens> = checked(prompts, |p| tokenizer.tokenize(p), |t| &t.ids)?;
                 let dropped = tokens.iter().map(|t| t.dropped).collect();
                 let feature = tower.forward(&tokens, Padding::RealLength, &self.device);
                 (feature, dropped)
             }
             TextModel::MiniLm { tokenizer, model } => {
                 let tokens: Vec<WordPieceTokens> =
-                    prompts.iter().map(|p| tokenizer.tokenize(p)).collect();
+                    checked(prompts, |p| tokenizer.tokenize(p), |t| &t.ids)?;
                 let dropped = tokens.iter().map(|t| t.dropped).collect();
                 let feature = model.forward(&tokens, &self.device) * MINILM_FEATURE_SCALE;
                 (feature, dropped)
@@ -212,6 +205,32 @@ impl PromptEncoder {
     pub fn encode_batch(&self, prompts: &[&str]) -> Result<Tensor<2>, PromptError> {
         Ok(self.run(prompts)?.0)
     }
+}
+
+/// Each prompt tokenized, or `Empty` for the first with nothing between its start and end
+/// tokens.
+fn checked<T>(
+    prompts: &[&str],
+    tokenize: impl Fn(&str) -> T,
+    ids: impl Fn(&T) -> &Vec<u32>,
+) -> Result<Vec<T>, PromptError> {
+    prompts
+        .iter()
+        .map(|p| {
+            let t = tokenize(p);
+            not_empty(p, ids(&t)).map(|()| t)
+        })
+        .collect()
+}
+
+/// `Empty` when the ids hold nothing between the start and end tokens.
+fn not_empty(prompt: &str, ids: &[u32]) -> Result<(), PromptError> {
+    if ids.len() <= 2 {
+        return Err(PromptError::Empty {
+            prompt: prompt.to_owned(),
+        });
+    }
+    Ok(())
 }
 
 /// The MiniLM feature's scale: √384, so that each of its 384 components has mean square 1

@@ -15,7 +15,7 @@ use burn::tensor::{Bool, Device, Int, Tensor, TensorData, activation};
 use super::tower::scaled_scores;
 use super::wordpiece::WordPieceTokens;
 use crate::weights::official::{Layout, torch_leaf};
-use crate::weights::{HostTensor, KeyMap, LoadReport, WeightError, apply_module, read_tensors};
+use crate::weights::{HostTensor, KeyMap, LoadReport, WeightError, apply_module};
 
 /// Configuration of a [`MiniLm`].
 #[derive(Config, Debug, PartialEq)]
@@ -232,13 +232,4 @@ pub fn apply_minilm(
         graph: "MiniLM sentence encoder",
     };
     apply_module(config.init(device), tensors, &keys, path, device)
-}
-
-/// Loads the encoder from a `model.safetensors` with `BertModel` names.
-pub fn load_minilm(
-    config: &MiniLmConfig,
-    path: &Path,
-    device: &Device,
-) -> Result<(MiniLm, LoadReport), WeightError> {
-    apply_minilm(config, &read_tensors(path)?, path, device)
 }

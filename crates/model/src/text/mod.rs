@@ -13,7 +13,7 @@ pub use clean::{clean, fix_text, html_unescape};
 pub use encoder::{
     CacheState, EncodedPrompt, FeatureCache, MINILM_FEATURE_SCALE, PromptEncoder, PromptError,
 };
-pub use minilm::{BertLayer, MiniLm, MiniLmConfig, apply_minilm, is_bert_file, load_minilm};
+pub use minilm::{BertLayer, MiniLm, MiniLmConfig, apply_minilm, is_bert_file};
 pub use tokenizer::{CONTEXT_LENGTH, ClipTokenizer, EOT, SOT, Tokens};
 pub use tower::{
     CausalSelfAttention, ClipBlock, ClipTextConfig, ClipTextTower, Padding, quick_gelu,
