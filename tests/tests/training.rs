@@ -846,3 +846,80 @@ fn fine_tuning_from_a_policy_bundle_starts_from_its_weights() {
         "{err}"
     );
 }
+
+/// The mean square gap between the features `t`'s text tower gives each relational prompt and
+/// its plain one: J_text in closed form.
+fn text_gap(t: &Trainer, pairs: &[(String, String)]) -> f64 {
+    let (relational, plain): (Vec<String>, Vec<String>) = pairs.iter().cloned().unzip();
+    let values = |prompts: &[String]| -> Vec<f32> {
+        t.text_features(prompts)
+            .expect("features")
+            .into_data()
+            .to_vec()
+            .expect("f32")
+    };
+    let (a, b) = (values(&relational), values(&plain));
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| f64::from(x - y).powi(2))
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+/// J_text (`text_anchor_weight`): the value a step reports is the mean square gap between the
+/// tower's features of each relational prompt and its noun-only one, its gradient reaches the
+/// text tower and nothing else (the policy's weights after a step are bit for bit those of the
+/// same step without it; the tower's are not), and steps on it shrink the gap.
+#[test]
+fn j_text_pulls_a_relational_prompt_to_its_noun_through_the_tower_only() {
+    let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let frames = fixture_frames();
+    let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
+    let device = Device::flex().autodiff();
+    let pairs: Vec<(String, String)> = [
+        ("head to the fridge near the grey monitor", "head to the fridge"),
+        ("go to the chair on the left", "go to the chair"),
+    ]
+    .map(|(a, b)| (a.to_string(), b.to_string()))
+    .into();
+    let new = |weight: f64| {
+        let config = TrainerConfig {
+            text_anchor_weight: weight,
+            learning_rate: 1e-3,
+            ..config()
+        };
+        Trainer::new(config, policy_config(), ClipTextConfig::tiny(), device.clone())
+    };
+    // One after the other: each `new` seeds the device's generator again, so both start from
+    // the same weights and draw the same dropout.
+    let mut without = new(0.0);
+    let a = without.step(&sampler).expect("step");
+    let mut with = new(1.0);
+    with.set_text_pairs(pairs.clone());
+    let before = text_gap(&with, &pairs);
+    assert!(before > 0.0);
+    let b = with.step(&sampler).expect("step");
+    assert_eq!(a.text_anchor, 0.0, "weight 0: not computed");
+    assert!(
+        (b.text_anchor - before).abs() <= 1e-5 * before,
+        "J_text {} against the closed form {before}",
+        b.text_anchor
+    );
+    assert_eq!((a.pose, a.collision), (b.pose, b.collision), "the same batch");
+    let (wa, wb) = (native_tensors(&without.model), native_tensors(&with.model));
+    let mut tower_moved = false;
+    for (name, ta) in &wa {
+        let same = ta.data == wb[name].data;
+        if name.starts_with("text.") {
+            tower_moved |= !same;
+        } else {
+            assert!(same, "{name} moved with J_text");
+        }
+    }
+    assert!(tower_moved, "J_text left the tower as it was");
+    for _ in 0..4 {
+        with.step(&sampler).expect("step");
+    }
+    let after = text_gap(&with, &pairs);
+    assert!(after < 0.8 * before, "gap {before} → {after} after 5 steps");
+}

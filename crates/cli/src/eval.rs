@@ -9,7 +9,7 @@ use anyhow::Context;
 use lelan_eval::{
     Baseline, FrontEnds, GOAL_WINDOW_S, GoalPlanner, PolicyDriver, Progress, Runner,
     benchmark_episodes, describe_ending, episode_pictures, eval_rig, front_ends, method_scores,
-    multiple_as_simple, paper_markdown, shuffled_prompts,
+    multiple_as_noun, multiple_as_simple, paper_markdown, shuffled_prompts,
 };
 use lelan_infer::PrepareOptions;
 use lelan_sim::episode::{EpisodeKind, EpisodeResult, StartDraw, run_episode};
@@ -114,6 +114,11 @@ pub struct EvalArgs {
     /// The episodes are otherwise the same.
     #[arg(long)]
     pub multiple_as_simple: bool,
+    /// Asks for the target of every multiple-object episode by its noun alone in a plain
+    /// template ("go to the chair", `lelan_sim::prompt::noun_prompt`): what the relation adds
+    /// over naming the kind. The episodes are otherwise the same.
+    #[arg(long, conflicts_with = "multiple_as_simple")]
+    pub multiple_as_noun: bool,
     /// A history policy's history frame is the one of this many control ticks (0.1 s) before
     /// (default `lelan_infer::HISTORY_TICKS`, the official node's 1 s).
     #[arg(long, default_value_t = lelan_infer::HISTORY_TICKS)]
@@ -188,6 +193,9 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         let mut specs = benchmark_episodes(seeds.clone(), draw, &robot);
         if a.multiple_as_simple {
             multiple_as_simple(&mut specs);
+        }
+        if a.multiple_as_noun {
+            multiple_as_noun(&mut specs);
         }
         anyhow::ensure!(
             !specs.is_empty(),

@@ -10,6 +10,7 @@ use lelan_data::batch::SampleRng;
 use lelan_sim::draw::{TopDown, palette};
 use lelan_sim::episode::{EpisodeKind, StartDraw};
 use lelan_sim::geometry::Pose2;
+use lelan_sim::prompt::PromptKind;
 use lelan_sim::render::{CameraRig, Renderer};
 use lelan_sim::robot::RobotConfig;
 use lelan_sim::scores;
@@ -169,6 +170,12 @@ pub struct DriveArgs {
     /// Episode kinds driven in each world, one episode each (wide start).
     #[arg(long, default_value = "obstacle,last_mile", value_delimiter = ',')]
     pub kinds: Vec<String>,
+    /// Prompt kinds: each episode kind is driven once per prompt kind (simple, noisy,
+    /// multiple). `multiple` asks for the target by a relation among objects of its kind,
+    /// so the frames hold the policy's mistakes between look-alikes; worlds without two of
+    /// a kind give no such episode.
+    #[arg(long, default_value = "simple", value_delimiter = ',')]
+    pub prompts: Vec<String>,
     /// Camera image side, pixels (pinhole 90° at 0.5 m, the evaluation camera; the policy
     /// sees it shrunk to its input size).
     #[arg(long, default_value_t = 224)]
@@ -332,6 +339,14 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
             })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let prompt_kinds = a
+        .prompts
+        .iter()
+        .map(|k| {
+            PromptKind::parse(k)
+                .with_context(|| format!("unknown prompt kind {k:?}; simple, noisy or multiple"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let mut driver = crate::eval::load_driver(
         &a.weights,
         None,
@@ -344,21 +359,37 @@ fn drive(a: DriveArgs) -> anyhow::Result<()> {
     let t = Instant::now();
     let (mut episodes, mut arrived, mut frames) = (0, 0, 0);
     for seed in a.first_seed..a.first_seed + a.seeds {
-        let walks = lelan_eval::policy_walks(&mut driver, seed, &kinds, &rig, &robot, a.every)
-            .map_err(|e| anyhow::anyhow!("the policy failed in training world {seed}: {e}"))?;
-        for w in walks {
-            let dir = a.out.join(format!("p{seed}_{}", w.spec.kind.name()));
-            walk::write_walk(
-                &dir,
-                &w.spec.world(),
+        for &prompt_kind in &prompt_kinds {
+            let walks = lelan_eval::policy_walks(
+                &mut driver,
+                seed,
+                &kinds,
+                prompt_kind,
                 &rig,
-                Carrier::Robot,
-                interval_s,
-                &w.frames,
-            )?;
-            episodes += 1;
-            arrived += w.result.success as usize;
-            frames += w.frames.len();
+                &robot,
+                a.every,
+            )
+            .map_err(|e| anyhow::anyhow!("the policy failed in training world {seed}: {e}"))?;
+            for w in walks {
+                // Simple prompts keep the names of the rounds before prompt kinds were a choice.
+                let dir = match prompt_kind {
+                    PromptKind::Simple => a.out.join(format!("p{seed}_{}", w.spec.kind.name())),
+                    k => a
+                        .out
+                        .join(format!("p{seed}_{}_{}", w.spec.kind.name(), k.slug())),
+                };
+                walk::write_walk(
+                    &dir,
+                    &w.spec.world(),
+                    &rig,
+                    Carrier::Robot,
+                    interval_s,
+                    &w.frames,
+                )?;
+                episodes += 1;
+                arrived += w.result.success as usize;
+                frames += w.frames.len();
+            }
         }
         if (seed - a.first_seed + 1).is_multiple_of(10) {
             eprintln!(

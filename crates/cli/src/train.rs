@@ -349,6 +349,23 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         run.trainer.preset,
         input_px
     );
+    if trainer.config.text_anchor_weight > 0.0 {
+        let mut rng = lelan_data::batch::SampleRng(trainer.config.seed ^ 0x7e37);
+        let pairs = train.relational_pairs(TEXT_PAIRS, &mut rng);
+        anyhow::ensure!(
+            !pairs.is_empty(),
+            "text_anchor_weight is {} but no training object is singled out by a relation (no two objects of a kind in a frame)",
+            trainer.config.text_anchor_weight
+        );
+        println!(
+            "J_text on {} relational prompts (\"{}\" → \"{}\"), weight {}",
+            pairs.len(),
+            pairs[0].0,
+            pairs[0].1,
+            trainer.config.text_anchor_weight
+        );
+        trainer.set_text_pairs(pairs);
+    }
     if let Some(steps) = args.bench_steps {
         return bench_steps(&mut trainer, &train, steps);
     }
@@ -362,6 +379,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+/// Relational pairs J_text draws from the training frames (`text_anchor_weight`), in turn,
+/// a batch per step.
+const TEXT_PAIRS: usize = 8192;
 
 /// `--bench-steps N`: three rounds each of `steps` steps with the batch drawn in the step
 /// and drawn ahead, interleaved, then the drawing alone; medians over the rounds.
@@ -524,6 +545,10 @@ fn report(r: &lelan_train::Validation<'_>, out_dir: &Path) -> anyhow::Result<()>
         s.clearance,
         if r.validation.pointing.is_some() {
             format!(" J_ground {:.4}", s.grounding)
+        } else {
+            String::new()
+        } + &if s.text_anchor > 0.0 {
+            format!(" J_text {:.4}", s.text_anchor)
         } else {
             String::new()
         } + &if s.path_select > 0.0 {

@@ -289,6 +289,52 @@ impl<'a> Sampler<'a> {
         })
     }
 
+    /// Up to `pairs` (relational prompt, plain prompt) pairs of the objects a relation singles
+    /// out among their peers, drawn as [`Sampler::draw`] draws frames and objects (within
+    /// `max_distance_m`, mirrored half the time): "go to the fridge near the grey monitor"
+    /// beside "go to the fridge", the same template around the target's noun alone. What a
+    /// text objective needs to say which object a relational prompt is about. Frames without
+    /// such an object are passed over; at most `20 × pairs` frames are tried.
+    pub fn relational_pairs(&self, pairs: usize, rng: &mut SampleRng) -> Vec<(String, String)> {
+        let side = self.config.image_px as f64;
+        let templates = crate::label::instruct::TEMPLATES;
+        let mut out = Vec::with_capacity(pairs);
+        for _ in 0..pairs.saturating_mul(20) {
+            if out.len() == pairs {
+                break;
+            }
+            let frame = self.frames[self.pick_frame(rng)];
+            let n = frame.objects.len();
+            if n == 0 {
+                continue;
+            }
+            let oi = rng.below(n);
+            let obj = &frame.objects[oi];
+            let [x, _, z] = obj.pose_median;
+            let mirrored = rng.uniform() < 0.5;
+            if !obj.obj_detect
+                || obj.bbox[3] > side
+                || x * x + z * z > self.config.max_distance_m * self.config.max_distance_m
+            {
+                continue;
+            }
+            let Some(description) = obj.description.as_deref() else {
+                continue;
+            };
+            let relations = crate::relation::relations(&frame.objects, oi, side, mirrored);
+            if relations.is_empty() {
+                continue;
+            }
+            let relation = &relations[rng.below(relations.len())];
+            let template = templates[rng.below(templates.len())];
+            out.push((
+                template.replacen("{}", relation, 1),
+                template.replacen("{}", crate::label::instruct::noun_of(description), 1),
+            ));
+        }
+        out
+    }
+
     /// The draw of object `object` of frame `frame` with `prompt`, without augmentation (no
     /// crop, no flip): what an evaluation on fixed samples feeds [`Sampler::assemble`].
     /// `None` when either index is out of range.
@@ -617,6 +663,55 @@ mod tests {
         let plain = Sampler::new(frames.iter().collect(), SamplerConfig::default());
         let d = plain.draw(&mut rng).expect("a draw");
         assert!(d.prompt == "go to the red chair" || d.prompt == "go to the blue chair");
+    }
+
+    #[test]
+    fn relational_pairs_put_the_relation_and_the_noun_in_one_template() {
+        // Two chairs and a lamp: each chair is singled out (left / right, nearest, next to
+        // the lamp); the lamp has no peer, so no pair is about it.
+        let described = |x: f64, z: f64, d: &str| OfficialObject {
+            description: Some(d.into()),
+            ..object(x, z, true, 100.0, Some(&format!("go to the {d}")))
+        };
+        let frames = [frame(
+            "a",
+            0,
+            vec![
+                described(-0.5, 2.0, "red chair"),
+                described(0.6, 3.5, "blue chair"),
+                described(-0.9, 2.2, "white lamp"),
+            ],
+        )];
+        let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
+        let pairs = sampler.relational_pairs(64, &mut SampleRng(5));
+        assert_eq!(pairs.len(), 64);
+        let mut seen = std::collections::BTreeSet::new();
+        for (relational, plain) in &pairs {
+            let template = crate::label::instruct::TEMPLATES
+                .iter()
+                .find(|t| plain == &t.replacen("{}", "chair", 1))
+                .unwrap_or_else(|| panic!("{plain:?} is not a template around the noun"));
+            let (before, after) = template.split_once("{}").expect("a slot");
+            let description = relational
+                .strip_prefix(before)
+                .and_then(|r| r.strip_suffix(after))
+                .unwrap_or_else(|| panic!("{relational:?} is not in {template:?}"));
+            assert!(description.contains("chair") && description != "chair");
+            seen.insert(description.to_string());
+        }
+        // The left chair is nearer, left, and next to the lamp; the right one is on the right.
+        for d in [
+            "nearest chair",
+            "chair on the left",
+            "chair on the right",
+            "chair next to the white lamp",
+        ] {
+            assert!(seen.contains(d), "{d:?} never drawn: {seen:?}");
+        }
+        // A frame where nothing has a peer gives none, without looping forever.
+        let alone = [frame("b", 0, vec![described(0.0, 2.0, "red chair")])];
+        let sampler = Sampler::new(alone.iter().collect(), SamplerConfig::default());
+        assert!(sampler.relational_pairs(8, &mut SampleRng(5)).is_empty());
     }
 
     #[test]

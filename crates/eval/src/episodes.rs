@@ -101,6 +101,21 @@ pub fn multiple_as_simple(specs: &mut [EpisodeSpec]) {
     }
 }
 
+/// `lelan eval --multiple-as-noun`: every multiple-object episode asks for its target by its
+/// noun alone ([`lelan_sim::prompt::noun_prompt`], "go toward the chair"), which names the
+/// target's kind and none of its peers apart: what the relation adds over the noun (a policy
+/// that picks among look-alikes at random arrives about once per peer plus one).
+pub fn multiple_as_noun(specs: &mut [EpisodeSpec]) {
+    for spec in specs
+        .iter_mut()
+        .filter(|s| s.prompt.kind == PromptKind::Multiple)
+    {
+        if let Some(text) = lelan_sim::prompt::noun_prompt(&spec.world(), spec.prompt.target) {
+            spec.prompt.text = text;
+        }
+    }
+}
+
 fn save(img: &image::RgbImage, path: &Path) -> Result<(), EvalError> {
     img.save(path).map_err(|source| EvalError::Picture {
         path: path.to_path_buf(),

@@ -34,7 +34,7 @@ mod table;
 pub use driver::PolicyDriver;
 pub use episodes::{
     EPISODE_DRAW_PX, benchmark_episodes, describe_ending, episode_pictures, eval_episodes,
-    eval_rig, multiple_as_simple, shuffled_prompts,
+    eval_rig, multiple_as_noun, multiple_as_simple, shuffled_prompts,
 };
 pub use error::EvalError;
 pub use front_ends::{GOAL_WINDOW_S, GoalPlanner, LookAround, LookAroundConfig};

@@ -82,14 +82,19 @@ pub struct PolicyWalk {
     pub frames: Vec<WalkFrame>,
 }
 
-/// Drives `controller` through one episode of each of `kinds` (wide start, simple prompt) in
-/// the *training* world of `seed` (scene kind `SceneKind::ALL[seed % 4]`) with `rig`,
-/// filming a frame every `every` ticks. Kinds the world offers no episode of are left out;
-/// a controller that reports an error ends the walks with it.
+/// Drives `controller` through one episode of each of `kinds` (wide start, prompts of
+/// `prompt_kind`) in the *training* world of `seed` (scene kind `SceneKind::ALL[seed % 4]`)
+/// with `rig`, filming a frame every `every` ticks. Kinds the world offers no episode of
+/// are left out (with [`PromptKind::Multiple`], worlds where no object shares its kind with
+/// another); a controller that reports an error ends the walks with it. The episodes of
+/// [`PromptKind::Simple`] are those of the on-policy rounds before prompt kinds were a
+/// choice, draw for draw.
+#[allow(clippy::too_many_arguments)]
 pub fn policy_walks(
     controller: &mut dyn Controller,
     seed: u64,
     kinds: &[EpisodeKind],
+    prompt_kind: PromptKind,
     rig: &CameraRig,
     robot: &RobotConfig,
     every: usize,
@@ -104,7 +109,7 @@ pub fn policy_walks(
             Split::Train,
             scene,
             kind,
-            PromptKind::Simple,
+            prompt_kind,
             StartDraw::Wide,
             rig,
             robot,

@@ -240,6 +240,51 @@ fn the_teacher_takes_a_label_perfect_policy_around_obstacles_that_its_pose_drive
 }
 
 #[test]
+fn policy_walks_with_relational_prompts_ask_for_a_target_among_its_kind() {
+    // `lelan sim drive --prompts multiple`: the episodes of a training world ask for their
+    // target by a relation, and each target shares its category with another object of the
+    // world (the look-alikes whose mix-ups the frames are for).
+    use lelan_eval::policy_walks;
+    use lelan_sim::episode::EpisodeKind;
+    use lelan_sim::prompt::PromptKind;
+    let robot = RobotConfig::default();
+    let rig = eval_rig(32);
+    let mut straight = StraightAhead {
+        v_mps: robot.v_max_mps,
+    };
+    let kinds = [EpisodeKind::Obstacle, EpisodeKind::LastMile];
+    let mut asked = 0;
+    for seed in 5..9 {
+        let walks = policy_walks(
+            &mut straight,
+            seed,
+            &kinds,
+            PromptKind::Multiple,
+            &rig,
+            &robot,
+            3,
+        )
+        .expect("walks");
+        for w in &walks {
+            assert_eq!(w.spec.prompt.kind, PromptKind::Multiple);
+            let world = w.spec.world();
+            let target = world.object(w.spec.prompt.target).expect("target");
+            let peers = world
+                .objects
+                .iter()
+                .filter(|o| o.instance != target.instance && o.category == target.category)
+                .count();
+            assert!(peers >= 1, "{:?}: {:?}", w.spec.kind, w.spec.prompt.text);
+            asked += 1;
+        }
+    }
+    assert!(asked >= 4, "{asked} relational episodes in four worlds");
+    assert_eq!(PromptKind::parse("multiple"), Some(PromptKind::Multiple));
+    assert_eq!(PromptKind::parse("multiple objects"), Some(PromptKind::Multiple));
+    assert_eq!(PromptKind::parse("relational"), None);
+}
+
+#[test]
 fn policy_walks_film_every_nth_tick_where_the_robot_stood() {
     // Driving blind through the obstacle and last-mile episodes of a training world: each
     // walk holds the frames of ticks 0, 3, 6, … of its episode, taken at the poses the
@@ -254,7 +299,16 @@ fn policy_walks_film_every_nth_tick_where_the_robot_stood() {
         v_mps: robot.v_max_mps,
     };
     let kinds = [EpisodeKind::Obstacle, EpisodeKind::LastMile];
-    let walks = policy_walks(&mut straight, 5, &kinds, &rig, &robot, 3).expect("walks");
+    let walks = policy_walks(
+        &mut straight,
+        5,
+        &kinds,
+        lelan_sim::prompt::PromptKind::Simple,
+        &rig,
+        &robot,
+        3,
+    )
+    .expect("walks");
     assert_eq!(walks.len(), 2);
     for w in &walks {
         assert_eq!(w.spec.split, Split::Train);

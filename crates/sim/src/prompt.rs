@@ -35,6 +35,22 @@ impl PromptKind {
             PromptKind::Multiple => "multiple objects",
         }
     }
+
+    /// Name on the command line and in file names: `simple`, `noisy`, `multiple`.
+    pub fn slug(self) -> &'static str {
+        match self {
+            PromptKind::Simple => "simple",
+            PromptKind::Noisy => "noisy",
+            PromptKind::Multiple => "multiple",
+        }
+    }
+
+    /// The kind whose [`slug`](Self::slug) or [`name`](Self::name) is `name`.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.slug() == name || k.name() == name)
+    }
 }
 
 /// A generated prompt and what it refers to.
@@ -120,6 +136,14 @@ pub fn colour_prompt(world: &World, target: u16) -> Option<String> {
     }
     let (go, _, _) = templates(world.split);
     Some(fill(go.first()?, &colour_noun(object, false)))
+}
+
+/// The noun-only prompt for `target` ("chair") in the split's first go-to template: what a
+/// multiple-object prompt says of its target without the relation that singles it out.
+pub fn noun_prompt(world: &World, target: u16) -> Option<String> {
+    let object = world.object(target)?;
+    let (go, _, _) = templates(world.split);
+    Some(fill(go.first()?, object.category.info().noun))
 }
 
 /// Objects of the target's category other than the target.
@@ -305,6 +329,21 @@ mod tests {
         assert_eq!(colour_prompt(&world, first), None);
         assert_eq!(colour_prompt(&world, second), None);
         assert_eq!(colour_prompt(&world, 99), None, "no such object");
+    }
+
+    #[test]
+    fn a_noun_prompt_names_the_kind_alone_whatever_its_peers() {
+        let mut world = World::room(V2::new(-5.0, -4.0), V2::new(5.0, 4.0), Some(3.0));
+        let first = world.add_object(Object::red_box(V2::new(2.0, 0.0), 0.5));
+        let second = world.add_object(Object::red_box(V2::new(-2.0, 0.0), 0.5));
+        let noun = Category::Box.info().noun;
+        for target in [first, second] {
+            assert_eq!(
+                noun_prompt(&world, target).as_deref(),
+                Some(format!("go toward the {noun}").as_str())
+            );
+        }
+        assert_eq!(noun_prompt(&world, 99), None, "no such object");
     }
 
     #[test]

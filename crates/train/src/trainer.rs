@@ -108,6 +108,12 @@ pub struct TrainerConfig {
     /// the modules' autodiff. Default true; set it false on a GPU device (wgpu), where the
     /// host path would copy every activation to the CPU.
     pub host_film: bool,
+    /// Weight of J_text, which pulls the trained text tower's feature of a relational prompt
+    /// ("go to the fridge near the grey monitor") toward its feature, held fixed, of the same
+    /// template around the target's noun alone ("go to the fridge"): the prompt is about the
+    /// fridge, not the monitor. Computed on the pairs [`Trainer::set_text_pairs`] gives, a
+    /// batch of them per step, by its own backward. 0, the default, leaves it out.
+    pub text_anchor_weight: f64,
 }
 
 impl Default for TrainerConfig {
@@ -136,6 +142,7 @@ impl Default for TrainerConfig {
             frozen_text: None,
             frozen_text_fit_draws: 8192,
             host_film: true,
+            text_anchor_weight: 0.0,
         }
     }
 }
@@ -168,6 +175,8 @@ pub struct StepStats {
     pub grounding: f64,
     /// The selector's cross-entropy against the winning paths (0 with one path).
     pub path_select: f64,
+    /// J_text of the step's relational pairs (0 when it is not trained on).
+    pub text_anchor: f64,
 }
 
 /// The share of its objective a path that did not win a sample is trained on (a small pull
@@ -415,6 +424,8 @@ pub struct Trainer {
     pub device: Device,
     /// The host FiLM path's row matrices, kept from one step to the next.
     pub(crate) rows: std::sync::Arc<lelan_cpu::Scratch>,
+    /// (relational prompt, plain prompt) pairs for J_text (`text_anchor_weight`).
+    pub(crate) text_pairs: Vec<(String, String)>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -565,6 +576,7 @@ impl Trainer {
             frozen: None,
             device,
             rows: Default::default(),
+            text_pairs: Vec::new(),
         }
         .with_grounding_head()
         .with_path_modes()
@@ -894,6 +906,40 @@ impl Trainer {
         }
     }
 
+    /// The (relational prompt, plain prompt) pairs J_text is computed on, `batch_size` of them
+    /// per step in turn (from pair `step × batch_size`, wrapping); set them again after a
+    /// resume (they are not in the checkpoint; [`Sampler::relational_pairs`] with the same
+    /// seed draws the same ones).
+    pub fn set_text_pairs(&mut self, pairs: Vec<(String, String)>) {
+        self.text_pairs = pairs;
+    }
+
+    /// J_text of this step's pairs with its graph into the text tower: the mean square gap
+    /// between each relational prompt's feature and its plain prompt's, the latter detached.
+    /// `None` when it is not trained on (weight 0, no pairs, or no trainable tower).
+    fn text_anchor_objective(&self) -> Option<Tensor<1>> {
+        let tower = self.model.text.as_ref()?;
+        if self.config.text_anchor_weight <= 0.0 || self.text_pairs.is_empty() {
+            return None;
+        }
+        let n = self.config.batch_size.min(self.text_pairs.len());
+        let first = self.step * self.config.batch_size;
+        let pairs: Vec<&(String, String)> = (0..n)
+            .map(|k| &self.text_pairs[(first + k) % self.text_pairs.len()])
+            .collect();
+        let tokens = |f: fn(&(String, String)) -> &String| -> Vec<_> {
+            pairs
+                .iter()
+                .map(|p| self.tokenizer.tokenize(f(p)))
+                .collect()
+        };
+        let relational = tower.forward(&tokens(|p| &p.0), Padding::RealLength, &self.device);
+        let plain = tower
+            .forward(&tokens(|p| &p.1), Padding::RealLength, &self.device)
+            .detach();
+        Some((relational - plain).powi_scalar(2).mean())
+    }
+
     /// One optimiser step on a batch drawn from `sampler`.
     pub fn step(
         &mut self,
@@ -982,6 +1028,18 @@ impl Trainer {
             return Err(format!("the paths' loss: {e}").into());
         }
         self.rng = rng;
+        let mut grads = grads;
+        let text_anchor = self.text_anchor_objective();
+        if let Some(j) = &text_anchor {
+            let mut more = GradientsParams::from_grads(
+                (j.clone() * self.config.text_anchor_weight).backward(),
+                &self.model,
+            );
+            self.model.visit(&mut MoveInto {
+                from: &mut more,
+                into: &mut grads,
+            });
+        }
         let (pose, smooth, collision, clear, ground, select) =
             parts.ok_or("the loss was not computed")?;
         let lr = learning_rate(
@@ -1001,6 +1059,7 @@ impl Trainer {
             clearance: clear.into_scalar::<f64>(),
             grounding: ground.map_or(0.0, |j| j.into_scalar::<f64>()),
             path_select: select.map_or(0.0, |j| j.into_scalar::<f64>()),
+            text_anchor: text_anchor.map_or(0.0, |j| j.into_scalar::<f64>()),
         };
         self.step += 1;
         Ok(stats)
