@@ -847,57 +847,74 @@ fn fine_tuning_from_a_policy_bundle_starts_from_its_weights() {
     );
 }
 
-/// The mean square gap between the features `t`'s text tower gives each relational prompt and
-/// its plain one: J_text in closed form.
-fn text_gap(t: &Trainer, pairs: &[(String, String)]) -> f64 {
-    let (relational, plain): (Vec<String>, Vec<String>) = pairs.iter().cloned().unzip();
-    let values = |prompts: &[String]| -> Vec<f32> {
-        t.text_features(prompts)
-            .expect("features")
-            .into_data()
-            .to_vec()
-            .expect("f32")
-    };
-    let (a, b) = (values(&relational), values(&plain));
-    a.iter()
-        .zip(&b)
-        .map(|(x, y)| f64::from(x - y).powi(2))
-        .sum::<f64>()
-        / a.len() as f64
+/// The features `t`'s text tower gives `prompts`, one row each.
+fn tower_features(t: &Trainer, prompts: &[String]) -> Vec<Vec<f32>> {
+    let f = t.text_features(prompts).expect("features");
+    let dim = f.dims()[1];
+    let values: Vec<f32> = f.into_data().try_to_vec::<f32>().expect("f32");
+    values.chunks(dim).map(<[f32]>::to_vec).collect()
+}
+
+/// The mean square gap between the features `t`'s text tower gives each prompt and its
+/// target: J_text in closed form.
+fn text_gap(t: &Trainer, targets: &[(String, Vec<f32>)]) -> f64 {
+    let prompts: Vec<String> = targets.iter().map(|(p, _)| p.clone()).collect();
+    let (mut sum, mut n) = (0.0, 0);
+    for (f, (_, target)) in tower_features(t, &prompts).iter().zip(targets) {
+        for (x, y) in f.iter().zip(target) {
+            sum += f64::from(x - y).powi(2);
+            n += 1;
+        }
+    }
+    sum / n as f64
 }
 
 /// J_text (`text_anchor_weight`): the value a step reports is the mean square gap between the
-/// tower's features of each relational prompt and its noun-only one, its gradient reaches the
-/// text tower and nothing else (the policy's weights after a step are bit for bit those of the
-/// same step without it; the tower's are not), and steps on it shrink the gap.
+/// tower's features of the given prompts and their targets (here a relational prompt with the
+/// starting tower's feature of its noun alone, and a stored prompt with its own), its gradient
+/// reaches the text tower and nothing else (the policy's weights after a step are bit for bit
+/// those of the same step without it; the tower's are not), and steps on it pull the
+/// relational prompt to its noun.
 #[test]
 fn j_text_pulls_a_relational_prompt_to_its_noun_through_the_tower_only() {
     let _rng = DEVICE_RNG.lock().unwrap_or_else(|p| p.into_inner());
     let frames = fixture_frames();
     let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
     let device = Device::flex().autodiff();
-    let pairs: Vec<(String, String)> = [
-        ("head to the fridge near the grey monitor", "head to the fridge"),
-        ("go to the chair on the left", "go to the chair"),
-    ]
-    .map(|(a, b)| (a.to_string(), b.to_string()))
-    .into();
     let new = |weight: f64| {
         let config = TrainerConfig {
             text_anchor_weight: weight,
             learning_rate: 1e-3,
             ..config()
         };
-        Trainer::new(config, policy_config(), ClipTextConfig::tiny(), device.clone())
+        Trainer::new(
+            config,
+            policy_config(),
+            ClipTextConfig::tiny(),
+            device.clone(),
+        )
     };
     // One after the other: each `new` seeds the device's generator again, so both start from
     // the same weights and draw the same dropout.
     let mut without = new(0.0);
     let a = without.step(&sampler).expect("step");
     let mut with = new(1.0);
-    with.set_text_pairs(pairs.clone());
-    let before = text_gap(&with, &pairs);
-    assert!(before > 0.0);
+    let prompts = ["head to the fridge", "go to the red chair"].map(String::from);
+    let start = tower_features(&with, &prompts);
+    let targets = vec![
+        (
+            "head to the fridge near the grey monitor".to_string(),
+            start[0].clone(),
+        ),
+        (prompts[1].clone(), start[1].clone()),
+    ];
+    let wrong = vec![(prompts[1].clone(), vec![0.0; 3])];
+    let refused = with.set_text_targets(wrong).expect_err("a 3-wide target");
+    assert!(refused.to_string().contains("3 values"), "{refused}");
+    with.set_text_targets(targets.clone()).expect("targets");
+    let before = text_gap(&with, &targets);
+    let relational_before = text_gap(&with, &targets[..1]);
+    assert!(before > 0.0 && text_gap(&with, &targets[1..]) == 0.0);
     let b = with.step(&sampler).expect("step");
     assert_eq!(a.text_anchor, 0.0, "weight 0: not computed");
     assert!(
@@ -905,7 +922,11 @@ fn j_text_pulls_a_relational_prompt_to_its_noun_through_the_tower_only() {
         "J_text {} against the closed form {before}",
         b.text_anchor
     );
-    assert_eq!((a.pose, a.collision), (b.pose, b.collision), "the same batch");
+    assert_eq!(
+        (a.pose, a.collision),
+        (b.pose, b.collision),
+        "the same batch"
+    );
     let (wa, wb) = (native_tensors(&without.model), native_tensors(&with.model));
     let mut tower_moved = false;
     for (name, ta) in &wa {
@@ -920,6 +941,9 @@ fn j_text_pulls_a_relational_prompt_to_its_noun_through_the_tower_only() {
     for _ in 0..4 {
         with.step(&sampler).expect("step");
     }
-    let after = text_gap(&with, &pairs);
-    assert!(after < 0.8 * before, "gap {before} → {after} after 5 steps");
+    let after = text_gap(&with, &targets[..1]);
+    assert!(
+        after < 0.8 * relational_before,
+        "relational gap {relational_before} → {after} after 5 steps"
+    );
 }

@@ -280,7 +280,10 @@ fn policy_walks_with_relational_prompts_ask_for_a_target_among_its_kind() {
     }
     assert!(asked >= 4, "{asked} relational episodes in four worlds");
     assert_eq!(PromptKind::parse("multiple"), Some(PromptKind::Multiple));
-    assert_eq!(PromptKind::parse("multiple objects"), Some(PromptKind::Multiple));
+    assert_eq!(
+        PromptKind::parse("multiple objects"),
+        Some(PromptKind::Multiple)
+    );
     assert_eq!(PromptKind::parse("relational"), None);
 }
 

@@ -108,11 +108,13 @@ pub struct TrainerConfig {
     /// the modules' autodiff. Default true; set it false on a GPU device (wgpu), where the
     /// host path would copy every activation to the CPU.
     pub host_film: bool,
-    /// Weight of J_text, which pulls the trained text tower's feature of a relational prompt
-    /// ("go to the fridge near the grey monitor") toward its feature, held fixed, of the same
-    /// template around the target's noun alone ("go to the fridge"): the prompt is about the
-    /// fridge, not the monitor. Computed on the pairs [`Trainer::set_text_pairs`] gives, a
-    /// batch of them per step, by its own backward. 0, the default, leaves it out.
+    /// Weight of J_text, the mean square gap between the trained text tower's features of
+    /// given prompts and fixed target features ([`Trainer::set_text_targets`], a batch of them
+    /// per step, by its own backward). `lelan train` gives it the relational prompts ("go to
+    /// the fridge near the grey monitor") with the starting tower's feature of the target's
+    /// noun alone ("go to the fridge": the prompt is about the fridge, not the monitor) and,
+    /// as many, stored prompts with their own starting features (so that what the tower read
+    /// in them, colours above all, stays). 0, the default, leaves it out.
     pub text_anchor_weight: f64,
 }
 
@@ -424,8 +426,8 @@ pub struct Trainer {
     pub device: Device,
     /// The host FiLM path's row matrices, kept from one step to the next.
     pub(crate) rows: std::sync::Arc<lelan_cpu::Scratch>,
-    /// (relational prompt, plain prompt) pairs for J_text (`text_anchor_weight`).
-    pub(crate) text_pairs: Vec<(String, String)>,
+    /// (prompt, target feature) pairs for J_text (`text_anchor_weight`).
+    pub(crate) text_targets: Vec<(String, Vec<f32>)>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -576,7 +578,7 @@ impl Trainer {
             frozen: None,
             device,
             rows: Default::default(),
-            text_pairs: Vec::new(),
+            text_targets: Vec::new(),
         }
         .with_grounding_head()
         .with_path_modes()
@@ -906,38 +908,52 @@ impl Trainer {
         }
     }
 
-    /// The (relational prompt, plain prompt) pairs J_text is computed on, `batch_size` of them
-    /// per step in turn (from pair `step × batch_size`, wrapping); set them again after a
-    /// resume (they are not in the checkpoint; [`Sampler::relational_pairs`] with the same
-    /// seed draws the same ones).
-    pub fn set_text_pairs(&mut self, pairs: Vec<(String, String)>) {
-        self.text_pairs = pairs;
+    /// The (prompt, target feature) pairs J_text is computed on, `batch_size` of them per step
+    /// in turn (from pair `step × batch_size`, wrapping); each feature is `text_dim` wide.
+    /// Set them again after a resume (they are not in the checkpoint). Errs on a target of
+    /// another width or a non-finite one.
+    pub fn set_text_targets(
+        &mut self,
+        targets: Vec<(String, Vec<f32>)>,
+    ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
+        let dim = self.policy_config.text_dim;
+        if let Some((prompt, t)) = targets
+            .iter()
+            .find(|(_, t)| t.len() != dim || t.iter().any(|v| !v.is_finite()))
+        {
+            return Err(format!(
+                "J_text target of {prompt:?}: {} values (finite: {}), the text feature is {dim} wide",
+                t.len(),
+                t.iter().all(|v| v.is_finite())
+            )
+            .into());
+        }
+        self.text_targets = targets;
+        Ok(())
     }
 
     /// J_text of this step's pairs with its graph into the text tower: the mean square gap
-    /// between each relational prompt's feature and its plain prompt's, the latter detached.
-    /// `None` when it is not trained on (weight 0, no pairs, or no trainable tower).
+    /// between the tower's feature of each prompt and its target. `None` when it is not
+    /// trained on (weight 0, no pairs, or no trainable tower).
     fn text_anchor_objective(&self) -> Option<Tensor<1>> {
         let tower = self.model.text.as_ref()?;
-        if self.config.text_anchor_weight <= 0.0 || self.text_pairs.is_empty() {
+        if self.config.text_anchor_weight <= 0.0 || self.text_targets.is_empty() {
             return None;
         }
-        let n = self.config.batch_size.min(self.text_pairs.len());
+        let n = self.config.batch_size.min(self.text_targets.len());
         let first = self.step * self.config.batch_size;
-        let pairs: Vec<&(String, String)> = (0..n)
-            .map(|k| &self.text_pairs[(first + k) % self.text_pairs.len()])
+        let pairs: Vec<&(String, Vec<f32>)> = (0..n)
+            .map(|k| &self.text_targets[(first + k) % self.text_targets.len()])
             .collect();
-        let tokens = |f: fn(&(String, String)) -> &String| -> Vec<_> {
-            pairs
-                .iter()
-                .map(|p| self.tokenizer.tokenize(f(p)))
-                .collect()
-        };
-        let relational = tower.forward(&tokens(|p| &p.0), Padding::RealLength, &self.device);
-        let plain = tower
-            .forward(&tokens(|p| &p.1), Padding::RealLength, &self.device)
-            .detach();
-        Some((relational - plain).powi_scalar(2).mean())
+        let tokens: Vec<_> = pairs
+            .iter()
+            .map(|(p, _)| self.tokenizer.tokenize(p))
+            .collect();
+        let features = tower.forward(&tokens, Padding::RealLength, &self.device);
+        let dim = self.policy_config.text_dim;
+        let targets: Vec<f32> = pairs.iter().flat_map(|(_, t)| t.iter().copied()).collect();
+        let targets = Tensor::from_data(TensorData::new(targets, [n, dim]), &self.device);
+        Some((features - targets).powi_scalar(2).mean())
     }
 
     /// One optimiser step on a batch drawn from `sampler`.
