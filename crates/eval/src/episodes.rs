@@ -91,26 +91,27 @@ pub fn shuffled_prompts(specs: &[EpisodeSpec]) -> Vec<EpisodeSpec> {
 /// no peer shares asked for by colour and noun instead of by a relation
 /// ([`lelan_sim::prompt::colour_prompt`]); the others, and everything else, unchanged.
 pub fn multiple_as_simple(specs: &mut [EpisodeSpec]) {
-    for spec in specs
-        .iter_mut()
-        .filter(|s| s.prompt.kind == PromptKind::Multiple)
-    {
-        if let Some(text) = lelan_sim::prompt::colour_prompt(&spec.world(), spec.prompt.target) {
-            spec.prompt.text = text;
-        }
-    }
+    reask_multiple(specs, lelan_sim::prompt::colour_prompt);
 }
 
 /// `lelan eval --multiple-as-noun`: every multiple-object episode asks for its target by its
 /// noun alone ([`lelan_sim::prompt::noun_prompt`], "go toward the chair"), which names the
-/// target's kind and none of its peers apart: what the relation adds over the noun (a policy
-/// that picks among look-alikes at random arrives about once per peer plus one).
+/// target's kind and none of its peers apart: what the relation adds over the noun.
 pub fn multiple_as_noun(specs: &mut [EpisodeSpec]) {
+    reask_multiple(specs, lelan_sim::prompt::noun_prompt);
+}
+
+/// Each multiple-object episode's prompt replaced by what `prompt` makes of its world and
+/// target, where it makes one.
+fn reask_multiple(
+    specs: &mut [EpisodeSpec],
+    prompt: fn(&lelan_sim::world::World, u16) -> Option<String>,
+) {
     for spec in specs
         .iter_mut()
         .filter(|s| s.prompt.kind == PromptKind::Multiple)
     {
-        if let Some(text) = lelan_sim::prompt::noun_prompt(&spec.world(), spec.prompt.target) {
+        if let Some(text) = prompt(&spec.world(), spec.prompt.target) {
             spec.prompt.text = text;
         }
     }

@@ -91,6 +91,38 @@ fn the_benchmark_draws_its_episodes_with_the_96_pixel_camera() {
 }
 
 #[test]
+fn multiple_object_episodes_reasked_by_the_noun_alone_keep_everything_else() {
+    // `lelan eval --multiple-as-noun`: every multiple-object episode asks "go toward the
+    // <noun>" of its target; every other field, and every other episode, stays.
+    use lelan_eval::multiple_as_noun;
+    use lelan_sim::prompt::PromptKind;
+    let robot = RobotConfig::default();
+    let specs = eval_episodes(0..1, StartDraw::Narrow, &eval_rig(32), &robot);
+    let mut reasked = specs.clone();
+    multiple_as_noun(&mut reasked);
+    let mut multiple = 0;
+    for (a, b) in specs.iter().zip(&reasked) {
+        let mut same_text = b.clone();
+        same_text.prompt.text = a.prompt.text.clone();
+        assert_eq!(a, &same_text, "only the words change");
+        if a.prompt.kind == PromptKind::Multiple {
+            let world = a.world();
+            let noun = world
+                .object(a.prompt.target)
+                .expect("target")
+                .category
+                .info()
+                .noun;
+            assert_eq!(b.prompt.text, format!("go toward the {noun}"));
+            multiple += 1;
+        } else {
+            assert_eq!(a.prompt.text, b.prompt.text);
+        }
+    }
+    assert!(multiple > 0, "no multiple-object episode in set 0");
+}
+
+#[test]
 fn shuffled_prompts_move_every_prompt_half_the_list_on_and_keep_the_episodes() {
     let robot = RobotConfig::default();
     let rig = eval_rig(32);
