@@ -353,7 +353,12 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         let init = run.init_from.as_ref().context(
             "text_anchor_weight needs init_from: its targets are the starting tower's features",
         )?;
-        let targets = text_targets(init, &train, trainer.config.seed)?;
+        let device = burn::tensor::Device::flex();
+        let encoder = lelan_model::text::load_prompt_encoder(init, &device)
+            .with_context(|| format!("the text tower of {} (J_text's targets)", init.display()))?;
+        let targets =
+            lelan_train::text_anchor_targets(&encoder, &train, TEXT_PAIRS, trainer.config.seed)
+                .map_err(|e| anyhow::anyhow!("J_text's targets: {e}"))?;
         println!(
             "J_text on {} prompts (half relational, pulled to their noun alone; half stored, kept where {} put them), weight {}",
             targets.len(),
@@ -381,67 +386,6 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
 /// Relational prompts J_text draws from the training frames (`text_anchor_weight`), and as
 /// many stored ones, in turn, a batch per step.
 const TEXT_PAIRS: usize = 4096;
-
-/// J_text's (prompt, target) pairs, relational and stored in turn: each relational prompt
-/// `train` draws ([`Sampler::relational_pairs`]) with `init`'s tower's feature of the same
-/// template around the target's noun alone, and a stored prompt with its own feature there.
-/// The same for a resumed run: drawn with a generator of `seed`, encoded by `init`'s tower.
-fn text_targets(
-    init: &Path,
-    train: &Sampler<'_>,
-    seed: u64,
-) -> anyhow::Result<Vec<(String, Vec<f32>)>> {
-    let device = burn::tensor::Device::flex();
-    let encoder = lelan_model::text::load_prompt_encoder(init, &device)
-        .with_context(|| format!("the text tower of {} (J_text's targets)", init.display()))?;
-    let pairs =
-        train.relational_pairs(TEXT_PAIRS, &mut lelan_data::batch::SampleRng(seed ^ 0x7e37));
-    anyhow::ensure!(
-        !pairs.is_empty(),
-        "text_anchor_weight: no training object is singled out by a relation (no two objects of a kind in a frame)"
-    );
-    let stored = Sampler::new(
-        train.frames().to_vec(),
-        SamplerConfig {
-            relation_probability: 0.0,
-            paraphrase_probability: 0.0,
-            ..train.config.clone()
-        },
-    );
-    let kept = lelan_train::drawn_prompts(&stored, 4 * pairs.len(), seed ^ 0x7e38);
-    anyhow::ensure!(
-        !kept.is_empty(),
-        "text_anchor_weight: no stored prompts to keep"
-    );
-    let features = |prompts: &[&str]| -> anyhow::Result<Vec<Vec<f32>>> {
-        let mut out = Vec::with_capacity(prompts.len());
-        for chunk in prompts.chunks(256) {
-            let f = encoder
-                .encode_batch(chunk)
-                .map_err(|e| anyhow::anyhow!("J_text's targets: {e}"))?;
-            let dim = f.dims()[1];
-            let values: Vec<f32> = f
-                .into_data()
-                .try_to_vec::<f32>()
-                .map_err(|e| anyhow::anyhow!("J_text's targets: {e:?}"))?;
-            out.extend(values.chunks(dim).map(<[f32]>::to_vec));
-        }
-        Ok(out)
-    };
-    let nouns: Vec<&str> = pairs.iter().map(|(_, n)| n.as_str()).collect();
-    let kept: Vec<&str> = (0..pairs.len())
-        .map(|k| kept[k % kept.len()].as_str())
-        .collect();
-    let (noun_features, kept_features) = (features(&nouns)?, features(&kept)?);
-    Ok(pairs
-        .into_iter()
-        .zip(noun_features)
-        .zip(kept.into_iter().zip(kept_features))
-        .flat_map(|(((relational, _), target), (k, own))| {
-            [(relational, target), (k.to_string(), own)]
-        })
-        .collect())
-}
 
 /// `--bench-steps N`: three rounds each of `steps` steps with the batch drawn in the step
 /// and drawn ahead, interleaved, then the drawing alone; medians over the rounds.

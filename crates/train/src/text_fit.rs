@@ -8,8 +8,8 @@ use std::path::Path;
 
 use burn::module::Param;
 use burn::tensor::{Tensor, TensorData};
-use lelan_data::batch::{SampleRng, Sampler};
-use lelan_model::text::{ClipTokenizer, Padding};
+use lelan_data::batch::{SampleRng, Sampler, SamplerConfig};
+use lelan_model::text::{ClipTokenizer, Padding, PromptEncoder};
 use lelan_model::weights::{is_pth, native_text, read_file};
 
 use crate::Trainer;
@@ -37,6 +37,69 @@ pub fn drawn_prompts(sampler: &Sampler<'_>, draws: usize, seed: u64) -> Vec<Stri
     prompts.sort_unstable();
     prompts.dedup();
     prompts
+}
+
+/// J_text's (prompt, target) pairs (`text_anchor_weight`), relational and stored in turn: up
+/// to `pairs` relational prompts `train` draws ([`Sampler::relational_pairs`]), each with
+/// `encoder`'s feature of the same template around the target's noun alone, and as many stored
+/// prompts (drawn without relations or paraphrases, spread over the distinct ones) with their
+/// own features there. Drawn with generators seeded from `seed`, so a resumed run gets the
+/// same pairs. Errs when no object is singled out by a relation, or no prompt is stored.
+pub fn text_anchor_targets(
+    encoder: &PromptEncoder,
+    train: &Sampler<'_>,
+    pairs: usize,
+    seed: u64,
+) -> Result<Vec<(String, Vec<f32>)>, Box<dyn std::error::Error + Send + Sync>> {
+    let relational = train.relational_pairs(pairs, &mut SampleRng(seed ^ 0x7e37));
+    if relational.is_empty() {
+        return Err(
+            "no training object is singled out by a relation (no two objects of a kind in a frame)"
+                .into(),
+        );
+    }
+    let stored = Sampler::new(
+        train.frames().to_vec(),
+        SamplerConfig {
+            relation_probability: 0.0,
+            paraphrase_probability: 0.0,
+            ..train.config.clone()
+        },
+    );
+    let distinct = drawn_prompts(&stored, 4 * relational.len(), seed ^ 0x7e38);
+    if distinct.is_empty() {
+        return Err("no stored prompts to keep".into());
+    }
+    // `drawn_prompts` sorts them: spread the choice over the whole list, so that every
+    // template and noun keeps its share.
+    let n = relational.len();
+    let kept: Vec<&str> = (0..n)
+        .map(|k| distinct[(k * distinct.len() / n) % distinct.len()].as_str())
+        .collect();
+    let features =
+        |prompts: &[&str]| -> Result<Vec<Vec<f32>>, Box<dyn std::error::Error + Send + Sync>> {
+            let mut out = Vec::with_capacity(prompts.len());
+            for chunk in prompts.chunks(256) {
+                let f = encoder.encode_batch(chunk)?;
+                let dim = f.dims()[1];
+                let values: Vec<f32> = f
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| format!("{e:?}"))?;
+                out.extend(values.chunks(dim).map(<[f32]>::to_vec));
+            }
+            Ok(out)
+        };
+    let nouns: Vec<&str> = relational.iter().map(|(_, noun)| noun.as_str()).collect();
+    let (noun_features, kept_features) = (features(&nouns)?, features(&kept)?);
+    Ok(relational
+        .into_iter()
+        .zip(noun_features)
+        .zip(kept.into_iter().zip(kept_features))
+        .flat_map(|(((relational, _), target), (k, own))| {
+            [(relational, target), (k.to_string(), own)]
+        })
+        .collect())
 }
 
 /// Least squares with an intercept and a small ridge: `A`, `c` minimising
@@ -231,6 +294,104 @@ impl Trainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn text_anchor_targets_are_the_encoders_features_of_the_noun_and_of_the_stored_prompt() {
+        use lelan_data::format::official::{Frame, OfficialObject};
+        use lelan_model::text::ClipTextConfig;
+        let object = |x: f64, z: f64, d: &str| OfficialObject {
+            bbox: [10.0, 60.0, 50.0, 100.0],
+            obj_detect: true,
+            pose_median: [x, 0.3, z],
+            prompt: vec![
+                Some(format!("go to the {d}")),
+                Some(format!("approach the {d}")),
+            ],
+            teacher: None,
+            obstacles_m: Vec::new(),
+            description: Some(d.into()),
+        };
+        let frames = [Frame {
+            sequence: "a".into(),
+            index: 0,
+            image: std::path::PathBuf::new(),
+            objects: vec![
+                object(-0.5, 2.0, "red chair"),
+                object(0.6, 3.5, "blue chair"),
+                object(-0.9, 2.2, "white lamp"),
+            ],
+        }];
+        let sampler = Sampler::new(frames.iter().collect(), SamplerConfig::default());
+        let device = burn::tensor::Device::flex();
+        device.seed(4);
+        let encoder = PromptEncoder::new(
+            ClipTokenizer::openai(),
+            ClipTextConfig::tiny().init(&device),
+            device,
+        );
+        let feature = |p: &str| -> Vec<f32> {
+            encoder
+                .encode(p)
+                .expect("encodes")
+                .feature
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("f32")
+        };
+        let targets = text_anchor_targets(&encoder, &sampler, 6, 9).expect("targets");
+        assert_eq!(targets.len(), 12, "6 relational, 6 stored, in turn");
+        let stored: Vec<String> = frames[0]
+            .objects
+            .iter()
+            .flat_map(|o| o.prompt.iter().flatten().cloned())
+            .collect();
+        for (k, (prompt, target)) in targets.iter().enumerate() {
+            if k % 2 == 0 {
+                // "go to the chair on the left" → the feature of "go to the chair".
+                let noun = crate::text_fit::tests::noun_prompt(prompt);
+                assert!(
+                    prompt.contains("chair") && noun != *prompt && noun.contains("the chair"),
+                    "{prompt:?} → {noun:?}"
+                );
+                let want = feature(&noun);
+                assert!(
+                    target
+                        .iter()
+                        .zip(&want)
+                        .all(|(a, b)| (a - b).abs() <= 1e-5 * b.abs().max(1.0)),
+                    "{prompt:?}"
+                );
+            } else {
+                assert!(stored.contains(prompt), "{prompt:?} is not a stored prompt");
+                let want = feature(prompt);
+                assert!(
+                    target
+                        .iter()
+                        .zip(&want)
+                        .all(|(a, b)| (a - b).abs() <= 1e-5 * b.abs().max(1.0))
+                );
+            }
+        }
+        // Nothing has a peer: an error, not an empty objective.
+        let alone = [Frame {
+            objects: vec![object(0.0, 2.0, "red chair")],
+            ..frames[0].clone()
+        }];
+        let sampler = Sampler::new(alone.iter().collect(), SamplerConfig::default());
+        assert!(text_anchor_targets(&encoder, &sampler, 6, 9).is_err());
+    }
+
+    /// The relational prompt's template around "chair" alone.
+    fn noun_prompt(relational: &str) -> String {
+        let t = lelan_data::label::instruct::TEMPLATES
+            .iter()
+            .find(|t| {
+                let (before, after) = t.split_once("{}").expect("slot");
+                relational.starts_with(before) && relational.ends_with(after)
+            })
+            .expect("a template");
+        t.replacen("{}", "chair", 1)
+    }
 
     #[test]
     fn the_ridge_fit_recovers_an_exact_linear_map_and_its_intercept() {
