@@ -26,7 +26,7 @@ pub use multi_device::{LearnerNet, SampledLoader, TokenBatch, train_multi_device
 pub use run_file::{DatasetEntry, RunFile, RunFileError, SplitFrames};
 pub use schedule::learning_rate;
 pub use session::{MetricsLog, SessionError, Validation, write_bins};
-pub use text_fit::{TextFit, drawn_prompts, ridge_fit, text_anchor_targets};
+pub use text_fit::{TextFit, TextTarget, drawn_prompts, ridge_fit, text_anchor_targets};
 pub use trainer::{
     BatchPlan, DrawError, LOSER_SHARE, PathStats, PointingStats, StepStats, TrainModel, Trainer,
     TrainerConfig, ValidationStats, forward_backward, gradients_params, path_modes_loss,

@@ -39,6 +39,9 @@ pub fn drawn_prompts(sampler: &Sampler<'_>, draws: usize, seed: u64) -> Vec<Stri
     prompts
 }
 
+/// A prompt and the feature J_text pulls the trained tower's feature of it to.
+pub type TextTarget = (String, Vec<f32>);
+
 /// J_text's (prompt, target) pairs (`text_anchor_weight`), relational and stored in turn: up
 /// to `pairs` relational prompts `train` draws ([`Sampler::relational_pairs`]), each with
 /// `encoder`'s feature of the same template around the target's noun alone, and as many stored
@@ -50,7 +53,7 @@ pub fn text_anchor_targets(
     train: &Sampler<'_>,
     pairs: usize,
     seed: u64,
-) -> Result<Vec<(String, Vec<f32>)>, Box<dyn std::error::Error + Send + Sync>> {
+) -> Result<Vec<TextTarget>, Box<dyn std::error::Error + Send + Sync>> {
     let relational = train.relational_pairs(pairs, &mut SampleRng(seed ^ 0x7e37));
     if relational.is_empty() {
         return Err(

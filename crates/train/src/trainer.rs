@@ -427,7 +427,7 @@ pub struct Trainer {
     /// The host FiLM path's row matrices, kept from one step to the next.
     pub(crate) rows: std::sync::Arc<lelan_cpu::Scratch>,
     /// (prompt, target feature) pairs for J_text (`text_anchor_weight`).
-    pub(crate) text_targets: Vec<(String, Vec<f32>)>,
+    pub(crate) text_targets: Vec<crate::TextTarget>,
 }
 
 impl std::fmt::Debug for Trainer {
@@ -914,7 +914,7 @@ impl Trainer {
     /// another width or a non-finite one.
     pub fn set_text_targets(
         &mut self,
-        targets: Vec<(String, Vec<f32>)>,
+        targets: Vec<crate::TextTarget>,
     ) -> Result<(), Box<dyn std::error::Error + Send + Sync>> {
         let dim = self.policy_config.text_dim;
         if let Some((prompt, t)) = targets
@@ -942,7 +942,7 @@ impl Trainer {
         }
         let n = self.config.batch_size.min(self.text_targets.len());
         let first = self.step * self.config.batch_size;
-        let pairs: Vec<&(String, Vec<f32>)> = (0..n)
+        let pairs: Vec<&crate::TextTarget> = (0..n)
             .map(|k| &self.text_targets[(first + k) % self.text_targets.len()])
             .collect();
         let tokens: Vec<_> = pairs
