@@ -280,6 +280,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&run.out_dir)
         .with_context(|| format!("creating {}", run.out_dir.display()))?;
     if args.devices > 1 {
+        anyhow::ensure!(
+            run.trainer.text_anchor_weight == 0.0,
+            "text_anchor_weight is trained on one device only; leave out --devices"
+        );
         return multi_device(
             &args,
             &run,
@@ -350,6 +354,10 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         input_px
     );
     if trainer.config.text_anchor_weight > 0.0 {
+        anyhow::ensure!(
+            trainer.model.text.is_some(),
+            "text_anchor_weight trains the text tower, and with frozen_text there is none"
+        );
         let init = run.init_from.as_ref().context(
             "text_anchor_weight needs init_from: its targets are the starting tower's features",
         )?;

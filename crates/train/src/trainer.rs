@@ -177,7 +177,7 @@ pub struct StepStats {
     pub grounding: f64,
     /// The selector's cross-entropy against the winning paths (0 with one path).
     pub path_select: f64,
-    /// J_text of the step's relational pairs (0 when it is not trained on).
+    /// J_text of the step's (prompt, target) pairs (0 when it is not trained on).
     pub text_anchor: f64,
 }
 
