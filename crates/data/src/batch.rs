@@ -234,10 +234,9 @@ impl<'a> Sampler<'a> {
             let fi = self.pick_frame(rng);
             let frame = self.frames[fi];
             let n = frame.objects.len();
-            let object = (0..n).map(|_| rng.below(n.max(1))).find(|&o| {
-                let obj = &frame.objects[o];
-                obj.obj_detect && obj.bbox[3] <= side
-            });
+            let object = (0..n)
+                .map(|_| rng.below(n.max(1)))
+                .find(|&o| drawable(&frame.objects[o], side));
             let Some(oi) = object else { continue };
             let obj = &frame.objects[oi];
             for _ in 0..c.rejections_per_frame {
@@ -290,15 +289,19 @@ impl<'a> Sampler<'a> {
     }
 
     /// Up to `pairs` (relational prompt, plain prompt) pairs of the objects a relation singles
-    /// out among their peers, drawn as [`Sampler::draw`] draws frames and objects (within
-    /// `max_distance_m`, mirrored half the time): "go to the fridge near the grey monitor"
-    /// beside "go to the fridge", the same template around the target's noun alone. What a
-    /// text objective needs to say which object a relational prompt is about. Frames without
-    /// such an object are passed over; at most `20 × pairs` frames are tried.
+    /// out among their peers, drawn as [`Sampler::draw`] draws frames, objects and relations
+    /// (detected, in the front view, within `max_distance_m`, mirrored half the time; by kind
+    /// first with `relation_by_kind`): "go to the fridge near the grey monitor" beside "go to
+    /// the fridge", the same template around the target's noun alone. What a text objective
+    /// needs to say which object a relational prompt is about. Frames without such an object
+    /// are passed over; at most `20 × pairs` frames are tried.
     pub fn relational_pairs(&self, pairs: usize, rng: &mut SampleRng) -> Vec<(String, String)> {
-        let side = self.config.image_px as f64;
-        let templates = crate::label::instruct::TEMPLATES;
+        let c = &self.config;
+        let side = c.image_px as f64;
         let mut out = Vec::with_capacity(pairs);
+        if self.frames.is_empty() {
+            return out;
+        }
         for _ in 0..pairs.saturating_mul(20) {
             if out.len() == pairs {
                 break;
@@ -312,23 +315,20 @@ impl<'a> Sampler<'a> {
             let obj = &frame.objects[oi];
             let [x, _, z] = obj.pose_median;
             let mirrored = rng.uniform() < 0.5;
-            if !obj.obj_detect
-                || obj.bbox[3] > side
-                || x * x + z * z > self.config.max_distance_m * self.config.max_distance_m
-            {
-                continue;
-            }
-            let Some(description) = obj.description.as_deref() else {
+            let (Some(description), true) = (
+                obj.description.as_deref(),
+                drawable(obj, side) && x * x + z * z <= c.max_distance_m * c.max_distance_m,
+            ) else {
                 continue;
             };
-            let relations = crate::relation::relations(&frame.objects, oi, side, mirrored);
-            if relations.is_empty() {
+            let Some(relation) =
+                relational_description(&frame.objects, oi, side, mirrored, c.relation_by_kind, rng)
+            else {
                 continue;
-            }
-            let relation = &relations[rng.below(relations.len())];
-            let template = templates[rng.below(templates.len())];
+            };
+            let template = template(rng);
             out.push((
-                template.replacen("{}", relation, 1),
+                template.replacen("{}", &relation, 1),
                 template.replacen("{}", crate::label::instruct::noun_of(description), 1),
             ));
         }
@@ -395,10 +395,23 @@ pub fn paraphrase(prompt: &str, rng: &mut SampleRng) -> Option<String> {
     Some(PARAPHRASES[rng.below(PARAPHRASES.len())].replacen("{}", description, 1))
 }
 
-/// A relational prompt for object `object` ([`crate::relation::relations`], one drawn
-/// uniformly, or a kind first when `by_kind`, in one of the offline instructor's templates),
-/// `None` when none holds.
+/// A relational prompt for object `object` ([`relational_description`] in one of the offline
+/// instructor's templates), `None` when no relation holds.
 fn relational_prompt(
+    objects: &[crate::format::official::OfficialObject],
+    object: usize,
+    front_px: f64,
+    mirrored: bool,
+    by_kind: bool,
+    rng: &mut SampleRng,
+) -> Option<String> {
+    let description = relational_description(objects, object, front_px, mirrored, by_kind, rng)?;
+    Some(template(rng).replacen("{}", &description, 1))
+}
+
+/// One of the relational descriptions of object `object` ([`crate::relation::relations`]),
+/// drawn uniformly, or a kind first when `by_kind`; `None` when none holds.
+fn relational_description(
     objects: &[crate::format::official::OfficialObject],
     object: usize,
     front_px: f64,
@@ -419,9 +432,20 @@ fn relational_prompt(
         let kind = kinds[rng.below(kinds.len())];
         relations.retain(|d| RelationKind::of(d) == Some(kind));
     }
-    let description = &relations[rng.below(relations.len())];
+    let pick = rng.below(relations.len());
+    Some(relations.swap_remove(pick))
+}
+
+/// Whether `object` can be a sample's target: detected, and its box within the front view
+/// (the first `front_px` columns).
+fn drawable(object: &crate::format::official::OfficialObject, front_px: f64) -> bool {
+    object.obj_detect && object.bbox[3] <= front_px
+}
+
+/// One of the offline instructor's templates, drawn uniformly.
+fn template(rng: &mut SampleRng) -> &'static str {
     let templates = crate::label::instruct::TEMPLATES;
-    Some(templates[rng.below(templates.len())].replacen("{}", description, 1))
+    templates[rng.below(templates.len())]
 }
 
 /// The augmentation of one image: take the front view (the first `front_px` columns of the
