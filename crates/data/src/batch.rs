@@ -257,13 +257,15 @@ impl<'a> Sampler<'a> {
                     (side * c.crop_fraction.1 * rng.uniform()) as usize,
                 );
                 let flip = rng.uniform() < c.flip_probability;
-                let prompt =
-                    if c.relation_probability > 0.0 && rng.uniform() < c.relation_probability {
-                        relational_prompt(&frame.objects, oi, side, flip, c.relation_by_kind, rng)
-                            .unwrap_or(prompt)
-                    } else {
-                        prompt
-                    };
+                let prompt = if c.relation_probability > 0.0
+                    && rng.uniform() < c.relation_probability
+                {
+                    relational_description(&frame.objects, oi, side, flip, c.relation_by_kind, rng)
+                        .map(|d| template(rng).replacen("{}", &d, 1))
+                        .unwrap_or(prompt)
+                } else {
+                    prompt
+                };
                 let prompt =
                     if c.paraphrase_probability > 0.0 && rng.uniform() < c.paraphrase_probability {
                         paraphrase(&prompt, rng).unwrap_or(prompt)
@@ -393,20 +395,6 @@ pub fn paraphrase(prompt: &str, rng: &mut SampleRng) -> Option<String> {
         (!d.trim().is_empty()).then_some(d)
     })?;
     Some(PARAPHRASES[rng.below(PARAPHRASES.len())].replacen("{}", description, 1))
-}
-
-/// A relational prompt for object `object` ([`relational_description`] in one of the offline
-/// instructor's templates), `None` when no relation holds.
-fn relational_prompt(
-    objects: &[crate::format::official::OfficialObject],
-    object: usize,
-    front_px: f64,
-    mirrored: bool,
-    by_kind: bool,
-    rng: &mut SampleRng,
-) -> Option<String> {
-    let description = relational_description(objects, object, front_px, mirrored, by_kind, rng)?;
-    Some(template(rng).replacen("{}", &description, 1))
 }
 
 /// One of the relational descriptions of object `object` ([`crate::relation::relations`]),
