@@ -274,3 +274,81 @@ fn fp16_checkpoints_load_as_f32() {
         load_official(&LelanConfig::official(), &path, &device()).expect("fp16 loads");
     assert_eq!(report.from_half, 6);
 }
+
+#[test]
+fn averaged_files_hold_the_mean_of_every_tensor_and_refuse_other_networks() {
+    use lelan_model::weights::{AVERAGED_FROM_KEY, average_native};
+    let dir = scratch_dir("average");
+    let device = device();
+    let config = LelanConfig::tiny();
+    // Two independent initialisations: every tensor differs between them.
+    let paths: Vec<_> = (0..2)
+        .map(|i| {
+            let path = dir.join(format!("p{i}.safetensors"));
+            save_native(&config.init(&device), &config, &path).expect("save");
+            path
+        })
+        .collect();
+    let inputs: Vec<_> = paths
+        .iter()
+        .map(|p| read_file(p).expect("read").tensors)
+        .collect();
+    let mean = average_native(&paths).expect("average");
+    assert_eq!(
+        mean.tensors.keys().collect::<Vec<_>>(),
+        inputs[0].keys().collect::<Vec<_>>()
+    );
+    let mut differing = 0;
+    for (key, t) in &mean.tensors {
+        let (a, b) = (&inputs[0][key], &inputs[1][key]);
+        assert_eq!(t.shape, a.shape, "{key}");
+        for ((m, x), y) in t.data.iter().zip(&a.data).zip(&b.data) {
+            // The f64 mean rounded once to f32: within half an ulp of the exact value.
+            let exact = (*x as f64 + *y as f64) / 2.0;
+            assert!(
+                (*m as f64 - exact).abs() <= exact.abs() * f32::EPSILON as f64 / 2.0,
+                "{key}: {m} is not the mean of {x} and {y}"
+            );
+        }
+        differing += usize::from(a.data != b.data);
+    }
+    assert!(differing > 50, "only {differing} tensors differ");
+    assert!(mean.metadata[AVERAGED_FROM_KEY].contains("p1.safetensors"));
+    // The mean is a native file of the same network.
+    let path = dir.join("mean.safetensors");
+    write_atomic(&path, &to_bytes(&mean.tensors, &mean.metadata)).expect("write");
+    let (loaded_config, _) = load_native(&path, &device).expect("load the mean");
+    assert_eq!(loaded_config, config);
+
+    // Another network: refused, naming the file.
+    let other = dir.join("col.safetensors");
+    let col = LelanConfig::tiny_col();
+    save_native(&col.init(&device), &col, &other).expect("save");
+    let e = average_native(&[paths[0].clone(), other.clone()]).expect_err("other config");
+    assert!(
+        matches!(&e, WeightError::BadConfig { path, .. } if path == &other),
+        "{e}"
+    );
+    // A NaN: refused, naming the tensor and the index.
+    let mut bad = inputs[1].clone();
+    let key = bad.keys().next().expect("a tensor").clone();
+    bad.get_mut(&key).expect("key").data[3] = f32::NAN;
+    let bad_path = dir.join("nan.safetensors");
+    let meta = read_file(&paths[1]).expect("read").metadata;
+    write_atomic(&bad_path, &to_bytes(&bad, &meta)).expect("write");
+    match average_native(&[paths[0].clone(), bad_path]) {
+        Err(WeightError::NonFinite { key: k, index, .. }) => {
+            assert_eq!((k, index), (key.clone(), 3))
+        }
+        other => panic!("expected a non-finite error, got {other:?}"),
+    }
+    // A tensor missing from the second file.
+    let mut short = inputs[1].clone();
+    short.remove(&key);
+    let short_path = dir.join("short.safetensors");
+    write_atomic(&short_path, &to_bytes(&short, &meta)).expect("write");
+    match average_native(&[paths[0].clone(), short_path]) {
+        Err(WeightError::MissingKey { key: k, .. }) => assert_eq!(k, key),
+        other => panic!("expected a missing-key error, got {other:?}"),
+    }
+}

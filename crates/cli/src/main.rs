@@ -29,6 +29,16 @@ enum Command {
         /// The safetensors file to write (replaced atomically).
         output: PathBuf,
     },
+    /// Average native weight files of one network, tensor by tensor (a uniform "model soup" of
+    /// fine-tunes from one start), into one file that loads like any of them.
+    Average {
+        /// The file to write (replaced atomically; a failed run keeps an old one).
+        #[arg(long)]
+        out: PathBuf,
+        /// Native weight files (`lelan train`'s `policy.safetensors`) of one config.
+        #[arg(required = true, num_args = 2..)]
+        inputs: Vec<PathBuf>,
+    },
     /// Forward latency of a preset at 224×224 (or its own size), with achieved GFLOP/s.
     Bench(bench::BenchArgs),
     /// Run a policy on one image and prompt: print the command and the predicted path, and
@@ -91,6 +101,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("wrote {n} tensors to {}", output.display());
             Ok(())
         }
+        Command::Average { out, inputs } => average(&out, &inputs),
         Command::Bench(args) => bench::run(args),
         Command::Act(args) => act::run(args),
         Command::Train(args) => train::run(args),
@@ -106,6 +117,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             backend,
         } => encode(&clip, &prompt, &backend),
     }
+}
+
+fn average(out: &std::path::Path, inputs: &[PathBuf]) -> anyhow::Result<()> {
+    let file = lelan_model::weights::average_native(inputs)?;
+    // Loading the mean before writing it: a file `lelan` could not load is never written.
+    let bytes = lelan_model::weights::to_bytes(&file.tensors, &file.metadata);
+    let check = lelan_model::weights::read_bytes(&bytes, out)?;
+    let device = backend::device("flex")?;
+    let config = lelan_model::weights::native_config(&check, out)?
+        .ok_or_else(|| anyhow::anyhow!("{}: the mean lost its config", out.display()))?;
+    lelan_model::weights::apply(
+        &config,
+        &check.tensors,
+        lelan_model::weights::Naming::Native,
+        out,
+        &device,
+    )?;
+    lelan_model::weights::write_atomic(out, &bytes)?;
+    println!(
+        "wrote the mean of {} files ({} tensors) to {}",
+        inputs.len(),
+        file.tensors.len(),
+        out.display()
+    );
+    Ok(())
 }
 
 fn encode(clip: &std::path::Path, prompts: &[String], backend: &str) -> anyhow::Result<()> {

@@ -7,6 +7,7 @@
 //! and listed in the [`LoadReport`]. Native files use our module paths, burn's layouts, f32,
 //! and carry the [`LelanConfig`] as JSON metadata, so a file alone rebuilds its policy.
 
+mod average;
 mod error;
 pub mod formula;
 pub mod official;
@@ -20,6 +21,7 @@ use std::path::Path;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::tensor::{Device, Tensor, TensorData};
 
+pub use average::{AVERAGED_FROM_KEY, average_native};
 pub use error::WeightError;
 pub use pth::{read_pth, read_pth_from};
 pub use safetensors_io::{
