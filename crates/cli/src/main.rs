@@ -134,6 +134,7 @@ fn average(out: &std::path::Path, inputs: &[PathBuf]) -> anyhow::Result<()> {
         out,
         &device,
     )?;
+    lelan_model::weights::native_text(&check, out, &device)?;
     lelan_model::weights::write_atomic(out, &bytes)?;
     println!(
         "wrote the mean of {} files ({} tensors) to {}",

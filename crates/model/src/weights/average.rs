@@ -7,9 +7,10 @@ use std::path::{Path, PathBuf};
 
 use super::safetensors_io::is_float_dtype;
 use super::{
-    CONFIG_KEY, HostTensor, NATIVE_FORMAT, TEXT_CONFIG_KEY, TensorFile, WeightError, native_config,
-    read_file,
+    CONFIG_KEY, HostTensor, NATIVE_FORMAT, TEXT_CONFIG_KEY, TensorFile, WeightError, check_finite,
+    native_config, native_text_config, read_file,
 };
+use crate::LelanConfig;
 use crate::text::ClipTextConfig;
 
 /// `__metadata__` key of an averaged file: the files it is the mean of, one name per line.
@@ -27,20 +28,16 @@ pub fn average_native(paths: &[PathBuf]) -> Result<TensorFile, WeightError> {
             reason: "no weight files to average".into(),
         });
     };
-    let first = read_native(first_path)?;
+    let (first, first_network) = read_native(first_path)?;
     let mut sums: BTreeMap<&String, Vec<f64>> = BTreeMap::new();
     for (key, t) in &first.tensors {
         check_values(first_path, key, t)?;
         sums.insert(key, t.data.iter().map(|&v| v as f64).collect());
     }
     for path in &paths[1..] {
-        let file = read_native(path)?;
-        // Parsed, not compared as text: a file written before a config field existed lacks
-        // it, and its default is the same network.
-        let same_policy = native_config(&file, path)? == native_config(&first, first_path)?;
-        let same_text = text_config(&file, path)? == text_config(&first, first_path)?;
-        if !(same_policy && same_text) {
-            let key = if same_policy {
+        let (file, network) = read_native(path)?;
+        if network != first_network {
+            let key = if network.0 == first_network.0 {
                 TEXT_CONFIG_KEY
             } else {
                 CONFIG_KEY
@@ -107,21 +104,13 @@ pub fn average_native(paths: &[PathBuf]) -> Result<TensorFile, WeightError> {
     Ok(TensorFile { tensors, metadata })
 }
 
-fn text_config(file: &TensorFile, path: &Path) -> Result<Option<ClipTextConfig>, WeightError> {
-    file.metadata
-        .get(TEXT_CONFIG_KEY)
-        .map(|json| {
-            serde_json::from_str(json).map_err(|e| WeightError::BadConfig {
-                path: path.to_owned(),
-                reason: format!("bad `{TEXT_CONFIG_KEY}` metadata: {e}"),
-            })
-        })
-        .transpose()
-}
-
-fn read_native(path: &Path) -> Result<TensorFile, WeightError> {
+/// A native file with its policy and text tower configs, parsed (not compared as text: a file
+/// written before a config field existed lacks it, and its default is the same network).
+fn read_native(
+    path: &Path,
+) -> Result<(TensorFile, (LelanConfig, Option<ClipTextConfig>)), WeightError> {
     let file = read_file(path)?;
-    if file.metadata.get(NATIVE_FORMAT.0).map(String::as_str) != Some(NATIVE_FORMAT.1) {
+    let Some(policy) = native_config(&file, path)? else {
         return Err(WeightError::BadConfig {
             path: path.to_owned(),
             reason: format!(
@@ -129,10 +118,13 @@ fn read_native(path: &Path) -> Result<TensorFile, WeightError> {
                 NATIVE_FORMAT.0, NATIVE_FORMAT.1
             ),
         });
-    }
-    Ok(file)
+    };
+    let text = native_text_config(&file, path)?;
+    Ok((file, (policy, text)))
 }
 
+/// Refuses a tensor that is not floating point (as [`super::apply`] would) or holds a
+/// non-finite value.
 fn check_values(path: &Path, key: &str, t: &HostTensor) -> Result<(), WeightError> {
     if !is_float_dtype(&t.stored_dtype) {
         return Err(WeightError::UnsupportedDtype {
@@ -141,21 +133,5 @@ fn check_values(path: &Path, key: &str, t: &HostTensor) -> Result<(), WeightErro
             dtype: t.stored_dtype.clone(),
         });
     }
-    let bad: Vec<(usize, f32)> = t
-        .data
-        .iter()
-        .enumerate()
-        .filter(|(_, v)| !v.is_finite())
-        .map(|(i, &v)| (i, v))
-        .collect();
-    if let Some(&(index, value)) = bad.first() {
-        return Err(WeightError::NonFinite {
-            path: path.to_owned(),
-            key: key.to_owned(),
-            index,
-            value,
-            count: bad.len(),
-        });
-    }
-    Ok(())
+    check_finite(path, key, &t.data)
 }

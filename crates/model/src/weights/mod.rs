@@ -446,20 +446,31 @@ pub fn save_native_bundle(
     write_atomic(path, &to_bytes(&tensors, &meta))
 }
 
+/// The text tower config stored in a native bundle's metadata, if it carries one.
+pub fn native_text_config(
+    file: &TensorFile,
+    path: &Path,
+) -> Result<Option<crate::text::ClipTextConfig>, WeightError> {
+    file.metadata
+        .get(TEXT_CONFIG_KEY)
+        .map(|json| {
+            serde_json::from_str(json).map_err(|e| WeightError::BadConfig {
+                path: path.to_owned(),
+                reason: format!("bad `{TEXT_CONFIG_KEY}` metadata: {e}"),
+            })
+        })
+        .transpose()
+}
+
 /// The text tower of a native bundle, if the file carries one.
 pub fn native_text(
     file: &TensorFile,
     path: &Path,
     device: &Device,
 ) -> Result<Option<(crate::text::ClipTextConfig, crate::text::ClipTextTower)>, WeightError> {
-    let Some(json) = file.metadata.get(TEXT_CONFIG_KEY) else {
+    let Some(config) = native_text_config(file, path)? else {
         return Ok(None);
     };
-    let config: crate::text::ClipTextConfig =
-        serde_json::from_str(json).map_err(|e| WeightError::BadConfig {
-            path: path.to_owned(),
-            reason: format!("bad `{TEXT_CONFIG_KEY}` metadata: {e}"),
-        })?;
     let key_of = |native: &str, _: bool| Some((format!("{TEXT_PREFIX}{native}"), Layout::Same));
     let ignorable = |key: &str| (!key.starts_with(TEXT_PREFIX)).then_some("policy tensor");
     let keys = KeyMap {
