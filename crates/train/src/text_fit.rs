@@ -79,22 +79,11 @@ pub fn text_anchor_targets(
     let kept: Vec<&str> = (0..n)
         .map(|k| distinct[(k * distinct.len() / n) % distinct.len()].as_str())
         .collect();
-    let features =
-        |prompts: &[&str]| -> Result<Vec<Vec<f32>>, Box<dyn std::error::Error + Send + Sync>> {
-            let mut out = Vec::with_capacity(prompts.len());
-            for chunk in prompts.chunks(256) {
-                let f = encoder.encode_batch(chunk)?;
-                let dim = f.dims()[1];
-                let values: Vec<f32> = f
-                    .into_data()
-                    .try_to_vec::<f32>()
-                    .map_err(|e| format!("{e:?}"))?;
-                out.extend(values.chunks(dim).map(<[f32]>::to_vec));
-            }
-            Ok(out)
-        };
     let nouns: Vec<&str> = relational.iter().map(|(_, noun)| noun.as_str()).collect();
-    let (noun_features, kept_features) = (features(&nouns)?, features(&kept)?);
+    let (noun_features, kept_features) = (
+        encoder.encode_rows(&nouns, 256)?,
+        encoder.encode_rows(&kept, 256)?,
+    );
     Ok(relational
         .into_iter()
         .zip(noun_features)

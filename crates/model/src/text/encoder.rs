@@ -205,6 +205,26 @@ impl PromptEncoder {
     pub fn encode_batch(&self, prompts: &[&str]) -> Result<Tensor<2>, PromptError> {
         Ok(self.run(prompts)?.0)
     }
+
+    /// The features of many prompts as host rows, one per prompt, encoded in batches of
+    /// `batch` (each as [`Self::encode_batch`]).
+    pub fn encode_rows(
+        &self,
+        prompts: &[&str],
+        batch: usize,
+    ) -> Result<Vec<Vec<f32>>, PromptError> {
+        let mut rows = Vec::with_capacity(prompts.len());
+        for chunk in prompts.chunks(batch.max(1)) {
+            let features = self.encode_batch(chunk)?;
+            let dim = features.dims()[1];
+            let values = features
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .unwrap_or_default();
+            rows.extend(values.chunks(dim.max(1)).map(<[f32]>::to_vec));
+        }
+        Ok(rows)
+    }
 }
 
 /// Each prompt tokenized, or `Empty` for the first with nothing between its start and end
@@ -341,15 +361,9 @@ impl FeatureCache {
             .collect();
         missing.sort_unstable();
         missing.dedup();
-        for chunk in missing.chunks(batch.max(1)) {
-            let features = encoder
-                .encode_batch(chunk)?
-                .into_data()
-                .try_into_vec_as::<f32>()
-                .unwrap_or_default();
-            for (p, f) in chunk.iter().zip(features.chunks(self.dim.max(1))) {
-                self.entries.insert((*p).to_owned(), f.to_vec());
-            }
+        let rows = encoder.encode_rows(&missing, batch)?;
+        for (p, f) in missing.iter().zip(rows) {
+            self.entries.insert((*p).to_owned(), f);
         }
         Ok(missing.len())
     }
