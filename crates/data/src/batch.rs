@@ -317,10 +317,10 @@ impl<'a> Sampler<'a> {
             let obj = &frame.objects[oi];
             let [x, _, z] = obj.pose_median;
             let mirrored = rng.uniform() < 0.5;
-            let (Some(description), true) = (
-                obj.description.as_deref(),
-                drawable(obj, side) && x * x + z * z <= c.max_distance_m * c.max_distance_m,
-            ) else {
+            if !drawable(obj, side) || x * x + z * z > c.max_distance_m * c.max_distance_m {
+                continue;
+            }
+            let Some(description) = obj.description.as_deref() else {
                 continue;
             };
             let Some(relation) =
