@@ -1,5 +1,5 @@
-//! The prompt API: cached = uncached = the 77-token path, bad prompts, truncation, and the
-//! training feature cache with its invalidation.
+//! The prompt API: cached = uncached = the 77-token path, rows in batches, bad prompts,
+//! truncation, and the training feature cache with its invalidation.
 
 use lelan_model::text::{
     CacheState, ClipTextConfig, ClipTokenizer, FeatureCache, Padding, PromptEncoder, PromptError,
@@ -49,6 +49,32 @@ fn cached_real_length_and_full_context_agree() {
     );
     let dim = first.len();
     assert!(max_abs_diff(&batch[dim..], &first) < 1e-5);
+}
+
+#[test]
+fn rows_in_batches_are_each_prompts_own_feature() {
+    let enc = encoder(6);
+    let prompts = [
+        "go to the door",
+        "go to the white and grey chair",
+        "head to the fridge near the grey monitor",
+        "approach the lamp",
+        "go to the chair on the left",
+    ];
+    // Batches of 2 over 5 prompts: the last chunk holds one.
+    let rows = enc.encode_rows(&prompts, 2).expect("rows");
+    assert_eq!(rows.len(), prompts.len());
+    for (prompt, row) in prompts.iter().zip(&rows) {
+        let own = values(enc.encode(prompt).expect("encodes").feature);
+        let row: Vec<f64> = row.iter().map(|&v| v as f64).collect();
+        assert_eq!(row.len(), own.len(), "{prompt}");
+        assert!(
+            max_abs_diff(&row, &own) < 1e-5,
+            "{prompt}: {}",
+            max_abs_diff(&row, &own)
+        );
+    }
+    assert!(enc.encode_rows(&["go to the chair", " "], 1).is_err());
 }
 
 #[test]
