@@ -125,8 +125,7 @@ fn average(out: &std::path::Path, inputs: &[PathBuf]) -> anyhow::Result<()> {
     let bytes = lelan_model::weights::to_bytes(&file.tensors, &file.metadata);
     let check = lelan_model::weights::read_bytes(&bytes, out)?;
     let device = backend::device("flex")?;
-    let config = lelan_model::weights::native_config(&check, out)?
-        .ok_or_else(|| anyhow::anyhow!("{}: the mean lost its config", out.display()))?;
+    let config = lelan_model::weights::required_native_config(&check, out)?;
     lelan_model::weights::apply(
         &config,
         &check.tensors,

@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 
 use super::safetensors_io::is_float_dtype;
 use super::{
-    CONFIG_KEY, HostTensor, NATIVE_FORMAT, TEXT_CONFIG_KEY, TensorFile, WeightError, check_finite,
-    native_config, native_text_config, read_file,
+    CONFIG_KEY, HostTensor, TEXT_CONFIG_KEY, TensorFile, WeightError, check_finite,
+    native_text_config, read_file, required_native_config,
 };
 use crate::LelanConfig;
 use crate::text::ClipTextConfig;
@@ -110,15 +110,7 @@ fn read_native(
     path: &Path,
 ) -> Result<(TensorFile, (LelanConfig, Option<ClipTextConfig>)), WeightError> {
     let file = read_file(path)?;
-    let Some(policy) = native_config(&file, path)? else {
-        return Err(WeightError::BadConfig {
-            path: path.to_owned(),
-            reason: format!(
-                "not a native lelan-rs file (metadata `{}` is not `{}`): only native files are averaged",
-                NATIVE_FORMAT.0, NATIVE_FORMAT.1
-            ),
-        });
-    };
+    let policy = required_native_config(&file, path)?;
     let text = native_text_config(&file, path)?;
     Ok((file, (policy, text)))
 }

@@ -524,15 +524,21 @@ pub fn load_native(
     device: &Device,
 ) -> Result<(LelanConfig, LelanPolicy), WeightError> {
     let file = read_file(path)?;
-    let config = native_config(&file, path)?.ok_or_else(|| WeightError::BadConfig {
+    let config = required_native_config(&file, path)?;
+    let (policy, _) = apply(&config, &file.tensors, Naming::Native, path, device)?;
+    Ok((config, policy))
+}
+
+/// The policy config of a file that must be a native one: [`native_config`], with a file of
+/// another format refused by name.
+pub fn required_native_config(file: &TensorFile, path: &Path) -> Result<LelanConfig, WeightError> {
+    native_config(file, path)?.ok_or_else(|| WeightError::BadConfig {
         path: path.to_owned(),
         reason: format!(
             "not a native lelan-rs file (metadata `{}` is not `{}`)",
             NATIVE_FORMAT.0, NATIVE_FORMAT.1
         ),
-    })?;
-    let (policy, _) = apply(&config, &file.tensors, Naming::Native, path, device)?;
-    Ok((config, policy))
+    })
 }
 
 /// A weight file loaded by [`load_any`]: the network, and the file it came from (for the
