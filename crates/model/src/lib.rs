@@ -23,6 +23,7 @@
 pub mod config;
 pub mod flops;
 pub mod grounding;
+pub mod grow;
 pub mod head;
 pub mod kinematics;
 pub mod objective;
@@ -37,6 +38,7 @@ pub use config::{HistoryConfig, LelanConfig};
 pub use grounding::{
     GroundingHead, GroundingHeadConfig, box_target, grounding_objective, pointing,
 };
+pub use grow::{Growth, grow};
 pub use kinematics::{CameraTrajectory, integrate};
 pub use objective::{
     COLLISION_MASK_MAX_Z_M, Clearance, ObjectiveWeights, Objectives, SampleLabels,

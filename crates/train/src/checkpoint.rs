@@ -84,10 +84,16 @@ impl Trainer {
         t.rng = SampleRng(config.seed ^ 0x5eed);
         t.config = config;
         t.step = 0;
-        Ok(t.with_history()
+        t.with_growth()
+            .map_err(|reason| CheckpointError::Bad {
+                path: path.to_owned(),
+                reason,
+            })?
+            .with_history()
             .with_grounding_head()
             .with_path_modes()
-            .with_frozen_text()?)
+            .with_frozen_text()
+            .map_err(Into::into)
     }
 
     /// A fresh run whose policy and text tower are those of the native bundle `file`.
@@ -117,6 +123,8 @@ impl Trainer {
             })?;
             trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
             return Ok(trainer
+                .with_growth()
+                .map_err(bad)?
                 .with_history()
                 .with_grounding_head()
                 .with_path_modes());
@@ -158,6 +166,8 @@ impl Trainer {
         }
         trainer.model = assign_with_ids(trainer.model, values, None, &trainer.device);
         Ok(trainer
+            .with_growth()
+            .map_err(bad)?
             .with_history()
             .with_grounding_head()
             .with_path_modes()

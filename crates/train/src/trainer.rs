@@ -116,6 +116,14 @@ pub struct TrainerConfig {
     /// as many, stored prompts with their own starting features (so that what the tower read
     /// in them, colours above all, stays). 0, the default, leaves it out.
     pub text_anchor_weight: f64,
+    /// A fine-tune widens the FiLM stem and residual blocks of its starting policy to this
+    /// many channels ([`lelan_model::grow`]: the old weights kept, the new channels random,
+    /// the weights from them into the old ones zero, so the policy starts as it was). `None`,
+    /// the default, or the policy's own width keeps them.
+    pub grow_film_channels: Option<usize>,
+    /// A fine-tune widens the velocity head's hidden layers to these widths, as
+    /// `grow_film_channels` does the FiLM stage. `None`, the default, keeps them.
+    pub grow_head_hidden: Option<Vec<usize>>,
 }
 
 impl Default for TrainerConfig {
@@ -145,6 +153,8 @@ impl Default for TrainerConfig {
             frozen_text_fit_draws: 8192,
             host_film: true,
             text_anchor_weight: 0.0,
+            grow_film_channels: None,
+            grow_head_hidden: None,
         }
     }
 }
@@ -622,6 +632,35 @@ impl Trainer {
             self.policy_config.grounding = Some(config);
         }
         self
+    }
+
+    /// Widens the policy as the run asks ([`TrainerConfig::grow_film_channels`],
+    /// [`TrainerConfig::grow_head_hidden`]); a policy already that wide is left as it is (a
+    /// resumed run). The message says what growth the policy cannot take.
+    pub fn with_growth(mut self) -> Result<Self, String> {
+        let config = &self.policy_config;
+        let growth = lelan_model::Growth {
+            film_channels: self
+                .config
+                .grow_film_channels
+                .filter(|&c| c != config.film.channels),
+            head_hidden: self
+                .config
+                .grow_head_hidden
+                .clone()
+                .filter(|h| *h != config.head_hidden),
+        };
+        if growth.is_none() {
+            return Ok(self);
+        }
+        self.model.visit(&mut Materialise);
+        let placeholder = self.policy_config.init(&self.device);
+        let policy = std::mem::replace(&mut self.model.policy, placeholder);
+        let (grown, grown_config) =
+            lelan_model::grow(policy, &self.policy_config, &growth, &self.device)?;
+        self.model.policy = grown;
+        self.policy_config = grown_config;
+        Ok(self)
     }
 
     /// Gives a policy without a history encoder the one of `tiny_col()` when the run asks for
